@@ -1,0 +1,1 @@
+"""The ``cortex`` command: a thin argparse layer over :mod:`cortex_sdk`."""

@@ -1,0 +1,414 @@
+"""The plugin contract: what an embodiment and a task must supply.
+
+Built-in plugins and third-party packages implement the same two abstract
+classes, :class:`Embodiment` and :class:`Task`, and register them through the
+entry-point groups ``cortex.embodiments`` and ``cortex.tasks``::
+
+    [project.entry-points."cortex.embodiments"]
+    single_ur = "cortex_single_ur:SingleUR"
+
+The entry point names a class (constructed with no arguments) or a factory
+returning an instance. The registry (:mod:`cortex_sdk.registry`) validates it
+with :func:`embodiment_checks` / :func:`task_checks` before anyone uses it.
+
+Canonical action space
+----------------------
+Actions are future end-effector states relative to the end-effector pose at
+the start of the chunk. Per arm, :data:`ARM_ACTION_DIM` = 10 numbers::
+
+    [dx, dy, dz,  r11, r21, r31, r12, r22, r32,  g]
+
+``d*`` is the translation of the target from the chunk-start position, in
+metres, in the embodiment's world frame; ``r`` is the 6D rotation (the first
+two columns of ``R_delta``) with ``R_target = R_delta @ R_start`` (world
+frame); ``g`` in [0, 1] is the gripper command (0 open, 1 closed). Arms are
+stacked in the order of :attr:`Embodiment.arms`, padded with zeros to
+:data:`MAX_ARMS` slots, with a mask marking the present ones, so every
+embodiment shares one action width :data:`ACTION_DIM`.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import enum
+import re
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol, runtime_checkable
+
+import numpy as np
+
+from cortex_sdk.config import Config, require
+from cortex_sdk.errors import ConfigError, EmbodimentError
+
+if TYPE_CHECKING:  # heavy imports only for type checkers
+    import mujoco
+    import pinocchio as pin
+
+ARM_ACTION_DIM = 10
+"""Per-arm canonical action width: translation 3 + 6D rotation 6 + gripper 1."""
+MAX_ARMS = 2
+"""Arm slots in the shared canonical action space."""
+ACTION_DIM = ARM_ACTION_DIM * MAX_ARMS
+"""Width of one canonical action for every embodiment."""
+
+NAME_PATTERN = re.compile(r"^[a-z][a-z0-9_]*$")
+
+
+def check_name(name: object, what: str) -> str:
+    """A plugin name: lower-case identifier, the same in registry, CLI and module."""
+    if not isinstance(name, str) or not NAME_PATTERN.match(name):
+        raise ConfigError(
+            f"{what} name {name!r} is not a lower-case identifier (letters, digits, _); rename it"
+        )
+    return name
+
+
+def _array(values: Any, what: str, shape: tuple[int, ...] | None = None) -> np.ndarray:
+    arr = np.asarray(values, dtype=float).copy()
+    if shape is not None and arr.shape != shape:
+        raise EmbodimentError(f"{what} has shape {arr.shape}, expected {shape}")
+    if not np.all(np.isfinite(arr)):
+        raise EmbodimentError(f"{what} contains NaN or infinity: {arr}")
+    arr.setflags(write=False)
+    return arr
+
+
+# --------------------------------------------------------------------------- embodiment data
+
+
+@dataclasses.dataclass(frozen=True)
+class JointLimits:
+    """Per-joint position, velocity, acceleration and jerk limits (SI units).
+
+    ``lower <= q <= upper``, ``|dq| <= velocity``, ``|ddq| <= acceleration``,
+    ``|dddq| <= jerk``; one entry per name in ``names`` (the order every joint
+    vector of the embodiment uses).
+    """
+
+    names: tuple[str, ...]
+    lower: np.ndarray
+    upper: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    jerk: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "names", tuple(self.names))
+        n = (len(self.names),)
+        if len(set(self.names)) != len(self.names):
+            raise EmbodimentError(f"joint limits name a joint twice: {self.names}")
+        for field in ("lower", "upper", "velocity", "acceleration", "jerk"):
+            object.__setattr__(self, field, _array(getattr(self, field), f"joint {field} limits", n))
+        bad = [nm for nm, lo, hi in zip(self.names, self.lower, self.upper) if not lo < hi]
+        if bad:
+            raise EmbodimentError(f"joint position limits have lower >= upper for {bad}")
+        for field in ("velocity", "acceleration", "jerk"):
+            values = getattr(self, field)
+            bad = [nm for nm, v in zip(self.names, values) if not v > 0]
+            if bad:
+                raise EmbodimentError(f"joint {field} limits must be positive; not for {bad}")
+
+    @property
+    def size(self) -> int:
+        return len(self.names)
+
+
+@dataclasses.dataclass(frozen=True)
+class WorkspaceBox:
+    """Axis-aligned box, in the embodiment's world frame, that end effectors stay in."""
+
+    lower: np.ndarray
+    upper: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "lower", _array(self.lower, "workspace lower corner", (3,)))
+        object.__setattr__(self, "upper", _array(self.upper, "workspace upper corner", (3,)))
+        if not np.all(self.lower < self.upper):
+            raise EmbodimentError(f"workspace box lower {self.lower} is not below upper {self.upper}")
+
+    def contains(self, point: np.ndarray, margin: float = 0.0) -> bool:
+        p = np.asarray(point, dtype=float)
+        return bool(np.all(p >= self.lower - margin) and np.all(p <= self.upper + margin))
+
+    def clip(self, point: np.ndarray) -> np.ndarray:
+        return np.clip(np.asarray(point, dtype=float), self.lower, self.upper)
+
+
+@dataclasses.dataclass(frozen=True)
+class Limits:
+    """Everything the robot must never be commanded past."""
+
+    joints: JointLimits
+    workspace: WorkspaceBox
+    min_arm_clearance: float | None = None
+    """Minimum distance (m) between the two arms' collision geometry; None for one arm."""
+
+    def __post_init__(self) -> None:
+        if self.min_arm_clearance is not None and not self.min_arm_clearance > 0:
+            raise EmbodimentError(f"min_arm_clearance must be positive, got {self.min_arm_clearance}")
+
+
+@dataclasses.dataclass(frozen=True)
+class GripperSpec:
+    """A one-command gripper (parallel jaw or a hand closed by one synergy)."""
+
+    actuator: str
+    """MuJoCo actuator that takes the command (0 open .. 1 closed, scaled inside the model)."""
+    stroke: float
+    """Full opening (m) between the finger pads."""
+    max_force: float
+    """Grip force (N) at full command."""
+    touch_sensors: tuple[str, ...] = ()
+    """MuJoCo touch sensors on the finger pads."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "touch_sensors", tuple(self.touch_sensors))
+        if not self.stroke > 0 or not self.max_force > 0:
+            raise EmbodimentError(f"gripper {self.actuator!r}: stroke and max_force must be positive")
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraSpec:
+    """A camera in the MuJoCo model of the robot or scene."""
+
+    name: str
+    width: int = 96
+    height: int = 96
+    fovy: float = 60.0
+
+    def __post_init__(self) -> None:
+        if self.width <= 0 or self.height <= 0 or not 0 < self.fovy < 180:
+            raise EmbodimentError(f"camera {self.name!r}: bad resolution or field of view")
+
+
+@dataclasses.dataclass(frozen=True)
+class ArmSpec:
+    """One manipulator arm of an embodiment.
+
+    ``base_frame`` and ``ee_frame`` are frame names in the Pinocchio model
+    (and bodies or sites of the same name in the MuJoCo model); ``joints`` are
+    the arm's actuated joints from base to tip.
+    """
+
+    name: str
+    base_frame: str
+    ee_frame: str
+    joints: tuple[str, ...]
+    gripper: GripperSpec | None = None
+    camera: CameraSpec | None = None
+    force_torque_sensor: str | None = None
+    """Prefix of the MuJoCo force and torque sensors at the wrist (``<p>_force``, ``<p>_torque``)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "joints", tuple(self.joints))
+        if not self.joints:
+            raise EmbodimentError(f"arm {self.name!r} lists no joints")
+
+
+@runtime_checkable
+class ActionMapper(Protocol):
+    """Turns a chunk of canonical actions into a limit-respecting joint trajectory.
+
+    Implemented once in :mod:`cortex_sdk.control`; embodiments configure it.
+    """
+
+    def map_chunk(self, q: np.ndarray, chunk: np.ndarray) -> Any: ...
+
+
+class Embodiment(abc.ABC):
+    """A robot described once: URDF, arms, limits, kinematics, simulation model, action mapping.
+
+    Pinocchio's model/data split applies: :meth:`pinocchio_model` returns the
+    immutable kinematic model (arms only, no free objects); callers make their
+    own ``model.createData()``.
+    """
+
+    name: ClassVar[str]
+    summary: ClassVar[str] = ""
+
+    @property
+    @abc.abstractmethod
+    def urdf_path(self) -> Path:
+        """The URDF on disk, resolved offline (for example from example-robot-data)."""
+
+    @property
+    @abc.abstractmethod
+    def arms(self) -> tuple[ArmSpec, ...]:
+        """The arms, in the fixed order they take in the canonical action."""
+
+    @property
+    @abc.abstractmethod
+    def limits(self) -> Limits:
+        """Joint, workspace and clearance limits."""
+
+    @property
+    @abc.abstractmethod
+    def home_configuration(self) -> np.ndarray:
+        """Joint positions (in ``limits.joints.names`` order) of the home pose."""
+
+    @abc.abstractmethod
+    def pinocchio_model(self) -> "pin.Model":
+        """Kinematic model whose configuration is ``limits.joints.names``, in order."""
+
+    @abc.abstractmethod
+    def mujoco_spec(self) -> "mujoco.MjSpec":
+        """A fresh MjSpec of the robot: actuators, grippers, wrist cameras, F/T and touch sensors."""
+
+    @abc.abstractmethod
+    def action_mapper(self) -> ActionMapper:
+        """A fresh action mapper (IK QP + jerk-limited streaming) for this robot."""
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return self.limits.joints.names
+
+    def action_mask(self) -> np.ndarray:
+        """Boolean mask over :data:`ACTION_DIM`: True where this embodiment has an arm."""
+        mask = np.zeros(ACTION_DIM, dtype=bool)
+        mask[: ARM_ACTION_DIM * len(self.arms)] = True
+        return mask
+
+
+# --------------------------------------------------------------------------- task data
+
+
+@dataclasses.dataclass
+class Subtask(Config):
+    """One stage of a task, with its advantage threshold ``eps(s_t)``."""
+
+    name: str
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        check_name(self.name, "subtask")
+
+
+@dataclasses.dataclass
+class Thresholds(Config):
+    """PRO and planning settings a task supplies.
+
+    Score ``S = dp - risk_weight * rho + completion_weight * d``; a decision's
+    indicator is ``I_t = 1[adv > eps[subtask]]``.
+    """
+
+    eps: dict[str, float]
+    risk_weight: float = 1.0
+    """lambda in the paper."""
+    completion_weight: float = 0.5
+    """beta in the paper."""
+    k: int = 2
+    wm_horizon: int = 5
+    time_limit_s: float = 120.0
+
+    def __post_init__(self) -> None:
+        require(bool(self.eps), "thresholds.eps must give a threshold for every subtask")
+        for name, value in self.eps.items():
+            require(
+                isinstance(value, (int, float)) and np.isfinite(value) and value >= 0,
+                f"thresholds.eps[{name!r}] = {value!r} must be a finite number >= 0",
+            )
+        require(self.risk_weight >= 0, f"thresholds.risk_weight (lambda) = {self.risk_weight} must be >= 0")
+        require(
+            self.completion_weight >= 0,
+            f"thresholds.completion_weight (beta) = {self.completion_weight} must be >= 0",
+        )
+        require(1 <= self.k <= 256, f"thresholds.k = {self.k} must be in 1..256")
+        require(1 <= self.wm_horizon <= 64, f"thresholds.wm_horizon = {self.wm_horizon} must be in 1..64")
+        require(self.time_limit_s > 0, f"thresholds.time_limit_s = {self.time_limit_s} must be > 0")
+
+
+class InterventionCause(str, enum.Enum):
+    """The paper's three conditions for a human intervention."""
+
+    COLLISION = "collision"
+    """Safety-critical collision: robot with environment, itself or the other arm."""
+    DEADLOCK = "deadlock"
+    """Persistent motion without task progress that does not resolve."""
+    UNRECOVERABLE = "unrecoverable"
+    """A task-specific scene state the robot cannot recover from (item off the table)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Intervention:
+    """One counted human intervention: why, when, and the minimum fix applied."""
+
+    cause: InterventionCause
+    time_s: float
+    detail: str
+    remedy: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"cause": self.cause.value, "time_s": self.time_s, "detail": self.detail, "remedy": self.remedy}
+
+
+@dataclasses.dataclass(frozen=True)
+class Outcome:
+    """How well a trial went: success (the task's definition) and fractional credit."""
+
+    success: bool
+    credit: float
+    detail: str = ""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.credit <= 1.0:
+            raise ValueError(f"credit {self.credit} must lie in [0, 1]")
+
+
+class SceneHandle(Protocol):
+    """What a task sees of the running simulation (see :mod:`cortex_sdk.sim`)."""
+
+    model: "mujoco.MjModel"
+    data: "mujoco.MjData"
+
+
+class Task(abc.ABC):
+    """A task described once: prompts, scene, success, subtasks, thresholds, expert.
+
+    The scene is built into the same MjSpec as the embodiment; the scripted
+    expert acts only through the canonical action interface, so its episodes
+    are demonstrations in the policy's own action space.
+    """
+
+    name: ClassVar[str]
+    summary: ClassVar[str] = ""
+    prompts: ClassVar[tuple[str, ...]]
+    """Several phrasings of the instruction; one is drawn per episode."""
+    embodiments: ClassVar[tuple[str, ...]]
+    """Supported embodiments; the first is the reference embodiment."""
+    subtasks: ClassVar[tuple[Subtask, ...]]
+    thresholds: ClassVar[Thresholds]
+    failure_modes: ClassVar[tuple[str, ...]] = ()
+    """Names of the failures :meth:`expert` can inject for PRO data."""
+
+    @abc.abstractmethod
+    def build_scene(self, spec: "mujoco.MjSpec", embodiment: Embodiment) -> None:
+        """Add the task's fixed and free objects to ``spec``, within the embodiment's reach."""
+
+    @abc.abstractmethod
+    def reset(self, scene: SceneHandle, rng: np.random.Generator) -> None:
+        """Seeded randomisation of everything the task randomises."""
+
+    @abc.abstractmethod
+    def progress(self, scene: SceneHandle) -> float:
+        """Task progress in [0, 1]."""
+
+    @abc.abstractmethod
+    def subtask_index(self, scene: SceneHandle) -> int:
+        """Index into :attr:`subtasks` of the stage the scene is in."""
+
+    @abc.abstractmethod
+    def outcome(self, scene: SceneHandle) -> Outcome:
+        """Success and fractional credit as the task defines them."""
+
+    @abc.abstractmethod
+    def unrecoverable(self, scene: SceneHandle) -> list[str]:
+        """Reasons the scene is unrecoverable without a human (empty when fine)."""
+
+    @abc.abstractmethod
+    def expert(self, scene: SceneHandle, rng: np.random.Generator, failure: str | None = None) -> Any:
+        """A scripted expert acting through canonical actions, optionally injecting ``failure``."""
+
+    def prompt(self, rng: np.random.Generator) -> str:
+        return self.prompts[int(rng.integers(len(self.prompts)))]
