@@ -301,6 +301,8 @@ class Thresholds(Config):
     k: int = 2
     wm_horizon: int = 5
     time_limit_s: float = 120.0
+    deadlock_s: float = 10.0
+    """Motion without progress for this long counts as a persistent deadlock."""
 
     def __post_init__(self) -> None:
         require(bool(self.eps), "thresholds.eps must give a threshold for every subtask")
@@ -317,6 +319,7 @@ class Thresholds(Config):
         require(1 <= self.k <= 256, f"thresholds.k = {self.k} must be in 1..256")
         require(1 <= self.wm_horizon <= 64, f"thresholds.wm_horizon = {self.wm_horizon} must be in 1..64")
         require(self.time_limit_s > 0, f"thresholds.time_limit_s = {self.time_limit_s} must be > 0")
+        require(self.deadlock_s > 0, f"thresholds.deadlock_s = {self.deadlock_s} must be > 0")
 
 
 class InterventionCause(str, enum.Enum):
@@ -356,6 +359,22 @@ class Outcome:
             raise ValueError(f"credit {self.credit} must lie in [0, 1]")
 
 
+@dataclasses.dataclass(frozen=True)
+class TableLayout:
+    """The table top a task builds on: a rectangle at height ``top_z`` in world coordinates.
+
+    The simulator derives it from the embodiment's workspace box, so whatever
+    a task places on it is in the robot's reach.
+    """
+
+    center: np.ndarray
+    half_size: np.ndarray
+    top_z: float = 0.0
+
+    def random_xy(self, rng: np.random.Generator, margin: float = 0.05) -> np.ndarray:
+        return np.asarray(self.center) + rng.uniform(-1, 1, 2) * (np.asarray(self.half_size) - margin)
+
+
 class SceneHandle(Protocol):
     """What a task sees of the running simulation (see :mod:`cortex_sdk.sim`)."""
 
@@ -383,8 +402,8 @@ class Task(abc.ABC):
     """Names of the failures :meth:`expert` can inject for PRO data."""
 
     @abc.abstractmethod
-    def build_scene(self, spec: "mujoco.MjSpec", embodiment: Embodiment) -> None:
-        """Add the task's fixed and free objects to ``spec``, within the embodiment's reach."""
+    def build_scene(self, spec: "mujoco.MjSpec", table: TableLayout, embodiment: Embodiment) -> None:
+        """Add the task's fixed and free objects to ``spec`` on ``table`` (in the embodiment's reach)."""
 
     @abc.abstractmethod
     def reset(self, scene: SceneHandle, rng: np.random.Generator) -> None:
@@ -405,6 +424,11 @@ class Task(abc.ABC):
     @abc.abstractmethod
     def unrecoverable(self, scene: SceneHandle) -> list[str]:
         """Reasons the scene is unrecoverable without a human (empty when fine)."""
+
+    @abc.abstractmethod
+    def recover(self, scene: SceneHandle, reasons: list[str], rng: np.random.Generator) -> str:
+        """The minimum human fix for :meth:`unrecoverable` ``reasons`` (e.g. return the item
+        into reach); returns what was done, for the intervention log."""
 
     @abc.abstractmethod
     def expert(self, scene: SceneHandle, rng: np.random.Generator, failure: str | None = None) -> Any:

@@ -1,0 +1,236 @@
+"""Scene assembly: one embodiment and one task in one MuJoCo model.
+
+The embodiment supplies the robot as an MjSpec (its bases already placed in
+the world frame); this module adds the room (floor, table, lights, the fixed
+scene camera, physics options), the task adds its objects
+(:meth:`~cortex_sdk.contract.Task.build_scene`), and the result is compiled
+once. :class:`SceneIndex` then sorts every geom into robot links (per arm,
+with the gripper and fingers marked), static environment and free objects, so
+telemetry can classify contacts the way deployment telemetry would.
+
+World convention: the table top is the plane ``z = TABLE_TOP_Z`` = 0 and
+spans the xy extent of the embodiment's workspace box (plus a margin); tasks
+place their objects on it, inside the workspace box, so they are in reach.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import mujoco
+import numpy as np
+
+from cortex_sdk.config import Config, require
+from cortex_sdk.contract import Embodiment, TableLayout, Task
+from cortex_sdk.errors import SimulationError
+
+TABLE_TOP_Z = 0.0
+TABLE_BODY = "table"
+SCENE_CAMERA = "scene"
+
+
+@dataclasses.dataclass
+class SimConfig(Config):
+    """Simulation settings. The physics step divides the control period exactly."""
+
+    control_hz: float = 30.0
+    physics_substeps: int = 20
+    """Physics steps per control step: 30 Hz x 20 = 600 Hz, a 1.67 ms step."""
+    camera_width: int = 96
+    camera_height: int = 96
+    observation_mode: Literal["rgb", "state"] = "rgb"
+    """``state`` adds the privileged object state (poses and categories) to observations."""
+    render: bool = True
+    """Render the policy cameras each control step (experts and telemetry do not need them)."""
+    table_margin: float = 0.15
+    table_thickness: float = 0.04
+    table_height: float = 0.75
+
+    def __post_init__(self) -> None:
+        require(self.control_hz > 0, f"sim.control_hz = {self.control_hz} must be > 0")
+        require(self.physics_substeps >= 1, "sim.physics_substeps must be >= 1")
+        require(
+            self.timestep <= 0.002 + 1e-12,
+            f"sim physics step {self.timestep * 1e3:.2f} ms exceeds 2 ms; raise physics_substeps",
+        )
+        require(16 <= self.camera_width <= 1024 and 16 <= self.camera_height <= 1024,
+                "sim camera resolution must be within 16..1024 pixels")
+
+    @property
+    def control_dt(self) -> float:
+        return 1.0 / self.control_hz
+
+    @property
+    def timestep(self) -> float:
+        return self.control_dt / self.physics_substeps
+
+
+def table_layout(embodiment: Embodiment, margin: float = 0.15) -> TableLayout:
+    box = embodiment.limits.workspace
+    center = (box.lower[:2] + box.upper[:2]) / 2
+    half = (box.upper[:2] - box.lower[:2]) / 2 + margin
+    return TableLayout(center=center, half_size=half, top_z=TABLE_TOP_Z)
+
+
+def _look_at_xyaxes(eye: np.ndarray, target: np.ndarray) -> list[float]:
+    """Camera x and y axes (MuJoCo looks along -z) for a camera at ``eye`` facing ``target``."""
+    forward = target - eye
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    return [*right, *up]
+
+
+def add_room(spec: mujoco.MjSpec, embodiment: Embodiment, config: SimConfig) -> TableLayout:
+    """Physics options, floor, table, lights and the fixed scene camera."""
+    spec.option.timestep = config.timestep
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = 10.0  # stiffer friction cone: grasps hold by friction without slip creep
+    spec.visual.quality.shadowsize = 0  # policy cameras: no shadows, no multisampling (20x faster)
+    spec.visual.quality.offsamples = 0
+    spec.visual.global_.offwidth = max(spec.visual.global_.offwidth, config.camera_width, 640)
+    spec.visual.global_.offheight = max(spec.visual.global_.offheight, config.camera_height, 480)
+
+    layout = table_layout(embodiment, config.table_margin)
+    world = spec.worldbody
+    world.add_geom(
+        name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[4, 4, 0.1],
+        pos=[0, 0, TABLE_TOP_Z - config.table_height], rgba=[0.55, 0.55, 0.5, 1],
+    )
+    table = world.add_body(name=TABLE_BODY, pos=[*layout.center, TABLE_TOP_Z - config.table_thickness / 2])
+    table.add_geom(
+        name="table_top", type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[*layout.half_size, config.table_thickness / 2], rgba=[0.62, 0.5, 0.38, 1],
+        friction=[1.0, 0.005, 0.0001],
+    )
+    world.add_light(name="key", pos=[*layout.center, 2.5], dir=[0, 0, -1], diffuse=[0.7, 0.7, 0.7])
+    world.add_light(name="fill", pos=[layout.center[0] + 1.5, layout.center[1], 1.5],
+                    dir=[-1, 0, -1], diffuse=[0.3, 0.3, 0.3])
+
+    # Fixed scene camera: in front of the table, above it, looking at its centre.
+    target = np.array([*layout.center, TABLE_TOP_Z])
+    reach = float(max(layout.half_size))
+    eye = target + np.array([0.0, -1.0, 0.9]) * (1.2 * reach + 0.6)
+    cam = world.add_camera(name=SCENE_CAMERA, pos=eye.tolist(), fovy=55.0)
+    cam.alt.type = mujoco.mjtOrientation.mjORIENTATION_XYAXES
+    cam.alt.xyaxes = _look_at_xyaxes(eye, target)
+    return layout
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneIndex:
+    """Geom and body classes of a compiled scene.
+
+    ``arm_of_geom[g]`` is the arm index of a robot geom and -1 otherwise;
+    ``gripper_geom`` marks geoms at or below an arm's end-effector body;
+    ``finger_of_geom`` is, for a geom moved by a gripper (finger) joint, the body
+    id of that finger's root, and -1 otherwise;
+    ``object_body`` lists bodies with a free joint (the task's movable items).
+    """
+
+    arm_of_geom: np.ndarray
+    gripper_geom: np.ndarray
+    finger_of_geom: np.ndarray
+    static_geom: np.ndarray
+    object_bodies: tuple[int, ...]
+    object_of_geom: np.ndarray
+    robot_qpos: np.ndarray
+    robot_qvel: np.ndarray
+    finger_joints: tuple[tuple[int, ...], ...]
+
+    @staticmethod
+    def build(model: mujoco.MjModel, embodiment: Embodiment) -> "SceneIndex":
+        n_arms = len(embodiment.arms)
+        arm_of_body = np.full(model.nbody, -1)
+        gripper_body = np.zeros(model.nbody, dtype=bool)
+        robot_qpos, robot_qvel = [], []
+        for name in embodiment.joint_names:
+            jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+            if jid < 0:
+                raise SimulationError(
+                    f"embodiment {embodiment.name!r}: joint {name!r} is in its limits but not in its MuJoCo model"
+                )
+            robot_qpos.append(model.jnt_qposadr[jid])
+            robot_qvel.append(model.jnt_dofadr[jid])
+        arm_joint = {name: i for i, arm in enumerate(embodiment.arms) for name in arm.joints}
+        ee_bodies = {_body_of_frame(model, arm.ee_frame, embodiment.name) for arm in embodiment.arms}
+        finger_root = np.full(model.nbody, -1)
+        # Bodies come in tree order (parents first): inherit arm, gripper and finger membership.
+        for b in range(1, model.nbody):
+            parent = model.body_parentid[b]
+            arm_of_body[b] = arm_of_body[parent]
+            gripper_body[b] = gripper_body[parent] or b in ee_bodies
+            finger_root[b] = finger_root[parent]
+            for j in range(model.body_jntadr[b], model.body_jntadr[b] + model.body_jntnum[b]):
+                name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j)
+                if name in arm_joint:
+                    arm_of_body[b] = arm_joint[name]
+                elif gripper_body[b] and arm_of_body[b] >= 0:
+                    finger_root[b] = b  # a gripper joint that is not an arm joint moves a finger
+        finger_joints = []
+        for i in range(n_arms):
+            finger_joints.append(tuple(
+                j for j in range(model.njnt)
+                if finger_root[model.jnt_bodyid[j]] == model.jnt_bodyid[j]
+                and arm_of_body[model.jnt_bodyid[j]] == i
+            ))
+        free = [
+            b for b in range(model.nbody)
+            if model.body_jntnum[b] == 1 and model.jnt_type[model.body_jntadr[b]] == mujoco.mjtJoint.mjJNT_FREE
+        ]
+        object_of_body = np.full(model.nbody, -1)
+        for i, b in enumerate(free):
+            object_of_body[b] = i
+        # A body welded to a free body (no joints of its own) is part of that object.
+        for b in range(1, model.nbody):
+            if object_of_body[b] < 0 and model.body_jntnum[b] == 0:
+                object_of_body[b] = object_of_body[model.body_parentid[b]]
+        gb = model.geom_bodyid
+        arm_of_geom = arm_of_body[gb]
+        object_of_geom = object_of_body[gb]
+        return SceneIndex(
+            arm_of_geom=arm_of_geom,
+            gripper_geom=gripper_body[gb] & (arm_of_geom >= 0),
+            finger_of_geom=np.where(arm_of_geom >= 0, finger_root[gb], -1),
+            static_geom=(arm_of_geom < 0) & (object_of_geom < 0),
+            object_bodies=tuple(free),
+            object_of_geom=object_of_geom,
+            robot_qpos=np.array(robot_qpos, dtype=int),
+            robot_qvel=np.array(robot_qvel, dtype=int),
+            finger_joints=tuple(finger_joints),
+        )
+
+
+def _body_of_frame(model: mujoco.MjModel, frame: str, embodiment: str) -> int:
+    """The MuJoCo body carrying an end-effector frame (a body or a site of that name)."""
+    bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, frame)
+    if bid >= 0:
+        return bid
+    sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, frame)
+    if sid >= 0:
+        return int(model.site_bodyid[sid])
+    raise SimulationError(
+        f"embodiment {embodiment!r}: end-effector frame {frame!r} is neither a body nor a site of its MuJoCo model"
+    )
+
+
+def build_scene(embodiment: Embodiment, task: Task, config: SimConfig) -> tuple[mujoco.MjModel, TableLayout]:
+    """Robot + room + task objects, compiled. Raises SimulationError naming the culprit."""
+    if embodiment.name not in task.embodiments:
+        raise SimulationError(
+            f"task {task.name!r} does not support embodiment {embodiment.name!r}; "
+            f"it supports {', '.join(task.embodiments)}"
+        )
+    spec = embodiment.mujoco_spec()
+    layout = add_room(spec, embodiment, config)
+    task.build_scene(spec, layout, embodiment)
+    try:
+        model = spec.compile()
+    except Exception as exc:
+        raise SimulationError(
+            f"scene of task {task.name!r} on embodiment {embodiment.name!r} failed to compile: {exc}"
+        ) from exc
+    return model, layout
