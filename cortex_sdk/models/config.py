@@ -1,0 +1,166 @@
+"""Model configuration (one flat typed dataclass) and the presets ``tiny``, ``small``, ``base``.
+
+``tiny`` is for tests (a few hundred thousand parameters, 32 px images);
+``small`` trains on a 2-core CPU in simulation (96 px images, three cameras)
+and plans a k = 2 decision in tens of milliseconds; ``base`` is sized for
+one GPU. ``cortex model info --preset P`` prints the parameter counts.
+
+Robot state of different embodiments is zero-padded to ``state_dim`` and read
+by a per-embodiment input adapter (one linear map per embodiment name), the
+input-side twin of the per-embodiment action adapters: a joint of one robot
+never shares a weight with an unrelated joint of another, and a new robot
+needs only its name in ``embodiments`` (no per-robot width to declare).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from cortex_sdk.config import Config, require
+from cortex_sdk.contract import MAX_ARMS, check_name
+from cortex_sdk.errors import ConfigError
+
+DEFAULT_EMBODIMENTS = {"single_ur": 1, "dual_ur": 2, "humanoid": 2}
+DEFAULT_CAMERAS = ("scene", "wrist", "wrist_left", "wrist_right")
+
+
+@dataclasses.dataclass
+class ModelConfig(Config):
+    """Every size and setting of the Cortex model; saved with each checkpoint.
+
+    Horizons here are the *trained maxima*: the planner may use a shorter
+    world-model horizon or execute a prefix of the action chunk, which changes
+    nothing about training (the paper: k, H_wm and H_act are inference-time).
+    """
+
+    preset: str = "tiny"
+    # --- observations
+    cameras: tuple[str, ...] = DEFAULT_CAMERAS
+    """Camera vocabulary; a batch may carry any non-empty subset of these names."""
+    image_size: int = 32
+    """Square image side (pixels) the encoder expects."""
+    state_dim: int = 32
+    """Robot-state width every embodiment's state is zero-padded to."""
+    force_dim: int = 12
+    """Force/torque width (6 per arm, MAX_ARMS arms), zero-padded; absent force is flagged."""
+    object_state_dim: int = 0
+    """Privileged object-state width for the ``state`` observation mode (0 = not used)."""
+    embodiments: dict[str, int] = dataclasses.field(default_factory=lambda: dict(DEFAULT_EMBODIMENTS))
+    """Embodiment name -> number of arms (sets its action mask and picks its adapters)."""
+    # --- instruction
+    text_vocab: int = 1024
+    """Hash buckets of the built-in word/bigram tokenizer."""
+    text_max_tokens: int = 32
+    text_dim: int = 32
+    text_backbone_dir: str | None = None
+    """Local directory holding a pretrained instruction encoder (see models.text.load_backbone)."""
+    vision_backbone_dir: str | None = None
+    """Local directory holding pretrained image-trunk weights (see models.encoder)."""
+    # --- latent and context
+    conv_channels: int = 16
+    latent_dim: int = 32
+    """d_z: width of the visual latent z_t shared by world model, PRO and policy."""
+    context_dim: int = 32
+    """d_s: width of the task context s_t."""
+    num_subtasks: int = 8
+    """Width of the subtask head (tasks index their subtasks 0..n-1, n <= num_subtasks)."""
+    hidden_dim: int = 64
+    """Width of encoder/context MLPs."""
+    # --- world model
+    wm_dim: int = 64
+    wm_layers: int = 2
+    wm_heads: int = 4
+    wm_horizon: int = 5
+    """Trained H_wm: future latents predicted per sample (the planner may use fewer)."""
+    wm_stride: int = 12
+    """Frames between consecutive world-model latents: z_{t+h} encodes frame t + h * wm_stride.
+    The default 12 = one latent per action chunk, so H_wm = 5 looks 2 s ahead at 30 Hz."""
+    wm_flow_alpha: float = 1.0
+    wm_flow_beta: float = 3.0
+    """Beta(alpha, beta) of world-model flow time; beta > alpha biases training toward noise."""
+    wm_steps: int = 4
+    """Default Euler steps for world-model sampling."""
+    # --- PRO
+    pro_dim: int = 64
+    pro_layers: int = 1
+    pro_heads: int = 4
+    # --- policy (flow-matching action head)
+    action_horizon: int = 12
+    """Trained H_act: actions per chunk (the runtime may execute a prefix)."""
+    policy_dim: int = 64
+    policy_layers: int = 2
+    adapter_layers: int = 1
+    """Per-embodiment residual layers of the Action Mapping Module before its output layer."""
+    action_flow_alpha: float = 1.0
+    action_flow_beta: float = 1.5
+    action_flow_t_min: float = 0.001
+    action_steps: int = 10
+    """Default Euler steps for action sampling."""
+    reactive: bool = False
+    """Reactive ablation: no world model, no PRO; the policy sees s_t and z_t only."""
+
+    def __post_init__(self) -> None:
+        self.cameras = tuple(self.cameras)
+        require(len(self.cameras) >= 1, "model.cameras must name at least one camera")
+        require(len(set(self.cameras)) == len(self.cameras), f"model.cameras names a camera twice: {self.cameras}")
+        for name in self.cameras:
+            require(isinstance(name, str) and bool(name), f"model.cameras entry {name!r} must be a non-empty string")
+        require(isinstance(self.embodiments, dict) and bool(self.embodiments),
+                "model.embodiments must map at least one embodiment name to its number of arms")
+        for name, arms in self.embodiments.items():
+            check_name(name, "embodiment")
+            require(isinstance(arms, int) and 1 <= arms <= MAX_ARMS,
+                    f"model.embodiments[{name!r}] = {arms!r} arms must be an integer in 1..{MAX_ARMS}")
+        positive = ("image_size", "state_dim", "text_vocab", "text_max_tokens", "text_dim", "conv_channels",
+                    "latent_dim", "context_dim", "num_subtasks", "hidden_dim", "wm_dim", "wm_layers", "wm_heads",
+                    "wm_horizon", "wm_stride", "wm_steps", "pro_dim", "pro_layers", "pro_heads", "action_horizon",
+                    "policy_dim", "policy_layers", "action_steps")
+        for field in positive:
+            value = getattr(self, field)
+            require(isinstance(value, int) and value >= 1, f"model.{field} = {value!r} must be an integer >= 1")
+        for field in ("force_dim", "object_state_dim", "adapter_layers"):
+            value = getattr(self, field)
+            require(isinstance(value, int) and value >= 0, f"model.{field} = {value!r} must be an integer >= 0")
+        require(self.image_size >= 16, f"model.image_size = {self.image_size} must be >= 16 (the conv trunk downsamples 8x)")
+        require(self.text_vocab >= 2, "model.text_vocab must be >= 2 (id 0 is padding)")
+        require(self.wm_dim % self.wm_heads == 0, f"model.wm_dim = {self.wm_dim} must be divisible by model.wm_heads = {self.wm_heads}")
+        require(self.pro_dim % self.pro_heads == 0, f"model.pro_dim = {self.pro_dim} must be divisible by model.pro_heads = {self.pro_heads}")
+        for field in ("wm_flow_alpha", "wm_flow_beta", "action_flow_alpha", "action_flow_beta"):
+            require(getattr(self, field) > 0, f"model.{field} = {getattr(self, field)} must be > 0")
+        require(0.0 <= self.action_flow_t_min < 1.0, f"model.action_flow_t_min = {self.action_flow_t_min} must lie in [0, 1)")
+
+    @property
+    def embodiment_names(self) -> tuple[str, ...]:
+        """Embodiment names in adapter order (sorted, so the order never depends on dict history)."""
+        return tuple(sorted(self.embodiments))
+
+    @property
+    def goal_step(self) -> int:
+        """1-based world-model step whose latent is the policy's rollout token ``z*``.
+
+        The latent at the end of the action chunk: ``ceil(action_horizon / wm_stride)``,
+        i.e. step 1 at the default stride of one latent per chunk.
+        """
+        return min(self.wm_horizon, -(-self.action_horizon // self.wm_stride))
+
+
+PRESETS: dict[str, dict] = {
+    "tiny": {},
+    "small": dict(
+        image_size=96, conv_channels=32, latent_dim=64, context_dim=64, text_dim=64, hidden_dim=256,
+        text_vocab=4096, wm_dim=128, wm_layers=2, wm_heads=4, pro_dim=128, pro_layers=1, pro_heads=4,
+        policy_dim=256, policy_layers=3, adapter_layers=1, state_dim=64,
+    ),
+    "base": dict(
+        image_size=128, conv_channels=64, latent_dim=256, context_dim=256, text_dim=256, hidden_dim=1024,
+        text_vocab=32768, text_max_tokens=48, wm_dim=512, wm_layers=6, wm_heads=8, pro_dim=256, pro_layers=2,
+        pro_heads=8, policy_dim=1024, policy_layers=4, adapter_layers=2, state_dim=96, num_subtasks=16,
+    ),
+}
+
+
+def preset(name: str, **overrides) -> ModelConfig:
+    """The named preset's :class:`ModelConfig`, with keyword overrides applied."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown model preset {name!r}; choose one of {sorted(PRESETS)}")
+    return ModelConfig(**{"preset": name, **PRESETS[name], **overrides})

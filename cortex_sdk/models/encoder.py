@@ -1,0 +1,208 @@
+"""Observations and the observation encoder ``z_t = f_enc(o_t)``.
+
+``o_t = (I_t^rgb, r_t, f_t, l_t)`` (+ privileged object state in the
+``state`` observation mode). Each camera image goes through one shared conv
+trunk (cameras are stacked into the batch, so any subset of the configured
+cameras costs one conv pass), gets its camera's learned embedding and a
+normed layer, and the cameras are averaged, so one model serves a one-camera
+arm and a three-camera bimanual cell. Robot state, zero-padded to
+``state_dim``, is read by a per-embodiment linear adapter; force/torque is
+zero-padded to ``force_dim`` with a presence flag (force is optional, as in
+the paper). Everything is concatenated with the instruction embedding and
+mapped by a normed MLP to ``z_t``, which is layer-normalised without affine
+parameters::
+
+    z_t = LN( MLP([mean_c(cam_c); A_e r_t; W_f [f_t; 1_f]; W_l l_t; W_o o^obj]) )
+
+Why the final LayerNorm: it pins every latent to zero mean and unit
+variance over its dimensions, the scale of the flow-matching noise
+``N(0, I)``, and removes the trivial way to shrink the latent space. No
+batch statistics are used anywhere (a candidate in a batch equals itself
+alone).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from cortex_sdk.errors import ModelError
+from cortex_sdk.models.config import ModelConfig
+from cortex_sdk.models.layers import NormedLinear, PerEmbodimentLinear, mlp
+from cortex_sdk.models.text import Instruction
+
+
+@dataclasses.dataclass
+class ObservationBatch:
+    """A batch of observations ``o_t`` (B samples).
+
+    ``images``: camera name -> ``(B, 3, H, W)`` uint8 in [0, 255] or float in [0, 1];
+    any non-empty subset of ``ModelConfig.cameras`` (empty only in the ``state``
+    observation mode). ``state``: ``(B, Ds)`` robot state, ``Ds <= state_dim``
+    (zero-padded). ``embodiment``: one name for the batch or one per sample.
+    ``instruction``: strings (one per sample) or token ids ``(B, L)``.
+    ``force``: ``(B, Df)``, ``Df <= force_dim``, or None when the robot has none.
+    ``object_state``: ``(B, Do)`` privileged object state for the ``state``
+    observation mode (``Do <= object_state_dim``).
+    """
+
+    images: dict[str, Tensor]
+    state: Tensor
+    embodiment: str | Sequence[str]
+    instruction: Instruction
+    force: Tensor | None = None
+    object_state: Tensor | None = None
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.state.shape[0])
+
+    def embodiment_names(self) -> list[str]:
+        """One embodiment name per sample."""
+        if isinstance(self.embodiment, str):
+            return [self.embodiment] * self.batch_size
+        names = list(self.embodiment)
+        if len(names) != self.batch_size:
+            raise ModelError(f"observation batch has {self.batch_size} samples but {len(names)} embodiment names")
+        return names
+
+    def to(self, device: torch.device | str) -> "ObservationBatch":
+        move = lambda t: None if t is None else t.to(device)  # noqa: E731
+        instr = self.instruction.to(device) if isinstance(self.instruction, Tensor) else self.instruction
+        return ObservationBatch({k: v.to(device) for k, v in self.images.items()}, self.state.to(device),
+                                self.embodiment, instr, move(self.force), move(self.object_state))
+
+    def select(self, index: int | slice) -> "ObservationBatch":
+        """The sub-batch ``index`` (an int keeps a batch of one)."""
+        idx = slice(index, index + 1) if isinstance(index, int) else index
+        take = lambda t: None if t is None else t[idx]  # noqa: E731
+        emb = self.embodiment if isinstance(self.embodiment, str) else list(self.embodiment)[idx]
+        instr = self.instruction[idx] if isinstance(self.instruction, Tensor) else list(self.instruction)[idx]
+        return ObservationBatch({k: v[idx] for k, v in self.images.items()}, self.state[idx], emb, instr,
+                                take(self.force), take(self.object_state))
+
+
+class ImageTrunk(nn.Module):
+    """Shared conv trunk: ``(N, 3, S, S)`` float in [0, 1] -> ``(N, dim)``.
+
+    Four stride-2 4x4 convolutions (channels c, 2c, 2c, 2c, Mish), flatten,
+    a linear map and LayerNorm. 96 px -> 6 x 6 x 2c before the linear map.
+    """
+
+    def __init__(self, image_size: int, channels: int, dim: int) -> None:
+        super().__init__()
+        self.image_size, self.channels, self.dim = image_size, channels, dim
+        c = channels
+        self.convs = nn.Sequential(
+            nn.Conv2d(3, c, 4, 2, 1), nn.Mish(),
+            nn.Conv2d(c, 2 * c, 4, 2, 1), nn.Mish(),
+            nn.Conv2d(2 * c, 2 * c, 4, 2, 1), nn.Mish(),
+            nn.Conv2d(2 * c, 2 * c, 4, 2, 1), nn.Mish(),
+        )
+        side = image_size
+        for _ in range(4):
+            side = side // 2
+        self.out = nn.Sequential(nn.Flatten(), nn.Linear(2 * c * side * side, dim), nn.LayerNorm(dim))
+
+    def forward(self, images: Tensor) -> Tensor:
+        return self.out(self.convs(images - 0.5))
+
+
+def _pad(x: Tensor, width: int, what: str, fix: str) -> Tensor:
+    if x.dim() != 2:
+        raise ModelError(f"{what} must be a 2-D tensor (B, D), got shape {tuple(x.shape)}")
+    if x.shape[1] > width:
+        raise ModelError(f"{what} has width {x.shape[1]} but the model takes at most {width}; {fix}")
+    if not torch.is_floating_point(x):
+        x = x.float()
+    return nn.functional.pad(x, (0, width - x.shape[1]))
+
+
+class ObservationEncoder(nn.Module):
+    """``f_enc``: :class:`ObservationBatch` (+ instruction embedding ``l_t``) -> latent ``z_t`` ``(B, latent_dim)``."""
+
+    def __init__(self, config: ModelConfig, vision: nn.Module | None = None) -> None:
+        super().__init__()
+        self.config = config
+        h = config.hidden_dim
+        self.camera_index = {name: i for i, name in enumerate(config.cameras)}
+        self.embodiment_index = {name: i for i, name in enumerate(config.embodiment_names)}
+        self.vision = vision if vision is not None else ImageTrunk(config.image_size, config.conv_channels, h)
+        vdim = int(getattr(self.vision, "dim", h))
+        self.vision_proj = nn.Identity() if vdim == h else nn.Linear(vdim, h)
+        self.camera_embedding = nn.Embedding(len(config.cameras), h)
+        self.camera_layer = NormedLinear(h, h)
+        self.state_adapter = PerEmbodimentLinear(len(self.embodiment_index), config.state_dim, h)
+        self.force_proj = nn.Linear(config.force_dim + 1, h)
+        self.text_proj = nn.Linear(config.text_dim, h)
+        self.object_proj = nn.Linear(config.object_state_dim, h) if config.object_state_dim else None
+        parts = 4 + (1 if self.object_proj is not None else 0)
+        self.fuse = mlp(parts * h, h, config.latent_dim, layers=1)
+        self.out_norm = nn.LayerNorm(config.latent_dim, elementwise_affine=False)
+
+    def embodiment_ids(self, names: Sequence[str], device: torch.device) -> Tensor:
+        """Adapter index per sample; unknown names fail with the known ones listed."""
+        try:
+            ids = [self.embodiment_index[n] for n in names]
+        except KeyError as exc:
+            raise ModelError(
+                f"embodiment {exc.args[0]!r} is not in this model (it has {sorted(self.embodiment_index)}); "
+                "add it to ModelConfig.embodiments and train its adapters"
+            ) from None
+        return torch.tensor(ids, dtype=torch.long, device=device)
+
+    def _images(self, obs: ObservationBatch, batch: int, device: torch.device) -> Tensor:
+        cfg = self.config
+        if not obs.images:
+            if self.object_proj is None:
+                raise ModelError("observation has no images; pass at least one camera of "
+                                 f"{list(cfg.cameras)} (or configure object_state_dim for the state mode)")
+            return torch.zeros(batch, cfg.hidden_dim, device=device)
+        frames, cams = [], []
+        for name, img in obs.images.items():
+            if name not in self.camera_index:
+                raise ModelError(f"camera {name!r} is not in this model's cameras {list(cfg.cameras)}; "
+                                 "rename it or add it to ModelConfig.cameras")
+            if img.shape != (batch, 3, cfg.image_size, cfg.image_size):
+                raise ModelError(f"camera {name!r} image has shape {tuple(img.shape)}; expected "
+                                 f"({batch}, 3, {cfg.image_size}, {cfg.image_size}) (resize or set model.image_size)")
+            img = img.to(device)
+            frames.append(img.float() / 255.0 if img.dtype == torch.uint8 else img.float())
+            cams.append(self.camera_index[name])
+        n_cam = len(frames)
+        feats = self.vision_proj(self.vision(torch.cat(frames, 0))).reshape(n_cam, batch, -1)
+        cam_ids = torch.tensor(cams, dtype=torch.long, device=device)
+        feats = self.camera_layer(feats + self.camera_embedding(cam_ids)[:, None, :])
+        return feats.mean(0)
+
+    def forward(self, obs: ObservationBatch, instruction_embedding: Tensor) -> Tensor:
+        cfg = self.config
+        device = self.camera_embedding.weight.device
+        batch = obs.batch_size
+        if instruction_embedding.shape != (batch, cfg.text_dim):
+            raise ModelError(f"instruction embedding has shape {tuple(instruction_embedding.shape)}; "
+                             f"expected ({batch}, {cfg.text_dim}) from CortexModel.embed_instruction")
+        ids = self.embodiment_ids(obs.embodiment_names(), device)
+        state = _pad(obs.state.to(device), cfg.state_dim, "robot state", "raise model.state_dim")
+        if obs.force is None:
+            force = torch.zeros(batch, cfg.force_dim + 1, device=device)
+        else:
+            if obs.force.shape[0] != batch:
+                raise ModelError(f"force has batch {obs.force.shape[0]} but state has batch {batch}")
+            force = _pad(obs.force.to(device), cfg.force_dim, "force/torque", "raise model.force_dim")
+            force = torch.cat([force, torch.ones(batch, 1, device=device)], 1)
+        parts = [self._images(obs, batch, device), self.state_adapter(state, ids), self.force_proj(force),
+                 self.text_proj(instruction_embedding)]
+        if self.object_proj is not None:
+            if obs.object_state is None:
+                raise ModelError("this model reads privileged object state (object_state_dim > 0); "
+                                 "pass ObservationBatch.object_state or set object_state_dim = 0")
+            parts.append(self.object_proj(_pad(obs.object_state.to(device), cfg.object_state_dim,
+                                               "object state", "raise model.object_state_dim")))
+        elif obs.object_state is not None:
+            raise ModelError("observation carries object_state but this model has object_state_dim = 0; "
+                             "drop it or configure object_state_dim for the state observation mode")
+        return self.out_norm(self.fuse(torch.cat(parts, -1)))
