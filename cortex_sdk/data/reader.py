@@ -140,6 +140,13 @@ class DatasetReader:
     def __init__(self, root: str | Path, feature_map: FeatureMap | None = None, video_cache_episodes: int = 8) -> None:
         self.root = Path(root)
         self.info = fmt.load_info(self.root)
+        self.unfinalized_episodes = len([p for p in (self.root / fmt.STAGING_DIR).glob("*/ep-*")
+                                         if not p.name.endswith(".partial")])
+        if self.unfinalized_episodes and not self.info["total_episodes"]:
+            raise DatasetError(
+                f"{self.root} holds {self.unfinalized_episodes} recorded episode(s) that were never finalized; "
+                f"run `cortex data repair {self.root}` (or DatasetWriter.finalize()) to publish them"
+            )
         self.fps = int(self.info["fps"])
         self.features: dict[str, dict] = self.info["features"]
         self.tasks = self._load_tasks()
@@ -165,6 +172,8 @@ class DatasetReader:
                     f"{self.root} has meta/tasks.jsonl (a v2.x file) instead of {fmt.TASKS_PATH}; convert the "
                     "dataset with LeRobot's v2.1 -> v3.0 converter"
                 )
+            if self.info["total_episodes"] == 0:
+                return []
             raise CorruptDatasetError(f"{path} is missing; every v3.0 dataset has it, restore the file")
         table = fmt.read_parquet(path)
         names = table.column_names
@@ -246,7 +255,8 @@ class DatasetReader:
         n_total = self.bounds[-1, 1] if len(self.bounds) else 0
         cols = {}
         for k in keys:
-            arr = np.concatenate(parts[k]) if parts[k] else np.zeros((0, *self.features[k]["shape"]))
+            shape = list(self.features[k]["shape"])
+            arr = np.concatenate(parts[k]) if parts[k] else np.zeros((0,) if shape == [1] else (0, *shape))
             cols[k] = arr
         if "index" in cols and len(cols["index"]) and (cols["index"][0] != 0 or len(cols["index"]) != n_total):
             raise CorruptDatasetError(
@@ -369,6 +379,7 @@ class DatasetReader:
             "failure_event_frames": event_counts,
             "interventions": interventions,
             "feature_map": self.feature_map.to_dict(),
+            "unfinalized_episodes": self.unfinalized_episodes,
         }
 
 
