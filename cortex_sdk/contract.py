@@ -380,6 +380,17 @@ class SceneHandle(Protocol):
 
     model: "mujoco.MjModel"
     data: "mujoco.MjData"
+    table: TableLayout
+    task_state: dict[str, Any]
+    """The task's per-scene memory (e.g. stages reached), cleared at every reset."""
+
+    def held(self, name: str) -> bool:
+        """Whether a gripper holds object ``name`` (from contact telemetry)."""
+        ...
+
+    def ee_poses(self) -> np.ndarray:
+        """(n_arms, 4, 4) end-effector poses."""
+        ...
 
 
 class Task(abc.ABC):

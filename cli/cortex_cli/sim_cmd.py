@@ -1,0 +1,75 @@
+"""``cortex sim run``: one seeded trial of a task on an embodiment in MuJoCo."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from cortex_sdk import registry
+from cortex_sdk.errors import ConfigError
+from cortex_sdk.sim.env import Simulation, run_trial
+from cortex_sdk.sim.scene import SCENE_CAMERA, SimConfig
+
+from cortex_cli.output import print_json
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser("sim", help="run trials in the embedded MuJoCo simulation")
+    verbs = parser.add_subparsers(dest="sim_verb", metavar="ACTION", required=True)
+    run = verbs.add_parser("run", help="run one seeded trial and report success, credit, time, interventions")
+    run.add_argument("--task", required=True, help="task plugin name, e.g. pick_place")
+    run.add_argument("--embodiment", required=True, help="embodiment plugin name, e.g. single_ur")
+    run.add_argument("--expert", action="store_true", required=True, help="act with the task's scripted expert")
+    run.add_argument("--failure", default=None, help="inject one of the task's failure modes into the expert")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--time-limit", type=float, default=None, help="seconds (default: the task's limit)")
+    run.add_argument("--video", type=Path, default=None, help="write the scene camera to this MP4")
+    run.add_argument("--json", action="store_true", help="print the result as JSON")
+    run.set_defaults(handler=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    task = registry.load_task(args.task)
+    embodiment = registry.load_embodiment(args.embodiment)
+    if args.failure is not None and args.failure not in task.failure_modes:
+        raise ConfigError(
+            f"task {task.name!r} has no failure mode {args.failure!r}; choose from {', '.join(task.failure_modes)}"
+        )
+    sim = Simulation(embodiment, task, SimConfig(render=False))
+    writer = None
+    on_step = None
+    if args.video is not None:
+        from cortex_sdk.data.video import VideoEncoder
+
+        args.video.parent.mkdir(parents=True, exist_ok=True)
+        writer = VideoEncoder(args.video, fps=round(sim.config.control_hz), height=240, width=320)
+        writer.add(sim.render(SCENE_CAMERA, 320, 240))
+
+        def on_step(_obs, _record):
+            writer.add(sim.render(SCENE_CAMERA, 320, 240))
+
+    try:
+        result = run_trial(
+            sim, lambda s: task.expert(s, s.rng, args.failure), seed=args.seed,
+            time_limit_s=args.time_limit, on_step=on_step,
+        )
+    finally:
+        if writer is not None:
+            writer.close()
+        sim.close()
+    data = result.to_dict()
+    if args.video is not None:
+        data["video"] = str(args.video)
+    if args.json:
+        print_json(data)
+    else:
+        print(f"{result.task} on {result.embodiment}, seed {result.seed}: "
+              f"{'SUCCESS' if result.success else 'failure'} ({result.detail})")
+        print(f"  credit {result.credit:.2f}, completion time {result.completion_time_s:.1f} s, "
+              f"{result.decisions} decisions, wall {result.wall_time_s:.1f} s")
+        print(f"  interventions: {len(result.interventions)}")
+        for i in result.interventions:
+            print(f"    {i.time_s:6.1f} s  {i.cause.value}: {i.detail} -> {i.remedy}")
+        if args.video is not None:
+            print(f"  video: {args.video}")
+    return 0

@@ -1,0 +1,386 @@
+"""The simulated robot: one embodiment and one task in MuJoCo, driven at 30 Hz.
+
+Each control step (1/30 s) the action mapper's jerk-limited stream is
+advanced once per physics step (``SimConfig.physics_substeps`` of them,
+1.67 ms each by default) and its joint command goes to the position
+actuators; gripper commands go to the gripper actuators. Contacts are read
+every physics step (:class:`~cortex_sdk.sim.telemetry.ContactMonitor`).
+After every control step the intervention detectors run
+(:mod:`cortex_sdk.sim.interventions`); an intervention applies its minimum
+remedy, is logged, and ends the chunk early so the controller replans.
+
+A controller is any callable ``controller(obs) -> chunk`` returning a
+canonical action chunk ``(H, ACTION_DIM)``: the scripted experts and the
+learned policy use the same interface.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from cortex_sdk.contract import ARM_ACTION_DIM, Embodiment, Intervention, InterventionCause, Task
+from cortex_sdk.control.mapper import JointTrajectory, MapperConfig
+from cortex_sdk.control.rotations import matrix_to_quat, matrix_to_rot6d
+from cortex_sdk.errors import SimulationError
+from cortex_sdk.sim.interventions import DeadlockDetector, InterventionConfig, collision_reason
+from cortex_sdk.sim.scene import SCENE_CAMERA, SceneIndex, SimConfig, build_scene
+from cortex_sdk.sim.telemetry import ContactMonitor, StepTelemetry
+
+Controller = Callable[["Observation"], np.ndarray]
+
+
+@dataclasses.dataclass
+class Observation:
+    """What the robot perceives at one control step."""
+
+    time_s: float
+    instruction: str
+    images: dict[str, np.ndarray]
+    """Camera name -> (H, W, 3) uint8 RGB; empty when rendering is off."""
+    joint_positions: np.ndarray
+    joint_velocities: np.ndarray
+    ee_poses: np.ndarray
+    """(n_arms, 4, 4) end-effector poses in the world frame."""
+    gripper_widths: np.ndarray
+    """(n_arms,) finger opening (m)."""
+    gripper_commands: np.ndarray
+    force_torque: np.ndarray
+    """(n_arms, 6) wrist force (N) and torque (N m) in the sensor frame."""
+    object_state: np.ndarray | None = None
+    """``state`` mode only: (n_objects, 7) position and quaternion (w, x, y, z) of each task object."""
+    object_names: tuple[str, ...] = ()
+
+    def ee_vector(self) -> np.ndarray:
+        """Per arm position (3) and 6D rotation (6), flattened: (n_arms * 9,)."""
+        return np.concatenate(
+            [np.concatenate([T[:3, 3], matrix_to_rot6d(T[:3, :3])]) for T in self.ee_poses]
+        )
+
+    def state_vector(self) -> np.ndarray:
+        """The robot state r_t: joints, velocities, end-effector poses, gripper widths."""
+        return np.concatenate(
+            [self.joint_positions, self.joint_velocities, self.ee_vector(), self.gripper_widths]
+        ).astype(np.float32)
+
+
+@dataclasses.dataclass
+class StepRecord:
+    """One executed control step, for logs and datasets."""
+
+    time_s: float
+    progress: float
+    subtask: int
+    telemetry: StepTelemetry
+    joint_command: np.ndarray
+    gripper_command: np.ndarray
+    intervention: Intervention | None = None
+
+
+@dataclasses.dataclass
+class ChunkResult:
+    """What executing one chunk did."""
+
+    steps: list[StepRecord]
+    trajectory: JointTrajectory
+    interrupted: bool
+
+
+class Simulation:
+    """Embodiment + task in one MuJoCo model; see the module docstring.
+
+    The object is also the :class:`~cortex_sdk.contract.SceneHandle` a task
+    receives: ``model``, ``data``, ``embodiment``, ``table``, ``rng``.
+    """
+
+    def __init__(
+        self,
+        embodiment: Embodiment,
+        task: Task,
+        config: SimConfig | None = None,
+        interventions: InterventionConfig | None = None,
+    ) -> None:
+        self.embodiment = embodiment
+        self.task = task
+        self.config = config or SimConfig()
+        self.intervention_config = interventions or InterventionConfig()
+        self.model, self.table = build_scene(embodiment, task, self.config)
+        self.data = mujoco.MjData(self.model)
+        self.index = SceneIndex.build(self.model, embodiment)
+        self.n_arms = len(embodiment.arms)
+        self.monitor = ContactMonitor(self.model, self.index, self.n_arms)
+        self.mapper = embodiment.action_mapper(
+            MapperConfig(control_dt=self.config.control_dt, stream_dt=self.config.timestep)
+        )
+        self._joint_act = np.array([self._actuator(name) for name in embodiment.joint_names])
+        self._gripper_act = np.array(
+            [self._actuator(a.gripper.actuator) if a.gripper else -1 for a in embodiment.arms]
+        )
+        self._ft = [
+            (self.model.sensor(f"{a.force_torque_sensor}_force").adr[0],
+             self.model.sensor(f"{a.force_torque_sensor}_torque").adr[0]) if a.force_torque_sensor else None
+            for a in embodiment.arms
+        ]
+        self.cameras = tuple(a.camera.name for a in embodiment.arms if a.camera) + (SCENE_CAMERA,)
+        self.object_names = tuple(self.model.body(b).name for b in self.index.object_bodies)
+        self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
+        self.rng = np.random.default_rng(0)
+        self.instruction = task.prompts[0]
+        self.deadlock = DeadlockDetector(task.thresholds.deadlock_s, self.intervention_config)
+        self.interventions: list[Intervention] = []
+        self._gripper_cmd = np.zeros(self.n_arms)
+        self._was_grasped = [-1] * self.n_arms
+        self.home = np.asarray(embodiment.home_configuration, dtype=float)
+        self.task_state: dict[str, Any] = {}
+        """Per-scene memory of the task (stages reached, item assignments); cleared on reset."""
+
+    # ------------------------------------------------------------------ set-up
+
+    def _actuator(self, name: str) -> int:
+        aid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
+        if aid < 0:
+            raise SimulationError(
+                f"embodiment {self.embodiment.name!r}: no MuJoCo actuator named {name!r}; "
+                "each joint needs a position actuator of the same name"
+            )
+        return aid
+
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    def reset(self, seed: int) -> Observation:
+        """Seeded reset: robot at home, task randomised, a prompt drawn, counters cleared."""
+        self.rng = np.random.default_rng(seed)
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[self.index.robot_qpos] = self.home
+        self.data.ctrl[self._joint_act] = self.home
+        self._gripper_cmd[:] = 0.0
+        self._apply_gripper()
+        self.task_state = {}
+        self.task.reset(self, self.rng)
+        self.instruction = self.task.prompt(self.rng)
+        mujoco.mj_forward(self.model, self.data)
+        self.mapper.reset(self.home, self._gripper_cmd)
+        self.deadlock.reset()
+        self.interventions = []
+        self._was_grasped = [-1] * self.n_arms
+        self._settle(0.3)
+        return self.observe()
+
+    def _settle(self, seconds: float) -> None:
+        """Let objects come to rest while the robot holds its pose (not counted as task time)."""
+        t0 = self.data.time
+        for _ in range(int(round(seconds / self.model.opt.timestep))):
+            mujoco.mj_step(self.model, self.data)
+        self.data.time = t0
+
+    def _apply_gripper(self) -> None:
+        for a, aid in enumerate(self._gripper_act):
+            if aid >= 0:
+                self.data.ctrl[aid] = self._gripper_cmd[a]
+
+    # ------------------------------------------------------------------ sensing
+
+    @property
+    def joint_positions(self) -> np.ndarray:
+        return self.data.qpos[self.index.robot_qpos].copy()
+
+    def ee_poses(self) -> np.ndarray:
+        return self.mapper.ee_poses(self.joint_positions)
+
+    def gripper_widths(self) -> np.ndarray:
+        widths = np.zeros(self.n_arms)
+        for a, joints in enumerate(self.index.finger_joints):
+            for j in joints:
+                # Each finger joint opens from 0 (closed) by its travel: sum the two sides.
+                lo, hi = self.model.jnt_range[j]
+                widths[a] += hi - self.data.qpos[self.model.jnt_qposadr[j]]
+        return widths
+
+    def render(self, camera: str, width: int | None = None, height: int | None = None) -> np.ndarray:
+        """(H, W, 3) uint8 RGB from ``camera`` (policy resolution unless given)."""
+        size = (height or self.config.camera_height, width or self.config.camera_width)
+        renderer = self._renderers.get(size)
+        if renderer is None:
+            renderer = self._renderers[size] = mujoco.Renderer(self.model, *size)
+        renderer.update_scene(self.data, camera=camera)
+        return renderer.render().copy()
+
+    def held(self, name: str) -> bool:
+        """Whether any gripper holds object ``name`` (both fingers on it) after the last step."""
+        index = self.object_names.index(name)
+        return index in self.monitor.current.grasp
+
+    def at_rest(self, name: str, speed: float = 0.05) -> bool:
+        """Whether object ``name`` moves slower than ``speed`` (m/s and rad/s)."""
+        return bool(np.linalg.norm(self.data.body(name).cvel) < speed)
+
+    def object_pose(self, name: str) -> np.ndarray:
+        body = self.data.body(name)
+        return np.concatenate([body.xpos, body.xquat])
+
+    def observe(self, render: bool | None = None) -> Observation:
+        render = self.config.render if render is None else render
+        images = {cam: self.render(cam) for cam in self.cameras} if render else {}
+        ft = np.zeros((self.n_arms, 6))
+        for a, adr in enumerate(self._ft):
+            if adr is not None:
+                ft[a, :3] = self.data.sensordata[adr[0] : adr[0] + 3]
+                ft[a, 3:] = self.data.sensordata[adr[1] : adr[1] + 3]
+        obj = None
+        if self.config.observation_mode == "state":
+            obj = np.stack([self.object_pose(n) for n in self.object_names]) if self.object_names else np.zeros((0, 7))
+        return Observation(
+            time_s=self.time,
+            instruction=self.instruction,
+            images=images,
+            joint_positions=self.joint_positions,
+            joint_velocities=self.data.qvel[self.index.robot_qvel].copy(),
+            ee_poses=self.ee_poses(),
+            gripper_widths=self.gripper_widths(),
+            gripper_commands=self._gripper_cmd.copy(),
+            force_torque=ft,
+            object_state=obj,
+            object_names=self.object_names,
+        )
+
+    # ------------------------------------------------------------------ acting
+
+    def execute(self, chunk: np.ndarray, on_step: Callable[[StepRecord], Any] | None = None) -> ChunkResult:
+        """Execute a canonical chunk tick by tick; stops early on an intervention."""
+        traj = self.mapper.map_chunk(self.joint_positions, chunk)
+        steps: list[StepRecord] = []
+        for _ in range(traj.horizon):
+            record = self.step()
+            steps.append(record)
+            if on_step is not None:
+                on_step(record)
+            if record.intervention is not None:
+                return ChunkResult(steps, traj, interrupted=True)
+        return ChunkResult(steps, traj, interrupted=False)
+
+    def step(self) -> StepRecord:
+        """Advance one control step along the mapper's current stream."""
+        self.monitor.start()
+        cmd = None
+        for _ in range(self.config.physics_substeps):
+            cmd = self.mapper.step()
+            self.data.ctrl[self._joint_act] = cmd.q
+            self._gripper_cmd[:] = cmd.gripper
+            self._apply_gripper()
+            mujoco.mj_step(self.model, self.data)
+            self.monitor.observe(self.data)
+        tele = self.monitor.finish()
+        for a in range(self.n_arms):
+            lost = self._was_grasped[a]
+            if lost >= 0 and tele.grasp[a] != lost and self._gripper_cmd[a] > 0.5:
+                tele.drop.append(lost)  # slipped out of a closed gripper
+            self._was_grasped[a] = tele.grasp[a]
+        progress = float(self.task.progress(self))
+        record = StepRecord(
+            time_s=self.time, progress=progress, subtask=int(self.task.subtask_index(self)), telemetry=tele,
+            joint_command=cmd.q.copy(), gripper_command=self._gripper_cmd.copy(),
+        )
+        if self.intervention_config.enabled:
+            record.intervention = self._check_interventions(tele, progress)
+        return record
+
+    # ------------------------------------------------------------------ interventions
+
+    def _check_interventions(self, tele: StepTelemetry, progress: float) -> Intervention | None:
+        reason = collision_reason(tele, self.intervention_config)
+        if reason:
+            return self._intervene(InterventionCause.COLLISION, reason, self.rehome())
+        ee = self.ee_poses()[:, :3, 3]
+        reason = self.deadlock.update(self.time, progress, ee)
+        if reason:
+            return self._intervene(InterventionCause.DEADLOCK, reason, self.rehome())
+        reasons = self.task.unrecoverable(self)
+        if reasons:
+            remedy = self.task.recover(self, reasons, self.rng)
+            mujoco.mj_forward(self.model, self.data)
+            return self._intervene(InterventionCause.UNRECOVERABLE, "; ".join(reasons), remedy)
+        return None
+
+    def _intervene(self, cause: InterventionCause, detail: str, remedy: str) -> Intervention:
+        event = Intervention(cause=cause, time_s=self.time, detail=detail, remedy=remedy)
+        self.interventions.append(event)
+        self.deadlock.reset()
+        return event
+
+    def rehome(self) -> str:
+        """The minimum fix after a collision or deadlock: the arms back at home, grippers open."""
+        self.data.qpos[self.index.robot_qpos] = self.home
+        self.data.qvel[self.index.robot_qvel] = 0.0
+        self.data.ctrl[self._joint_act] = self.home
+        self._gripper_cmd[:] = 0.0
+        self._apply_gripper()
+        mujoco.mj_forward(self.model, self.data)
+        self.mapper.reset(self.home, self._gripper_cmd)
+        return "re-homed the arms and opened the grippers"
+
+    def close(self) -> None:
+        for renderer in self._renderers.values():
+            renderer.close()
+        self._renderers.clear()
+
+
+@dataclasses.dataclass
+class TrialResult:
+    """One seeded trial under the evaluation protocol."""
+
+    task: str
+    embodiment: str
+    seed: int
+    success: bool
+    credit: float
+    completion_time_s: float
+    """Time to success, or the time the trial ended without it."""
+    interventions: list[Intervention]
+    decisions: int
+    safety_events: dict[str, int]
+    detail: str = ""
+    wall_time_s: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["interventions"] = [i.to_dict() for i in self.interventions]
+        d["intervention_count"] = len(self.interventions)
+        return d
+
+
+def run_trial(
+    sim: Simulation,
+    controller_factory: Callable[[Simulation], Controller],
+    seed: int,
+    time_limit_s: float | None = None,
+    on_step: Callable[[Observation | None, StepRecord], Any] | None = None,
+) -> TrialResult:
+    """Reset with ``seed``, then let the controller act until success or the time limit."""
+    wall = time.perf_counter()
+    limit = time_limit_s or sim.task.thresholds.time_limit_s
+    obs = sim.reset(seed)
+    controller = controller_factory(sim)
+    decisions = 0
+    events: dict[str, int] = {}
+    outcome = sim.task.outcome(sim)
+    while not outcome.success and sim.time < limit:
+        chunk = controller(obs)
+        decisions += 1
+        result = sim.execute(chunk, on_step=(lambda r: on_step(None, r)) if on_step else None)
+        for e in result.trajectory.events:
+            events[e.kind] = events.get(e.kind, 0) + 1
+        obs = sim.observe()
+        outcome = sim.task.outcome(sim)
+    return TrialResult(
+        task=sim.task.name, embodiment=sim.embodiment.name, seed=seed, success=outcome.success,
+        credit=outcome.credit, completion_time_s=min(sim.time, limit), interventions=list(sim.interventions),
+        decisions=decisions, safety_events=events, detail=outcome.detail,
+        wall_time_s=time.perf_counter() - wall,
+    )

@@ -1,0 +1,220 @@
+"""Scripted experts that act through the canonical action interface.
+
+A task writes its expert as a *plan*: a generator that yields
+:class:`Move` goals one after another, computing each from the scene when
+it is reached (so "above the item" means above where the item is now). The
+:class:`WaypointExpert` turns the current goal into canonical action chunks
+exactly like the policy's: per arm a translation from the chunk-start
+end-effector position, a 6D rotation ``R_delta`` with
+``R_target = R_delta @ R_start``, and a gripper command, for ``horizon``
+ticks at 30 Hz. Motion is a straight line at bounded speed and a rotation
+about one axis at bounded angular speed; a goal is done when the measured
+end effector is within tolerance and its dwell time has passed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Generator, Iterator
+
+import numpy as np
+
+from cortex_sdk.contract import ACTION_DIM, ARM_ACTION_DIM
+from cortex_sdk.control.rotations import (
+    axis_angle_to_matrix,
+    matrix_to_quat,
+    matrix_to_rot6d,
+    rotation_error,
+)
+from cortex_sdk.sim.env import Observation
+
+
+@dataclasses.dataclass
+class Move:
+    """A goal for every arm: pose (None keeps the arm where it is), gripper, speed, dwell."""
+
+    positions: list[np.ndarray | None]
+    rotations: list[np.ndarray | None]
+    gripper: list[float]
+    speed: float = 0.25
+    """Linear speed limit (m/s)."""
+    angular_speed: float = 1.5
+    """Angular speed limit (rad/s)."""
+    dwell_s: float = 0.0
+    """Time to wait once arrived (e.g. for the gripper to close)."""
+    tolerance: float = 0.01
+    label: str = ""
+
+
+Plan = Generator[Move, Observation, None]
+
+
+def rotation_axis_angle(R: np.ndarray) -> tuple[np.ndarray, float]:
+    """Axis and angle of a rotation matrix (angle in [0, pi])."""
+    q = matrix_to_quat(R)
+    if q[0] < 0:
+        q = -q
+    s = float(np.linalg.norm(q[1:]))
+    if s < 1e-12:
+        return np.array([0.0, 0.0, 1.0]), 0.0
+    return q[1:] / s, 2.0 * float(np.arctan2(s, q[0]))
+
+
+class WaypointExpert:
+    """Follows a task's plan of :class:`Move` goals with canonical action chunks."""
+
+    def __init__(self, plan: Callable[[], Plan], n_arms: int, horizon: int = 12, control_dt: float = 1 / 30,
+                 max_moves_s: float = 8.0):
+        self.plan_factory = plan
+        self.n_arms = n_arms
+        self.horizon = horizon
+        self.dt = control_dt
+        self.max_move_s = max_moves_s
+        self._plan: Iterator[Move] | None = None
+        self.goal: Move | None = None
+        self._arrived_at: float | None = None
+        self._goal_started: float = 0.0
+        self.finished = False
+
+    def _next(self, obs: Observation) -> None:
+        try:
+            if self._plan is None:
+                self._plan = self.plan_factory()
+                self.goal = next(self._plan)
+            else:
+                self.goal = self._plan.send(obs)
+        except StopIteration:
+            self.goal = None
+            self.finished = True
+        self._arrived_at = None
+        self._goal_started = obs.time_s
+
+    def _arrived(self, obs: Observation) -> bool:
+        g = self.goal
+        for a in range(self.n_arms):
+            T = obs.ee_poses[a]
+            if g.positions[a] is not None and np.linalg.norm(T[:3, 3] - g.positions[a]) > g.tolerance:
+                return False
+            if g.rotations[a] is not None and np.rad2deg(rotation_error(T[:3, :3], g.rotations[a])) > 4.0:
+                return False
+        return True
+
+    def __call__(self, obs: Observation) -> np.ndarray:
+        if self._plan is None:
+            self._next(obs)
+        # Advance through every goal already satisfied (a goal may be reached at once).
+        for _ in range(8):
+            if self.goal is None:
+                break
+            timed_out = obs.time_s - self._goal_started > self.max_move_s
+            if self._arrived(obs) or timed_out:
+                if self._arrived_at is None:
+                    self._arrived_at = obs.time_s
+                if obs.time_s - self._arrived_at >= self.goal.dwell_s - 1e-9 or timed_out:
+                    self._next(obs)
+                    continue
+            break
+        return self.chunk(obs)
+
+    def chunk(self, obs: Observation) -> np.ndarray:
+        """Canonical chunk moving each arm toward the goal at bounded speed, then holding."""
+        out = np.zeros((self.horizon, ACTION_DIM))
+        ticks = np.arange(1, self.horizon + 1)[:, None] * self.dt
+        for a in range(self.n_arms):
+            T0 = obs.ee_poses[a]
+            base = a * ARM_ACTION_DIM
+            g = self.goal
+            target_p = g.positions[a] if g is not None and g.positions[a] is not None else T0[:3, 3]
+            target_R = g.rotations[a] if g is not None and g.rotations[a] is not None else T0[:3, :3]
+            grip = obs.gripper_commands[a] if g is None else g.gripper[a]
+            speed = g.speed if g is not None else 0.0
+            ang_speed = g.angular_speed if g is not None else 0.0
+            delta = target_p - T0[:3, 3]
+            dist = float(np.linalg.norm(delta))
+            step = np.minimum(ticks[:, 0] * speed, dist)
+            direction = delta / dist if dist > 1e-9 else np.zeros(3)
+            out[:, base : base + 3] = step[:, None] * direction
+            axis, angle = rotation_axis_angle(target_R @ T0[:3, :3].T)
+            for i, t in enumerate(ticks[:, 0]):
+                R = axis_angle_to_matrix(axis, min(angle, t * ang_speed))
+                out[i, base + 3 : base + 9] = matrix_to_rot6d(R)
+            out[:, base + 9] = grip
+        return out
+
+
+def top_down_rotation(yaw: float) -> np.ndarray:
+    """End-effector rotation pointing the approach axis (+z) down, fingers closing along world yaw + 90 deg.
+
+    Columns are the tool axes in the world frame: ``z`` = (0, 0, -1); ``y``
+    (the closing direction) = (-sin yaw, cos yaw, 0); ``x = y x z``.
+    """
+    y = np.array([-np.sin(yaw), np.cos(yaw), 0.0])
+    z = np.array([0.0, 0.0, -1.0])
+    return np.stack([np.cross(y, z), y, z], axis=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Perturbation:
+    """A realistic way for the expert to fail, for labelled failure data (PRO training)."""
+
+    grasp_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Added to the grasp point (m): a sloppy grasp that may slip."""
+    speed_scale: float = 1.0
+    """Rushed approach: faster and with a looser arrival tolerance."""
+    release_early: bool = False
+    """Open the gripper halfway through the transport."""
+    press_into_table: float = 0.0
+    """Descend this far below the grasp height (m): a collision-prone path."""
+    place_override: np.ndarray | None = None
+    """Place the item here instead (a wrong bin)."""
+
+
+def pick_place_moves(
+    arm: int,
+    n_arms: int,
+    grasp_position: np.ndarray,
+    yaw: float,
+    place_position: np.ndarray,
+    clearance_z: float,
+    perturbation: Perturbation | None = None,
+    home_positions: list[np.ndarray] | None = None,
+) -> Generator[Move, Observation, None]:
+    """Moves for one arm to pick at ``grasp_position`` (TCP point) and release at ``place_position``.
+
+    The other arms hold still. ``clearance_z`` is the travel height. Yields
+    the eight stages: above item, descend, close, lift, above target,
+    descend, open, retreat.
+    """
+    p = perturbation or Perturbation()
+    R = top_down_rotation(yaw)
+    fast = p.speed_scale
+
+    def move(pos, grip, speed=0.3, dwell=0.0, tol=0.008, label=""):
+        positions = [None] * n_arms
+        rotations = [None] * n_arms
+        grips = [0.0] * n_arms
+        positions[arm] = np.asarray(pos, dtype=float)
+        rotations[arm] = R
+        grips[arm] = grip
+        return Move(positions, rotations, grips, speed=speed * fast, dwell_s=dwell,
+                    tolerance=tol * (3.0 if fast > 1.5 else 1.0), label=label)
+
+    grasp = np.asarray(grasp_position, dtype=float) + np.asarray(p.grasp_offset)
+    grasp[2] -= p.press_into_table
+    above = grasp.copy()
+    above[2] = clearance_z
+    target = np.asarray(p.place_override if p.place_override is not None else place_position, dtype=float)
+    above_target = target.copy()
+    above_target[2] = clearance_z
+    yield move(above, 0.0, speed=0.4, label="approach")
+    yield move(grasp, 0.0, speed=0.15, tol=0.005, label="descend")
+    yield move(grasp, 1.0, speed=0.05, dwell=0.5, tol=0.02, label="close")
+    yield move(above, 1.0, speed=0.25, tol=0.015, label="lift")
+    if p.release_early:
+        midway = (above + above_target) / 2
+        yield move(midway, 1.0, speed=0.3, tol=0.02, label="transport")
+        yield move(midway, 0.0, speed=0.05, dwell=0.4, tol=0.03, label="release early")
+    yield move(above_target, 1.0, speed=0.3, tol=0.015, label="transport")
+    yield move(target, 1.0, speed=0.15, tol=0.01, label="lower")
+    yield move(target, 0.0, speed=0.05, dwell=0.4, tol=0.03, label="release")
+    yield move(above_target, 0.0, speed=0.3, tol=0.02, label="retreat")

@@ -1,0 +1,127 @@
+"""Building blocks tasks put on the table: open bins and free rigid items.
+
+Only geometry and physical properties live here; what an item means for a
+task (its category, its target bin) lives in the task plugin. Items are
+plain free bodies: grasps hold by contact and friction alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import mujoco
+import numpy as np
+
+from cortex_sdk.errors import SimulationError
+
+GEOM = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
+        "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE, "sphere": mujoco.mjtGeom.mjGEOM_SPHERE}
+
+
+@dataclasses.dataclass(frozen=True)
+class Bin:
+    """An open box on the table: ``center`` is the centre of its floor's top surface."""
+
+    name: str
+    center: np.ndarray
+    inner_half: np.ndarray
+    """Inner half extents (x, y) of the floor."""
+    wall_height: float
+
+    def contains(self, point: np.ndarray, margin: float = 0.0) -> bool:
+        p = np.asarray(point, dtype=float)
+        inside_xy = np.all(np.abs(p[:2] - self.center[:2]) <= self.inner_half - margin)
+        return bool(inside_xy and self.center[2] - 0.01 <= p[2] <= self.center[2] + self.wall_height + 0.05)
+
+    def random_xy(self, rng: np.random.Generator, margin: float) -> np.ndarray:
+        span = np.maximum(self.inner_half - margin, 0.0)
+        return self.center[:2] + rng.uniform(-1, 1, 2) * span
+
+
+def add_bin(
+    spec: mujoco.MjSpec,
+    name: str,
+    center_xy: np.ndarray,
+    top_z: float,
+    inner_half: tuple[float, float],
+    wall_height: float = 0.06,
+    thickness: float = 0.01,
+    rgba: tuple[float, float, float, float] = (0.3, 0.4, 0.6, 1.0),
+) -> Bin:
+    """A static open bin standing on the table at ``top_z`` (five box geoms, one body)."""
+    hx, hy = inner_half
+    t = thickness
+    body = spec.worldbody.add_body(name=name, pos=[center_xy[0], center_xy[1], top_z])
+    box = mujoco.mjtGeom.mjGEOM_BOX
+    body.add_geom(name=f"{name}_floor", type=box, size=[hx + t, hy + t, t / 2], pos=[0, 0, t / 2], rgba=rgba)
+    h = wall_height / 2
+    for side, (px, py, sx, sy) in {
+        "xp": (hx + t / 2, 0, t / 2, hy + t),
+        "xn": (-hx - t / 2, 0, t / 2, hy + t),
+        "yp": (0, hy + t / 2, hx, t / 2),
+        "yn": (0, -hy - t / 2, hx, t / 2),
+    }.items():
+        body.add_geom(name=f"{name}_wall_{side}", type=box, size=[sx, sy, h], pos=[px, py, t + h], rgba=rgba)
+    return Bin(name=name, center=np.array([center_xy[0], center_xy[1], top_z + t]),
+               inner_half=np.array([hx, hy]), wall_height=wall_height)
+
+
+@dataclasses.dataclass(frozen=True)
+class ItemSpec:
+    """A free rigid item. ``size`` follows MuJoCo's geom size convention for ``shape``."""
+
+    name: str
+    shape: Literal["box", "cylinder", "capsule", "sphere"]
+    size: tuple[float, ...]
+    mass: float
+    rgba: tuple[float, float, float, float]
+    friction: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.shape not in GEOM:
+            raise SimulationError(f"item {self.name!r}: unknown shape {self.shape!r}; use one of {sorted(GEOM)}")
+        if self.mass <= 0 or any(s <= 0 for s in self.size):
+            raise SimulationError(f"item {self.name!r}: mass and size must be positive")
+
+    @property
+    def half_height(self) -> float:
+        """Half its height when resting upright (box: z half size; cylinder: half length)."""
+        if self.shape == "box":
+            return self.size[2]
+        if self.shape in ("cylinder", "capsule"):
+            return self.size[1] + (self.size[0] if self.shape == "capsule" else 0.0)
+        return self.size[0]
+
+    @property
+    def grasp_width(self) -> float:
+        """Width across the gripper's closing direction for a top-down grasp along local y."""
+        if self.shape == "box":
+            return 2 * self.size[1]
+        return 2 * self.size[0]
+
+
+def add_item(spec: mujoco.MjSpec, item: ItemSpec, pos: np.ndarray) -> None:
+    """Add ``item`` as a free body at ``pos`` (re-posed by the task's reset)."""
+    body = spec.worldbody.add_body(name=item.name, pos=list(pos))
+    body.add_freejoint(name=f"{item.name}_free")
+    size = list(item.size) + [0.0] * (3 - len(item.size))
+    body.add_geom(
+        name=f"{item.name}_geom", type=GEOM[item.shape], size=size, mass=item.mass, rgba=list(item.rgba),
+        friction=[item.friction, 0.01, 0.0005], condim=4,
+        solref=[0.004, 1.0], solimp=[0.95, 0.99, 0.001, 0.5, 2.0],
+    )
+
+
+def set_free_pose(model: mujoco.MjModel, data: mujoco.MjData, body: str, pos: np.ndarray, quat_wxyz: np.ndarray) -> None:
+    """Place a free body and zero its velocity."""
+    joint = model.body(body).jntadr[0]
+    qadr, vadr = model.jnt_qposadr[joint], model.jnt_dofadr[joint]
+    data.qpos[qadr : qadr + 3] = pos
+    data.qpos[qadr + 3 : qadr + 7] = quat_wxyz
+    data.qvel[vadr : vadr + 6] = 0.0
+
+
+def yaw_quat(yaw: float) -> np.ndarray:
+    """Quaternion (w, x, y, z) of a rotation by ``yaw`` about the world z axis."""
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
