@@ -18,6 +18,7 @@ keeps its traceback.
     │   └── UnreachableTargetError
     ├── SafetyError
     │   ├── NonFiniteActionError
+    │   ├── ActionShapeError
     │   └── LimitViolationError
     ├── SimulationError
     ├── DatasetError
@@ -84,6 +85,10 @@ class SafetyError(CortexError):
 
 class NonFiniteActionError(SafetyError):
     """An action contains NaN or infinity."""
+
+
+class ActionShapeError(SafetyError, ValueError):
+    """An action chunk has the wrong shape or is not numeric (a caller bug, not a bad value)."""
 
 
 class LimitViolationError(SafetyError):

@@ -1,0 +1,29 @@
+"""Shared control mechanisms: rotations, limits, the IK QP, jerk-limited streaming, the action mapper."""
+
+from cortex_sdk.control.ik import DifferentialIK, IKConfig
+from cortex_sdk.control.limits import WorkspaceBoxLimit, clamp_joint_positions, within_joint_limits
+from cortex_sdk.control.mapper import (
+    IKActionMapper,
+    JointCommand,
+    JointTrajectory,
+    MapperConfig,
+    SafetyEvent,
+    StreamedTrajectory,
+)
+from cortex_sdk.control.streaming import JointStream, StreamState
+
+__all__ = [
+    "DifferentialIK",
+    "IKConfig",
+    "WorkspaceBoxLimit",
+    "clamp_joint_positions",
+    "within_joint_limits",
+    "IKActionMapper",
+    "JointCommand",
+    "JointTrajectory",
+    "MapperConfig",
+    "SafetyEvent",
+    "StreamedTrajectory",
+    "JointStream",
+    "StreamState",
+]

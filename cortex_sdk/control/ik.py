@@ -1,0 +1,217 @@
+r"""Differential inverse kinematics as one small QP per tick (mink + daqp).
+
+On an arms-only MuJoCo kinematic model (no free objects, no gripper joints:
+solving on the full physics scene costs about 2.5x more), each tick solves
+
+.. math::
+
+    \min_{\Delta q}\ \sum_{e} \lVert J_e \Delta q + \kappa\, e_e(q) \rVert^2_{W_e}
+        + w_p \lVert \Delta q + (q - q_{posture}) \rVert^2 + \mu \lVert \Delta q\rVert^2
+
+subject to
+
+* joint positions: :math:`q_{min} \le q + \Delta q \le q_{max}` (mink ``ConfigurationLimit``),
+* joint velocities: :math:`|\Delta q| \le s\, v_{max}\, dt` (``VelocityLimit``, scale :math:`s<1`
+  leaves the jerk-limited stream room to follow),
+* the workspace box on every end effector (:class:`~cortex_sdk.control.limits.WorkspaceBoxLimit`),
+* arm-to-arm clearance :math:`d_{ij} \ge d_{min}` as a velocity damper
+  (``CollisionAvoidanceLimit``) for two-arm robots,
+
+where :math:`e_e` is the SE(3) error of end effector :math:`e` to its target
+(weights :math:`W_e` split position and orientation costs). The QP is always
+feasible at :math:`\Delta q = 0` from a configuration inside the limits, so a
+tick never fails for geometric reasons; a solver failure holds the
+configuration and is reported by the caller.
+
+Split like mink: :meth:`DifferentialIK.build` returns the ``qpsolvers.Problem``
+of one tick, :meth:`DifferentialIK.solve` builds, solves and integrates it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import mink
+import mujoco
+import numpy as np
+import qpsolvers
+
+from cortex_sdk.config import Config, require
+from cortex_sdk.contract import JointLimits, WorkspaceBox
+from cortex_sdk.control.limits import WorkspaceBoxLimit, clamp_joint_positions
+from cortex_sdk.errors import EmbodimentError, IKError
+
+
+@dataclasses.dataclass
+class IKConfig(Config):
+    """Weights, gains and solver of the differential IK QP."""
+
+    solver: str = "daqp"
+    position_cost: float = 1.0
+    """Weight per metre of end-effector position error."""
+    orientation_cost: float = 0.5
+    """Weight per radian of end-effector orientation error."""
+    posture_cost: float = 1e-3
+    """Weight pulling redundant joints towards the home posture."""
+    damping: float = 1e-6
+    """Levenberg-Marquardt damping on every joint."""
+    velocity_scale: float = 0.6
+    """Fraction of the joint velocity limit the IK may command."""
+    configuration_gain: float = 0.95
+    workspace_gain: float = 0.95
+    collision_gain: float = 0.5
+    collision_detection_margin: float = 0.10
+    """The clearance constraint activates this far (m) beyond the minimum clearance."""
+
+    def __post_init__(self) -> None:
+        require(
+            self.solver in qpsolvers.available_solvers,
+            f"ik.solver {self.solver!r} is not installed; available: {qpsolvers.available_solvers}",
+        )
+        for name in ("position_cost", "orientation_cost"):
+            require(getattr(self, name) > 0, f"ik.{name} must be > 0")
+        require(self.posture_cost >= 0 and self.damping >= 0, "ik.posture_cost and ik.damping must be >= 0")
+        require(0 < self.velocity_scale <= 1, f"ik.velocity_scale = {self.velocity_scale} must lie in (0, 1]")
+        for name in ("configuration_gain", "workspace_gain", "collision_gain"):
+            require(0 < getattr(self, name) <= 1, f"ik.{name} must lie in (0, 1]")
+        require(self.collision_detection_margin > 0, "ik.collision_detection_margin must be > 0")
+
+
+def _pose(T: mink.SE3) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = T.rotation().as_matrix()
+    out[:3, 3] = T.translation()
+    return out
+
+
+class DifferentialIK:
+    """One QP per tick driving several end-effector bodies of a MuJoCo kinematic model.
+
+    Args:
+        model: arms-only MuJoCo model whose ``qpos`` is ``joint_limits.names``, in order.
+            The IK keeps its own copy, with joint ranges set from ``joint_limits``.
+        ee_bodies: one body name per end effector (the TCP bodies).
+        joint_limits: position limits (enforced) and velocity limits (scaled).
+        posture: joint configuration the posture task pulls towards.
+        workspace: box every end effector stays in (None: no box).
+        collision_groups: pairs of geom groups (ids or names) that must keep ``min_clearance``.
+        min_clearance: metres between the groups of each pair.
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        ee_bodies: Sequence[str],
+        joint_limits: JointLimits,
+        posture: np.ndarray,
+        workspace: WorkspaceBox | None = None,
+        collision_groups: Sequence[tuple[Sequence[int | str], Sequence[int | str]]] = (),
+        min_clearance: float | None = None,
+        config: IKConfig | None = None,
+    ) -> None:
+        self.config = cfg = config or IKConfig()
+        names = tuple(model.joint(i).name for i in range(model.njnt))
+        if names != joint_limits.names or model.nq != joint_limits.size:
+            raise EmbodimentError(
+                f"IK model joints {names} differ from the joint limits {joint_limits.names}; "
+                "build both from the same assembled URDF"
+            )
+        self.model = model = _copy_model(model)
+        model.jnt_range[:] = np.stack((joint_limits.lower, joint_limits.upper), axis=1)
+        model.jnt_limited[:] = 1
+        self.joint_limits = joint_limits
+        self.ee_bodies = tuple(ee_bodies)
+        for body in self.ee_bodies:
+            if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body) < 0:
+                raise EmbodimentError(f"IK end-effector body {body!r} is not in the kinematic model")
+        self.configuration = mink.Configuration(model)
+        self.frame_tasks = [
+            mink.FrameTask(b, "body", position_cost=cfg.position_cost, orientation_cost=cfg.orientation_cost)
+            for b in self.ee_bodies
+        ]
+        self.posture_task = mink.PostureTask(model, cost=cfg.posture_cost)
+        self.posture_task.set_target(np.asarray(posture, dtype=float))
+        self.limits: list[mink.Limit] = [
+            mink.ConfigurationLimit(model, gain=cfg.configuration_gain),
+            mink.VelocityLimit(
+                model, {n: cfg.velocity_scale * v for n, v in zip(joint_limits.names, joint_limits.velocity)}
+            ),
+        ]
+        if workspace is not None:
+            self.limits.append(WorkspaceBoxLimit(model, [(b, "body") for b in self.ee_bodies], workspace, cfg.workspace_gain))
+        self.collision_limit: mink.CollisionAvoidanceLimit | None = None
+        if collision_groups:
+            if min_clearance is None:
+                raise EmbodimentError("collision groups need a min_clearance")
+            self.collision_limit = mink.CollisionAvoidanceLimit(
+                model,
+                geom_pairs=[(list(a), list(b)) for a, b in collision_groups],
+                gain=cfg.collision_gain,
+                minimum_distance_from_collisions=min_clearance,
+                collision_detection_distance=min_clearance + cfg.collision_detection_margin,
+            )
+            self.limits.append(self.collision_limit)
+        self.min_clearance = min_clearance
+        self._fromto = np.zeros(6)
+
+    @property
+    def tasks(self) -> list[mink.tasks.BaseTask]:
+        return [*self.frame_tasks, self.posture_task]
+
+    def set_targets(self, targets: np.ndarray) -> None:
+        """World poses ``(n_ee, 4, 4)`` the end effectors should reach."""
+        targets = np.asarray(targets, dtype=float)
+        if targets.shape != (len(self.ee_bodies), 4, 4):
+            raise IKError(f"IK targets have shape {targets.shape}, expected ({len(self.ee_bodies)}, 4, 4)")
+        for task, T in zip(self.frame_tasks, targets):
+            task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(T[:3, :3]), T[:3, 3]))
+
+    def build(self, q: np.ndarray, dt: float) -> qpsolvers.Problem:
+        """The QP of one tick of length ``dt`` from configuration ``q`` (targets set before)."""
+        self.configuration.update(np.asarray(q, dtype=float))
+        return mink.build_ik(self.configuration, self.tasks, dt, damping=self.config.damping, limits=self.limits)
+
+    def solve(self, q: np.ndarray, dt: float) -> np.ndarray:
+        """One tick: build the QP at ``q``, solve it, integrate; the result is clamped into the limits.
+
+        Raises :class:`~cortex_sdk.errors.IKError` if the QP solver fails.
+        """
+        self.configuration.update(np.asarray(q, dtype=float))
+        try:
+            v = mink.solve_ik(
+                self.configuration, self.tasks, dt, self.config.solver,
+                damping=self.config.damping, limits=self.limits, safety_break=False,
+            )
+        except mink.NoSolutionFound as exc:
+            raise IKError(f"the IK QP has no solution ({exc}); holding the configuration") from None
+        q_next = self.configuration.integrate(v, dt)
+        return clamp_joint_positions(q_next, self.joint_limits)[0]
+
+    def ee_poses(self, q: np.ndarray) -> np.ndarray:
+        """World poses ``(n_ee, 4, 4)`` of the end effectors at ``q`` (MuJoCo forward kinematics)."""
+        self.configuration.update(np.asarray(q, dtype=float))
+        return np.stack([_pose(self.configuration.get_transform_frame_to_world(b, "body")) for b in self.ee_bodies])
+
+    def clearance(self, q: np.ndarray, distmax: float = 1.0) -> float:
+        """Smallest distance (m) between the collision groups at ``q``; ``inf`` without groups.
+
+        Exact narrow-phase distances (``mj_geomDistance``), capped at ``distmax``.
+        """
+        if self.collision_limit is None:
+            return float("inf")
+        self.configuration.update(np.asarray(q, dtype=float))
+        data = self.configuration.data
+        best = distmax
+        for g1, g2 in self.collision_limit.geom_id_pairs:
+            best = min(best, mujoco.mj_geomDistance(self.model, data, g1, g2, distmax, self._fromto))
+        return float(best)
+
+
+def _copy_model(model: mujoco.MjModel) -> mujoco.MjModel:
+    import copy
+
+    return copy.deepcopy(model)
+
+
+__all__ = ["IKConfig", "DifferentialIK"]

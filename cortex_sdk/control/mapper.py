@@ -1,0 +1,486 @@
+r"""The action mapper: canonical action chunks -> limit-respecting joint commands.
+
+One class, :class:`IKActionMapper`, serves every embodiment; an embodiment
+only configures it (kinematic model, end effectors, limits). Two calls make
+the 30 Hz loop:
+
+``traj = mapper.map_chunk(q, chunk)``  (once per chunk)
+    ``q``: measured joint positions ``(nq,)`` in ``embodiment.joint_names``
+    order. ``chunk``: ``(H, ACTION_DIM)`` (padded, arms in
+    ``embodiment.arms`` order) or ``(H, 10 * n_arms)``; row ``i`` is the
+    target for control tick ``i + 1``. Per arm
+    ``[dx, dy, dz, r6 (6), g]``: the target is
+    :math:`p^* = p_0 + d` and :math:`R^* = R_\Delta(r_6)\,R_0`, with
+    :math:`(p_0, R_0)` the end-effector pose at ``q`` (world frame).
+    Returns a :class:`JointTrajectory`: one IK waypoint per tick
+    ``(H, nq)``, gripper commands ``(H, n_arms)``, the (sanitised) targets,
+    the poses actually reached, flags and a list of :class:`SafetyEvent`.
+    Nothing in a chunk's *values* raises; see "Safety" below.
+
+``cmd = mapper.step()``  (once per stream period ``config.stream_dt``, 2 ms by default)
+    Returns a :class:`JointCommand` ``(t, tick, q, dq, ddq, gripper)``: feed
+    ``cmd.q`` to the arm's position actuators and ``cmd.gripper`` (0 open ..
+    1 closed) to the gripper actuators. During tick ``k`` (time
+    ``[k, k+1) * control_dt`` after ``map_chunk``) the jerk-limited stream
+    (:class:`~cortex_sdk.control.streaming.JointStream`) is retargeted to
+    waypoint ``k``; after the last tick it holds the last waypoint. The
+    stream's state carries over between chunks, so motion stays continuous
+    when a new chunk replaces an unfinished one. With MuJoCo at a 2 ms step,
+    call ``step()`` once per physics step; ``stream()`` returns a whole chunk
+    at once (tests, offline checks).
+
+Safety (every event is recorded with its reason in ``traj.events``):
+
+* ``rejected``: an arm's action holds NaN/inf or a degenerate 6D rotation;
+  that arm keeps its previous target (the chunk-start pose at tick 0) and
+  gripper command.
+* ``clamped``: translation beyond ``max_translation`` per axis, or a gripper
+  command outside [0, 1], is clipped.
+* ``clipped``: a target outside the workspace box is moved onto the box.
+* ``unreachable``: the IK (velocity-, joint-, box- and clearance-limited) did
+  not bring the end effector within ``position_tolerance`` /
+  ``orientation_tolerance_deg`` of the target; the waypoint is the best
+  feasible motion.
+* ``solver``: the QP failed; the configuration is held.
+* ``clearance``: an IK step that would bring the arms closer than the
+  minimum clearance is shortened.
+
+Joint waypoints never leave the position limits; the stream never exceeds
+the velocity, acceleration and jerk limits.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
+
+from cortex_sdk.config import Config, require
+from cortex_sdk.contract import ACTION_DIM, ARM_ACTION_DIM, JointLimits, WorkspaceBox
+from cortex_sdk.control.ik import DifferentialIK, IKConfig
+from cortex_sdk.control.limits import clamp_joint_positions
+from cortex_sdk.control.rotations import DEGENERATE_EPS, rot6d_degeneracy, rot6d_to_matrix, rotation_error
+from cortex_sdk.control.streaming import JointStream
+from cortex_sdk.errors import ActionShapeError, IKError
+
+EventKind = Literal["rejected", "clamped", "clipped", "unreachable", "solver", "clearance", "resync"]
+
+
+@dataclasses.dataclass
+class MapperConfig(Config):
+    """Rates, safety bounds and IK settings of :class:`IKActionMapper`."""
+
+    control_dt: float = 1.0 / 30.0
+    """Seconds per canonical action (30 Hz)."""
+    stream_dt: float = 0.002
+    """Seconds per :meth:`IKActionMapper.step` (the physics step)."""
+    ik_iterations: int = 1
+    """QP solves per control tick (each over ``control_dt / ik_iterations``)."""
+    max_translation: float = 0.4
+    """Largest |dx|, |dy|, |dz| (m) an action may ask for from the chunk-start pose."""
+    position_tolerance: float = 0.005
+    orientation_tolerance_deg: float = 3.0
+    resync_tolerance: float = 0.3
+    """If the stream's command is this far (rad) from the measured q, the stream restarts at q."""
+    ik: IKConfig = dataclasses.field(default_factory=IKConfig)
+
+    def __post_init__(self) -> None:
+        require(0 < self.control_dt <= 1.0, f"mapper.control_dt = {self.control_dt} s must lie in (0, 1]")
+        require(
+            0 < self.stream_dt <= self.control_dt,
+            f"mapper.stream_dt = {self.stream_dt} s must lie in (0, control_dt = {self.control_dt}]",
+        )
+        require(1 <= self.ik_iterations <= 50, f"mapper.ik_iterations = {self.ik_iterations} must lie in 1..50")
+        require(self.max_translation > 0, "mapper.max_translation must be > 0")
+        require(self.position_tolerance > 0 and self.orientation_tolerance_deg > 0, "mapper tolerances must be > 0")
+        require(self.resync_tolerance > 0, "mapper.resync_tolerance must be > 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class SafetyEvent:
+    """Something the mapper refused, clamped or could not do, and why."""
+
+    tick: int
+    arm: str | None
+    kind: EventKind
+    reason: str
+
+
+@dataclasses.dataclass(frozen=True)
+class JointTrajectory:
+    """The IK result of one chunk (see module docstring); arrays indexed ``[tick, ...]``."""
+
+    joint_names: tuple[str, ...]
+    arm_names: tuple[str, ...]
+    control_dt: float
+    start: np.ndarray
+    """(nq,) configuration the chunk started from."""
+    waypoints: np.ndarray
+    """(H, nq) joint targets, one per control tick, inside the position limits."""
+    gripper: np.ndarray
+    """(H, n_arms) gripper commands in [0, 1]."""
+    targets: np.ndarray
+    """(H, n_arms, 4, 4) sanitised end-effector targets (world frame)."""
+    reached: np.ndarray
+    """(H, n_arms, 4, 4) end-effector poses at the waypoints."""
+    rejected: np.ndarray
+    clipped: np.ndarray
+    unreachable: np.ndarray
+    """(H, n_arms) flags."""
+    events: tuple[SafetyEvent, ...]
+
+    @property
+    def horizon(self) -> int:
+        return int(self.waypoints.shape[0])
+
+    @property
+    def flagged(self) -> bool:
+        """True if anything was rejected, clipped, clamped or not reached."""
+        return bool(self.events)
+
+    def kinds(self) -> set[str]:
+        return {e.kind for e in self.events}
+
+
+@dataclasses.dataclass(frozen=True)
+class JointCommand:
+    """One stream step: what to send to the actuators now."""
+
+    t: float
+    """Seconds since the current chunk was mapped."""
+    tick: int
+    q: np.ndarray
+    dq: np.ndarray
+    ddq: np.ndarray
+    gripper: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class StreamedTrajectory:
+    """Stacked :class:`JointCommand` samples: ``t (N,)``, ``q, dq, ddq (N, nq)``, ``gripper (N, n_arms)``."""
+
+    dt: float
+    t: np.ndarray
+    q: np.ndarray
+    dq: np.ndarray
+    ddq: np.ndarray
+    gripper: np.ndarray
+
+
+class IKActionMapper:
+    """Canonical chunks to joint commands: IK QP per tick, then a jerk-limited stream.
+
+    Args:
+        ik: the differential IK on the embodiment's kinematic model (end effectors in arm order).
+        arm_names: arm names, in canonical-action order.
+        joint_limits: the embodiment's joint limits (names fix the joint order).
+        workspace: the end-effector workspace box.
+        config: rates and safety bounds.
+    """
+
+    def __init__(
+        self,
+        ik: DifferentialIK,
+        arm_names: Sequence[str],
+        joint_limits: JointLimits,
+        workspace: WorkspaceBox,
+        config: MapperConfig | None = None,
+    ) -> None:
+        self.config = config or MapperConfig()
+        self.ik = ik
+        self.arm_names = tuple(arm_names)
+        if len(self.arm_names) != len(ik.ee_bodies):
+            raise IKError(f"{len(self.arm_names)} arms but the IK drives {len(ik.ee_bodies)} end effectors")
+        self.joint_limits = joint_limits
+        self.workspace = workspace
+        self.stream_ = JointStream(joint_limits, self.config.stream_dt)
+        self._synced = False
+        self._gripper = np.zeros(self.n_arms)
+        self._waypoints = np.zeros((1, joint_limits.size))
+        self._gripper_plan = np.zeros((1, self.n_arms))
+        self._t = 0.0
+        self._tick = -1
+
+    @property
+    def n_arms(self) -> int:
+        return len(self.arm_names)
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return self.joint_limits.names
+
+    # ------------------------------------------------------------------ state
+
+    def reset(self, q: np.ndarray, gripper: np.ndarray | None = None) -> None:
+        """Restart the stream at rest at ``q`` (after a scene reset or a teleport) and hold ``q``."""
+        q = self._check_q(q)
+        self.stream_.reset(q)
+        self._synced = True
+        self._gripper = np.zeros(self.n_arms) if gripper is None else np.clip(np.asarray(gripper, float), 0, 1)
+        self._waypoints = q[None].copy()
+        self._gripper_plan = self._gripper[None].copy()
+        self._t = 0.0
+        self._tick = -1
+
+    def ee_poses(self, q: np.ndarray) -> np.ndarray:
+        """End-effector world poses ``(n_arms, 4, 4)`` at ``q``."""
+        return self.ik.ee_poses(self._check_q(q))
+
+    def _check_q(self, q: np.ndarray) -> np.ndarray:
+        try:
+            q = np.asarray(q, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            raise ActionShapeError(f"joint positions must be numbers, got {q!r}") from None
+        if q.shape != (self.joint_limits.size,):
+            raise ActionShapeError(
+                f"joint positions have {q.size} entries, expected {self.joint_limits.size} ({self.joint_names})"
+            )
+        if not np.all(np.isfinite(q)):
+            raise ActionShapeError(f"measured joint positions contain NaN or inf: {q}; check the robot state")
+        return clamp_joint_positions(q, self.joint_limits)[0]
+
+    def _parse_chunk(self, chunk: np.ndarray) -> np.ndarray:
+        try:
+            arr = np.asarray(chunk, dtype=float)
+        except (TypeError, ValueError):
+            raise ActionShapeError(f"an action chunk must be numeric, got {type(chunk).__name__}") from None
+        width = ARM_ACTION_DIM * self.n_arms
+        if arr.ndim == 1:
+            arr = arr[None]
+        if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] not in (width, ACTION_DIM):
+            raise ActionShapeError(
+                f"action chunk has shape {np.shape(chunk)}; expected (H, {ACTION_DIM}) or (H, {width}) "
+                f"with H >= 1 for {self.n_arms} arm(s)"
+            )
+        return arr[:, :width].reshape(arr.shape[0], self.n_arms, ARM_ACTION_DIM)
+
+    # ------------------------------------------------------------------ mapping
+
+    def map_chunk(self, q: np.ndarray, chunk: np.ndarray) -> JointTrajectory:
+        """IK for every tick of ``chunk`` from measured ``q``; loads the result into the stream."""
+        cfg = self.config
+        q0 = self._check_q(q)
+        actions = self._parse_chunk(chunk)
+        H = actions.shape[0]
+        events: list[SafetyEvent] = []
+        if not self._synced or np.max(np.abs(self.stream_.state.q - q0)) > cfg.resync_tolerance:
+            if self._synced:
+                events.append(
+                    SafetyEvent(0, None, "resync", "commanded and measured joints differ; stream restarted at q")
+                )
+            self.stream_.reset(q0)
+            self._synced = True
+
+        start = self.ik.ee_poses(q0)
+        targets = np.empty((H, self.n_arms, 4, 4))
+        grip = np.empty((H, self.n_arms))
+        rejected = np.zeros((H, self.n_arms), dtype=bool)
+        clipped = np.zeros((H, self.n_arms), dtype=bool)
+        prev_T = start.copy()
+        prev_g = self._gripper.copy()
+        for i in range(H):
+            for a, name in enumerate(self.arm_names):
+                T, g, evs = self._sanitise(i, name, actions[i, a], start[a], prev_T[a], prev_g[a])
+                events.extend(evs)
+                rejected[i, a] = any(e.kind == "rejected" for e in evs)
+                clipped[i, a] = any(e.kind == "clipped" for e in evs)
+                targets[i, a], grip[i, a] = T, g
+                prev_T[a], prev_g[a] = T, g
+
+        waypoints = np.empty((H, self.joint_limits.size))
+        reached = np.empty_like(targets)
+        sub_dt = cfg.control_dt / cfg.ik_iterations
+        q_k = q0.copy()
+        for i in range(H):
+            self.ik.set_targets(targets[i])
+            q_prev = q_k.copy()
+            for _ in range(cfg.ik_iterations):
+                try:
+                    q_k = self.ik.solve(q_k, sub_dt)
+                except IKError as exc:
+                    events.append(SafetyEvent(i, None, "solver", str(exc)))
+                    break
+            q_k, ev = self._keep_clearance(i, q_prev, q_k)
+            if ev:
+                events.append(ev)
+            waypoints[i] = q_k
+            reached[i] = self.ik.ee_poses(q_k)
+
+        pos_err = np.linalg.norm(reached[..., :3, 3] - targets[..., :3, 3], axis=-1)
+        rot_err = np.rad2deg(rotation_error(reached[..., :3, :3], targets[..., :3, :3]))
+        unreachable = (pos_err > cfg.position_tolerance) | (rot_err > cfg.orientation_tolerance_deg)
+        for a, name in enumerate(self.arm_names):
+            ticks = np.flatnonzero(unreachable[:, a])
+            if ticks.size:
+                events.append(
+                    SafetyEvent(
+                        int(ticks[0]), name, "unreachable",
+                        f"target not reached at {ticks.size}/{H} ticks (worst {1e3 * pos_err[ticks, a].max():.1f} mm, "
+                        f"{rot_err[ticks, a].max():.1f} deg) within the joint, velocity, workspace and clearance "
+                        "limits; executing the closest feasible motion",
+                    )
+                )
+
+        self._waypoints = waypoints
+        self._gripper_plan = grip
+        self._gripper = grip[-1].copy()
+        self._t = 0.0
+        self._tick = -1
+        return JointTrajectory(
+            joint_names=self.joint_names, arm_names=self.arm_names, control_dt=cfg.control_dt, start=q0,
+            waypoints=waypoints, gripper=grip, targets=targets, reached=reached,
+            rejected=rejected, clipped=clipped, unreachable=unreachable, events=tuple(events),
+        )
+
+    def _sanitise(
+        self, tick: int, arm: str, a: np.ndarray, start: np.ndarray, prev_T: np.ndarray, prev_g: float
+    ) -> tuple[np.ndarray, float, list[SafetyEvent]]:
+        """One arm's action -> (target pose, gripper command, events)."""
+        cfg = self.config
+        events: list[SafetyEvent] = []
+        if not np.all(np.isfinite(a)):
+            bad = np.flatnonzero(~np.isfinite(a)).tolist()
+            events.append(SafetyEvent(tick, arm, "rejected", f"non-finite values at action indices {bad}; holding the previous target"))
+            return prev_T, prev_g, events
+        r6 = a[3:9]
+        if rot6d_degeneracy(r6) < DEGENERATE_EPS:
+            events.append(
+                SafetyEvent(tick, arm, "rejected", "the 6D rotation is degenerate (zero or parallel columns); holding the previous target")
+            )
+            return prev_T, prev_g, events
+        d = a[0:3]
+        d_clamped = np.clip(d, -cfg.max_translation, cfg.max_translation)
+        if np.any(d_clamped != d):
+            events.append(
+                SafetyEvent(tick, arm, "clamped", f"translation {d.tolist()} m exceeds +-{cfg.max_translation} m per axis; clamped")
+            )
+        g = float(a[9])
+        g_clamped = min(max(g, 0.0), 1.0)
+        if g_clamped != g:
+            events.append(SafetyEvent(tick, arm, "clamped", f"gripper command {g} outside [0, 1]; clamped"))
+        T = np.eye(4)
+        T[:3, :3] = rot6d_to_matrix(r6) @ start[:3, :3]
+        p = start[:3, 3] + d_clamped
+        if not self.workspace.contains(p):
+            p_box = self.workspace.clip(p)
+            events.append(
+                SafetyEvent(
+                    tick, arm, "clipped",
+                    f"target {np.round(p, 4).tolist()} is outside the workspace box "
+                    f"[{self.workspace.lower.tolist()}, {self.workspace.upper.tolist()}]; moved to {np.round(p_box, 4).tolist()}",
+                )
+            )
+            p = p_box
+        T[:3, 3] = p
+        return T, g_clamped, events
+
+    def _keep_clearance(self, tick: int, q_prev: np.ndarray, q_new: np.ndarray) -> tuple[np.ndarray, SafetyEvent | None]:
+        """Shorten the step ``q_prev -> q_new`` until the arms keep their clearance (exact distances)."""
+        d_min = self.ik.min_clearance
+        if d_min is None or self.ik.collision_limit is None:
+            return q_new, None
+        distmax = d_min + 0.05
+        floor = min(d_min, self.ik.clearance(q_prev, distmax)) - 1e-4
+        if self.ik.clearance(q_new, distmax) >= floor:
+            return q_new, None
+        for alpha in (0.5, 0.25, 0.125, 0.0625):
+            q_try = q_prev + alpha * (q_new - q_prev)
+            if self.ik.clearance(q_try, distmax) >= floor:
+                break
+        else:
+            q_try = q_prev
+            alpha = 0.0
+        return q_try, SafetyEvent(
+            tick, None, "clearance", f"IK step would bring the arms closer than {d_min} m; shortened to {alpha:.3g} of it"
+        )
+
+    def solve_pose(
+        self, q: np.ndarray, targets: np.ndarray, max_ticks: int = 200
+    ) -> tuple[np.ndarray, bool]:
+        """Iterate the limited IK towards static world ``targets`` ``(n_arms, 4, 4)``.
+
+        Returns the final configuration and whether every end effector is within
+        the mapper's tolerances. Targets outside the workspace box are clipped first.
+        """
+        q_k = self._check_q(q)
+        targets = np.array(targets, dtype=float)
+        for T in targets:
+            T[:3, 3] = self.workspace.clip(T[:3, 3])
+        self.ik.set_targets(targets)
+        dt = self.config.control_dt / self.config.ik_iterations
+        for _ in range(max_ticks * self.config.ik_iterations):
+            q_next = self.ik.solve(q_k, dt)
+            q_next, _ = self._keep_clearance(0, q_k, q_next)
+            done = np.max(np.abs(q_next - q_k)) < 1e-7
+            q_k = q_next
+            if done:
+                break
+        reached = self.ik.ee_poses(q_k)
+        pos = np.linalg.norm(reached[:, :3, 3] - targets[:, :3, 3], axis=-1)
+        rot = np.rad2deg(rotation_error(reached[:, :3, :3], targets[:, :3, :3]))
+        ok = bool(np.all(pos <= self.config.position_tolerance) and np.all(rot <= self.config.orientation_tolerance_deg))
+        return q_k, ok
+
+    # ------------------------------------------------------------------ streaming
+
+    def step(self) -> JointCommand:
+        """Advance the jerk-limited stream by ``stream_dt`` (see module docstring)."""
+        H = self._waypoints.shape[0]
+        tick = min(int(self._t / self.config.control_dt + 1e-9), H - 1)
+        if tick != self._tick:
+            self.stream_.set_target(self._waypoints[tick])
+            self._tick = tick
+        state = self.stream_.step()
+        self._t += self.config.stream_dt
+        return JointCommand(self._t, tick, state.q, state.dq, state.ddq, self._gripper_plan[tick].copy())
+
+    def stream(self, duration: float | None = None) -> StreamedTrajectory:
+        """Step through ``duration`` seconds (default: the rest of the current chunk)."""
+        if duration is None:
+            duration = self._waypoints.shape[0] * self.config.control_dt - self._t
+        n = max(int(round(duration / self.config.stream_dt)), 0)
+        cmds = [self.step() for _ in range(n)]
+        nq = self.joint_limits.size
+        stack = lambda f, w: np.array([getattr(c, f) for c in cmds]).reshape(n, w)  # noqa: E731
+        return StreamedTrajectory(
+            dt=self.config.stream_dt, t=np.array([c.t for c in cmds]), q=stack("q", nq), dq=stack("dq", nq),
+            ddq=stack("ddq", nq), gripper=stack("gripper", self.n_arms),
+        )
+
+
+
+
+def encode_action(start: np.ndarray, target: np.ndarray, gripper: np.ndarray | Sequence[float]) -> np.ndarray:
+    r"""The canonical action ``(10 * n_arms,)`` that asks for world poses ``target`` from ``start``.
+
+    Inverse of the mapper's decoding: :math:`d = p^* - p_0`,
+    :math:`R_\Delta = R^* R_0^\top`, stored as its 6D rotation; scripted experts
+    use it to act through the same interface as the policy. ``start`` and
+    ``target`` are ``(n_arms, 4, 4)``; ``gripper`` is ``(n_arms,)`` in [0, 1].
+    """
+    from cortex_sdk.control.rotations import matrix_to_rot6d
+
+    start = np.asarray(start, dtype=float).reshape(-1, 4, 4)
+    target = np.asarray(target, dtype=float).reshape(-1, 4, 4)
+    g = np.asarray(gripper, dtype=float).reshape(-1)
+    if start.shape != target.shape or g.shape != (start.shape[0],):
+        raise ActionShapeError(
+            f"encode_action needs matching (n_arms, 4, 4) poses and (n_arms,) gripper commands, "
+            f"got {start.shape}, {target.shape}, {g.shape}"
+        )
+    d = target[:, :3, 3] - start[:, :3, 3]
+    R_delta = target[:, :3, :3] @ np.swapaxes(start[:, :3, :3], -1, -2)
+    return np.concatenate((d, matrix_to_rot6d(R_delta), g[:, None]), axis=1).reshape(-1)
+
+
+__all__ = [
+    "MapperConfig",
+    "SafetyEvent",
+    "JointTrajectory",
+    "JointCommand",
+    "StreamedTrajectory",
+    "IKActionMapper",
+    "encode_action",
+]

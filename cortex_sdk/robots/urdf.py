@@ -1,0 +1,310 @@
+"""URDF sources, resolved offline, and their assembly into one robot.
+
+Every robot model in the SDK starts as URDF text built here, and both the
+Pinocchio model (kinematics) and the MuJoCo model (physics, IK) are built
+from that same text, so the two agree by construction.
+
+Assembly (:func:`assemble_urdf`) takes one or more :class:`URDFPart` and:
+
+1. reads each URDF from the installed ``example-robot-data`` share folder
+   (never the network);
+2. prefixes every link, joint and material name of a part (``left_``), so two
+   copies of one arm can live in one model (Pinocchio's ``appendModel``
+   refuses duplicate names; one prefixed tree needs no appending);
+3. locks joints (``type="fixed"`` at zero: legs of a humanoid on a fixed base),
+   drops links (and what hangs below them), and adds fixed frames (gripper
+   mount, tool centre point);
+4. mounts each part's root link on a shared ``world`` link at its base pose,
+   so the world frame of the assembled robot is the embodiment's world frame;
+5. rewrites ``package://`` mesh paths to absolute paths, mapping ``.dae``
+   visuals to the ``.stl`` collision meshes MuJoCo can read.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import xml.etree.ElementTree as ET
+from collections.abc import Sequence
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+
+from cortex_sdk.errors import URDFError
+
+WORLD_LINK = "world"
+
+
+@cache
+def share_dir() -> Path:
+    """The ``share`` folder that ``package://example-robot-data/...`` paths resolve against."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("cmeel")
+    candidates: list[Path] = []
+    if spec is not None and spec.submodule_search_locations:
+        for loc in spec.submodule_search_locations:
+            candidates.append(Path(loc).parent / "cmeel.prefix" / "share")
+    import sysconfig
+
+    candidates.append(Path(sysconfig.get_paths()["purelib"]) / "cmeel.prefix" / "share")
+    for cand in candidates:
+        if (cand / "example-robot-data" / "robots").is_dir():
+            return cand
+    raise URDFError(
+        "the example-robot-data share folder was not found (looked in "
+        f"{', '.join(str(c) for c in candidates)}); install it with `pip install example-robot-data`"
+    )
+
+
+def robots_dir() -> Path:
+    """``.../share/example-robot-data/robots``: one ``<robot>_description`` folder per robot."""
+    return share_dir() / "example-robot-data" / "robots"
+
+
+def find_urdf(relative: str) -> Path:
+    """The installed URDF at ``relative`` (e.g. ``ur_description/urdf/ur5_robot.urdf``)."""
+    path = Path(relative)
+    if not path.is_absolute():
+        path = robots_dir() / relative
+    if not path.is_file():
+        folder = path.parent
+        near = sorted(p.name for p in folder.glob("*.urdf")) if folder.is_dir() else []
+        raise URDFError(
+            f"URDF {path} does not exist; "
+            + (f"{folder} holds {near}" if near else "check the path inside example-robot-data/robots")
+        )
+    return path
+
+
+def resolve_mesh(filename: str, urdf_path: Path) -> Path | None:
+    """Absolute path of a URDF mesh reference; ``.dae`` maps to its ``.stl`` collision mesh.
+
+    Returns None when the mesh (or its ``.stl`` stand-in) does not exist.
+    """
+    if filename.startswith("package://"):
+        path = share_dir() / filename[len("package://") :]
+    elif filename.startswith("file://"):
+        path = Path(filename[len("file://") :])
+    else:
+        path = Path(filename)
+        if not path.is_absolute():
+            path = urdf_path.parent / path
+    if path.suffix.lower() == ".dae":
+        candidates = [
+            Path(str(path.parent).replace("/visual", "/collision")) / (path.stem + ".stl"),
+            path.with_suffix(".stl"),
+            path.with_suffix(".STL"),
+        ]
+        path = next((c for c in candidates if c.is_file()), candidates[0])
+    return path if path.is_file() else None
+
+
+@dataclasses.dataclass(frozen=True)
+class FixedFrame:
+    """A massless fixed link attached to link ``parent`` at ``xyz``/``rpy`` (URDF convention).
+
+    ``parent`` is a name of the part (prefixed on assembly); ``name`` is used
+    as given, so frames like ``left_tcp`` read the same in every embodiment.
+    """
+
+    name: str
+    parent: str
+    xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class URDFPart:
+    """One URDF tree placed in the assembled robot.
+
+    Names in ``locked_joints``, ``dropped_links`` and ``frames`` are the
+    part's own (unprefixed) names; ``frames`` may hang from any of its links.
+    """
+
+    urdf: str
+    """Path relative to ``example-robot-data/robots`` (or absolute)."""
+    prefix: str = ""
+    base_xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    base_rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    locked_joints: tuple[str, ...] = ()
+    dropped_links: tuple[str, ...] = ()
+    frames: tuple[FixedFrame, ...] = ()
+
+
+def _fmt(values: Sequence[float]) -> str:
+    return " ".join(repr(float(v)) for v in values)
+
+
+def _part_tree(part: URDFPart) -> tuple[list[ET.Element], str]:
+    """The part's elements, renamed and edited, plus the name of its root link."""
+    path = find_urdf(part.urdf)
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as exc:
+        raise URDFError(f"URDF {path} is not well-formed XML ({exc}); fix or replace the file") from None
+    if root.tag != "robot":
+        raise URDFError(f"URDF {path} has root <{root.tag}>, expected <robot>")
+    p = part.prefix
+    links = {el.get("name"): el for el in root.findall("link")}
+    joints = {el.get("name"): el for el in root.findall("joint")}
+    for name in part.locked_joints:
+        if name not in joints:
+            raise URDFError(f"locked joint {name!r} is not in {path}; its joints are {sorted(joints)}")
+    for name in part.dropped_links:
+        if name not in links:
+            raise URDFError(f"dropped link {name!r} is not in {path}")
+
+    # Drop links and everything below them.
+    children: dict[str, list[ET.Element]] = {}
+    for j in joints.values():
+        children.setdefault(j.find("parent").get("link"), []).append(j)
+    doomed_links: set[str] = set()
+    doomed_joints: set[str] = set()
+    stack = list(part.dropped_links)
+    while stack:
+        link = stack.pop()
+        doomed_links.add(link)
+        for j in children.get(link, []):
+            doomed_joints.add(j.get("name"))
+            stack.append(j.find("child").get("link"))
+    for j in joints.values():
+        if j.find("child").get("link") in doomed_links:
+            doomed_joints.add(j.get("name"))
+
+    # A part's own "world" link would clash with the shared one; it becomes an ordinary link.
+    def rename(link: str) -> str:
+        return p + (f"{root.get('name', 'robot')}_world" if link == WORLD_LINK else link)
+
+    elements: list[ET.Element] = []
+    for el in root:
+        if el.tag == "link" and el.get("name") in doomed_links:
+            continue
+        if el.tag == "joint" and el.get("name") in doomed_joints:
+            continue
+        if el.tag not in ("link", "joint", "material"):
+            continue  # transmissions, gazebo and mujoco blocks are not ours to keep
+        el = copy.deepcopy(el)
+        el.set("name", rename(el.get("name")) if el.tag == "link" else p + el.get("name"))
+        if el.tag == "joint":
+            if el.get("name")[len(p) :] in part.locked_joints:
+                el.set("type", "fixed")
+                for tag in ("axis", "limit", "dynamics", "mimic", "safety_controller", "calibration"):
+                    for sub in el.findall(tag):
+                        el.remove(sub)
+            for tag in ("parent", "child"):
+                el.find(tag).set("link", rename(el.find(tag).get("link")))
+            for mimic in el.findall("mimic"):
+                mimic.set("joint", p + mimic.get("joint"))
+        if el.tag == "link":
+            for geom_parent in list(el.findall("visual")) + list(el.findall("collision")):
+                mesh = geom_parent.find("geometry/mesh")
+                if mesh is None:
+                    continue
+                resolved = resolve_mesh(mesh.get("filename", ""), path)
+                if resolved is None:
+                    el.remove(geom_parent)  # a missing visual must not break the model
+                    continue
+                mesh.set("filename", str(resolved))
+            for mat in el.iter("material"):
+                if mat.get("name"):
+                    mat.set("name", p + mat.get("name"))
+        elements.append(el)
+
+    kept_links = [n for n in links if n not in doomed_links]
+    child_links = {j.find("child").get("link") for n, j in joints.items() if n not in doomed_joints}
+    roots = [n for n in kept_links if n not in child_links]
+    if len(roots) != 1:
+        raise URDFError(f"URDF {path} has {len(roots)} root links {roots}; a robot needs exactly one")
+    all_links = set(kept_links)
+    for frame in part.frames:
+        if frame.parent not in all_links:
+            raise URDFError(
+                f"frame {frame.name!r} hangs from link {frame.parent!r}, which is not in {path} (after drops)"
+            )
+        all_links.add(frame.name)
+        parent = frame.parent if frame.parent in {f.name for f in part.frames} else rename(frame.parent)
+        link = ET.Element("link", name=frame.name)
+        joint = ET.Element("joint", name=f"{frame.name}_fixed_joint", type="fixed")
+        ET.SubElement(joint, "origin", xyz=_fmt(frame.xyz), rpy=_fmt(frame.rpy))
+        ET.SubElement(joint, "parent", link=parent)
+        ET.SubElement(joint, "child", link=frame.name)
+        elements += [link, joint]
+    return elements, rename(roots[0])
+
+
+def assemble_urdf(parts: Sequence[URDFPart], name: str = "robot") -> str:
+    """URDF text of all ``parts`` mounted on one ``world`` link (see module docstring)."""
+    if not parts:
+        raise URDFError("assemble_urdf needs at least one URDFPart")
+    prefixes = [p.prefix for p in parts]
+    if len(set(prefixes)) != len(prefixes):
+        raise URDFError(f"parts share a prefix {prefixes}; give each part its own prefix (left_, right_)")
+    robot = ET.Element("robot", name=name)
+    ET.SubElement(robot, "link", name=WORLD_LINK)
+    seen: set[str] = {WORLD_LINK}
+    for part in parts:
+        elements, root_link = _part_tree(part)
+        for el in elements:
+            key = f"{el.tag}:{el.get('name')}"
+            if key in seen:
+                raise URDFError(f"{el.tag} {el.get('name')!r} appears twice in the assembled robot; use prefixes")
+            seen.add(key)
+            robot.append(el)
+        mount = ET.SubElement(robot, "joint", name=f"{part.prefix}mount_joint", type="fixed")
+        ET.SubElement(mount, "origin", xyz=_fmt(part.base_xyz), rpy=_fmt(part.base_rpy))
+        ET.SubElement(mount, "parent", link=WORLD_LINK)
+        ET.SubElement(mount, "child", link=root_link)
+    return ET.tostring(robot, encoding="unicode")
+
+
+def load_pinocchio(urdf_text: str) -> "pin.Model":  # noqa: F821
+    """Pinocchio model of assembled URDF text, validated: only 1-DoF joints with finite limits.
+
+    The configuration is then ``model.names[1:]`` in order, ``nq == nv``.
+    """
+    import pinocchio as pin
+
+    try:
+        model = pin.buildModelFromXML(urdf_text)
+    except (RuntimeError, ValueError) as exc:
+        raise URDFError(f"Pinocchio could not build the robot from its URDF ({exc})") from None
+    if model.nq != model.nv or model.nq != model.njoints - 1:
+        kinds = [model.joints[i].shortname() for i in range(1, model.njoints)]
+        raise URDFError(
+            f"the robot has joints that are not 1-DoF revolute/prismatic ({kinds}); "
+            "lock or replace continuous and floating joints"
+        )
+    lo, hi = model.lowerPositionLimit, model.upperPositionLimit
+    bad = [model.names[i + 1] for i in range(model.nq) if not (np.isfinite(lo[i]) and np.isfinite(hi[i]) and lo[i] < hi[i])]
+    if bad:
+        raise URDFError(f"joints {bad} have no finite position limits in the URDF; give them <limit lower upper>")
+    return model
+
+
+def urdf_joint_limits(urdf_text: str) -> dict[str, dict[str, float]]:
+    """``{joint: {lower, upper, velocity, effort}}`` for the movable joints of URDF text."""
+    root = ET.fromstring(urdf_text)
+    out: dict[str, dict[str, float]] = {}
+    for joint in root.findall("joint"):
+        if joint.get("type") in ("fixed", "floating", "planar"):
+            continue
+        lim = joint.find("limit")
+        values = {k: float(lim.get(k)) for k in ("lower", "upper", "velocity", "effort") if lim is not None and lim.get(k)}
+        out[joint.get("name")] = values
+    return out
+
+
+__all__ = [
+    "WORLD_LINK",
+    "FixedFrame",
+    "URDFPart",
+    "share_dir",
+    "robots_dir",
+    "find_urdf",
+    "resolve_mesh",
+    "assemble_urdf",
+    "load_pinocchio",
+    "urdf_joint_limits",
+]

@@ -1,0 +1,73 @@
+"""The Unitree G1 (example-robot-data ``g1_29dof_rev_1_0.urdf``), fixed base, at a table.
+
+* Fixed base: the pelvis is bolted at ``(-0.2, 0, 0.05)`` in the world frame
+  (table top at z = 0); the 12 leg joints are locked straight.
+* Manipulation joints: waist (yaw, roll, pitch) and both 7-DoF arms, 17 in all;
+  the IK uses the waist to extend reach.
+* Grippers: the G1's rubber hands are removed and the Cortex parallel-jaw gripper
+  is mounted on each wrist (one command per arm, like the UR embodiments), tilted
+  45 degrees down from the forearm so top-down grasps sit mid-range of the wrist.
+  (The ``with_hand`` URDF's 7-DoF Dex3 hands are not used.)
+* Velocities: the URDF lists motor no-load speeds (20-37 rad/s); the arm is
+  limited to 3 rad/s for tabletop work.
+"""
+
+from __future__ import annotations
+
+from cortex_sdk.robots import ArmConfig, PartConfig, URDFEmbodiment, URDFEmbodimentConfig
+
+G1_URDF = "g1_description/urdf/g1_29dof_rev_1_0.urdf"
+LEG_JOINTS = tuple(
+    f"{side}_{j}_joint"
+    for side in ("left", "right")
+    for j in ("hip_pitch", "hip_roll", "hip_yaw", "knee", "ankle_pitch", "ankle_roll")
+)
+
+
+def arm_joints(side: str) -> tuple[str, ...]:
+    return tuple(
+        f"{side}_{j}_joint"
+        for j in ("shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow", "wrist_roll", "wrist_pitch", "wrist_yaw")
+    )
+
+
+# Home: hands 0.2 m in front, 0.15 m to each side, 0.12 m above the table, grippers pointing down.
+_HOME_ARM = {"left": (-1.08, 0.19, 0.2, 0.56, -0.11, 1.17, 0.05), "right": (-1.08, -0.19, -0.2, 0.56, 0.11, 1.17, -0.05)}
+
+
+class Humanoid(URDFEmbodiment):
+    """Unitree G1, fixed base, both arms and waist, parallel-jaw grippers on the wrists."""
+
+    name = "humanoid"
+    summary = "Unitree G1 on a fixed base: waist + two 7-DoF arms with parallel-jaw grippers"
+
+    @classmethod
+    def default_config(cls) -> URDFEmbodimentConfig:
+        home = {"waist_pitch_joint": 0.11}
+        for side, values in _HOME_ARM.items():
+            home |= dict(zip(arm_joints(side), values))
+        arms = tuple(
+            ArmConfig(
+                name=side, base_link="torso_link", flange_link=f"{side}_wrist_yaw_link", joints=arm_joints(side),
+                mount_xyz=(0.05, 0.0, 0.0), mount_rpy=(0.0, 2.37, 0.0),
+                collision_links=tuple(f"{side}_{l}_link" for l in ("elbow", "wrist_roll", "wrist_pitch", "wrist_yaw")),
+            )
+            for side in ("left", "right")
+        )
+        return URDFEmbodimentConfig(
+            parts=(
+                PartConfig(
+                    urdf=G1_URDF, base_xyz=(-0.2, 0.0, 0.05), locked_joints=LEG_JOINTS,
+                    dropped_links=("left_rubber_hand", "right_rubber_hand"),
+                ),
+            ),
+            arms=arms,
+            home=home,
+            workspace_lower=(0.05, -0.35, 0.015),
+            workspace_upper=(0.30, 0.35, 0.25),
+            min_arm_clearance=0.04,
+            max_velocity=3.0,
+        )
+
+
+__all__ = ["Humanoid", "G1_URDF", "LEG_JOINTS", "arm_joints"]
