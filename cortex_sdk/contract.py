@@ -211,10 +211,23 @@ class ArmSpec:
 class ActionMapper(Protocol):
     """Turns a chunk of canonical actions into a limit-respecting joint trajectory.
 
-    Implemented once in :mod:`cortex_sdk.control`; embodiments configure it.
+    Implemented once in :mod:`cortex_sdk.control.mapper`
+    (:class:`~cortex_sdk.control.mapper.IKActionMapper`, whose module
+    docstring is the reference); embodiments configure it. Per chunk,
+    ``map_chunk(q, chunk)`` runs the IK QP and returns a ``JointTrajectory``
+    (waypoints, gripper commands, flags, safety events); per stream period
+    ``step()`` returns the next jerk-limited ``JointCommand`` for the
+    actuators; ``reset(q)`` restarts the stream at rest; ``ee_poses(q)``
+    gives the end-effector world poses ``(n_arms, 4, 4)``.
     """
 
     def map_chunk(self, q: np.ndarray, chunk: np.ndarray) -> Any: ...
+
+    def step(self) -> Any: ...
+
+    def reset(self, q: np.ndarray, gripper: np.ndarray | None = None) -> None: ...
+
+    def ee_poses(self, q: np.ndarray) -> np.ndarray: ...
 
 
 class Embodiment(abc.ABC):
@@ -257,8 +270,12 @@ class Embodiment(abc.ABC):
         """A fresh MjSpec of the robot: actuators, grippers, wrist cameras, F/T and touch sensors."""
 
     @abc.abstractmethod
-    def action_mapper(self) -> ActionMapper:
-        """A fresh action mapper (IK QP + jerk-limited streaming) for this robot."""
+    def action_mapper(self, config: Any = None) -> ActionMapper:
+        """A fresh action mapper (IK QP + jerk-limited streaming) for this robot.
+
+        ``config`` (a :class:`cortex_sdk.control.mapper.MapperConfig`) overrides
+        the embodiment's own rates and IK settings; None keeps them.
+        """
 
     @property
     def joint_names(self) -> tuple[str, ...]:

@@ -358,7 +358,9 @@ class URDFEmbodiment(Embodiment):
         enable_gravity_compensation(spec)
         return spec
 
-    def action_mapper(self) -> IKActionMapper:
+    def action_mapper(self, config: MapperConfig | None = None) -> IKActionMapper:
+        """A fresh :class:`IKActionMapper`; ``config`` replaces ``self.config.mapper`` when given."""
+        mapper_config = config if config is not None else self.config.mapper
         lim = self.limits
         ik = DifferentialIK(
             self._kinematic_model,
@@ -368,9 +370,9 @@ class URDFEmbodiment(Embodiment):
             workspace=lim.workspace,
             collision_groups=self.collision_groups(),
             min_clearance=lim.min_arm_clearance,
-            config=self.config.mapper.ik,
+            config=mapper_config.ik,
         )
-        return IKActionMapper(ik, [a.name for a in self.arms], lim.joints, lim.workspace, self.config.mapper)
+        return IKActionMapper(ik, [a.name for a in self.arms], lim.joints, lim.workspace, mapper_config)
 
 
 __all__ = ["PartConfig", "ArmConfig", "ServoConfig", "URDFEmbodimentConfig", "URDFEmbodiment"]
