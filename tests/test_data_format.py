@@ -197,3 +197,19 @@ def test_bad_frames_and_specs_fail_clearly(tmp_path):
     w.end_episode(Outcome(True, 1.0))
     with pytest.raises(DatasetError, match="differs"):
         DatasetWriter(tmp_path / "ds", small_spec(state_names=["x"]))
+
+
+def test_two_writers_stage_into_one_dataset(tmp_path):
+    """Parallel collection workers: separate writer ids, one finalize publishes all of them."""
+    root = tmp_path / "ds"
+    a = DatasetWriter(root, small_spec(), writer_id="worker-a")
+    b = DatasetWriter(root, small_spec(), writer_id="worker-b")
+    record_episodes(root, [6], writer=a, finalize=False)
+    record_episodes(root, [9], writer=b, finalize=False, first_episode=1)
+    record_episodes(root, [7], writer=a, finalize=False, first_episode=2)
+    b.finalize()
+    r = open_dataset(root)
+    assert [e["length"] for e in r.episodes] == [6, 9, 7]  # in commit order
+    assert [e["cortex/uid"].split("/")[0] for e in r.episodes] == ["worker-a", "worker-b", "worker-a"]
+    a.finalize()
+    assert open_dataset(root).num_frames == 22

@@ -32,7 +32,6 @@ from __future__ import annotations
 import dataclasses
 import fcntl
 import io
-import json
 import os
 import shutil
 import socket
@@ -512,7 +511,9 @@ def repair(root: str | Path) -> dict[str, Any]:
     """Recover a dataset after a crash: drop episodes whose writer died mid-episode, then finalize.
 
     Only ``.partial`` folders of writers that no longer run are removed, so
-    calling this while other workers record is safe.
+    calling this while other workers record is safe. (A writer id not made by
+    the default ``host-pid-random`` scheme cannot be checked and counts as
+    stopped.)
     """
     root = Path(root)
     staging = root / fmt.STAGING_DIR
