@@ -43,7 +43,6 @@ def _run(args: argparse.Namespace) -> int:
 
         args.video.parent.mkdir(parents=True, exist_ok=True)
         writer = VideoEncoder(args.video, fps=round(sim.config.control_hz), height=240, width=320)
-        writer.add(sim.render(SCENE_CAMERA, 320, 240))
 
         def on_step(_obs, _record):
             writer.add(sim.render(SCENE_CAMERA, 320, 240))

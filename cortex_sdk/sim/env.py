@@ -24,8 +24,8 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from cortex_sdk.contract import ARM_ACTION_DIM, Embodiment, Intervention, InterventionCause, Task
-from cortex_sdk.control.mapper import JointTrajectory, MapperConfig
+from cortex_sdk.contract import ActionMapper, Embodiment, Intervention, InterventionCause, Task
+from cortex_sdk.control.mapper import IKActionMapper, JointTrajectory
 from cortex_sdk.control.rotations import matrix_to_quat, matrix_to_rot6d
 from cortex_sdk.errors import SimulationError
 from cortex_sdk.sim.interventions import DeadlockDetector, InterventionConfig, collision_reason
@@ -114,9 +114,7 @@ class Simulation:
         self.index = SceneIndex.build(self.model, embodiment)
         self.n_arms = len(embodiment.arms)
         self.monitor = ContactMonitor(self.model, self.index, self.n_arms)
-        self.mapper = embodiment.action_mapper(
-            MapperConfig(control_dt=self.config.control_dt, stream_dt=self.config.timestep)
-        )
+        self.mapper = _mapper_at_rates(embodiment.action_mapper(), self.config)
         self._joint_act = np.array([self._actuator(name) for name in embodiment.joint_names])
         self._gripper_act = np.array(
             [self._actuator(a.gripper.actuator) if a.gripper else -1 for a in embodiment.arms]
@@ -329,6 +327,16 @@ class Simulation:
         for renderer in self._renderers.values():
             renderer.close()
         self._renderers.clear()
+
+
+def _mapper_at_rates(mapper: ActionMapper, config: SimConfig) -> ActionMapper:
+    """The embodiment's mapper, streaming once per physics step of this simulation."""
+    if not isinstance(mapper, IKActionMapper):
+        return mapper
+    rates = dataclasses.replace(mapper.config, control_dt=config.control_dt, stream_dt=config.timestep)
+    if rates == mapper.config:
+        return mapper
+    return IKActionMapper(mapper.ik, mapper.arm_names, mapper.joint_limits, mapper.workspace, rates)
 
 
 @dataclasses.dataclass

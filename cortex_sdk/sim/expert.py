@@ -177,12 +177,14 @@ def pick_place_moves(
     place_position: np.ndarray,
     clearance_z: float,
     perturbation: Perturbation | None = None,
-    home_positions: list[np.ndarray] | None = None,
+    pregrasp: float = 0.0,
 ) -> Generator[Move, Observation, None]:
     """Moves for one arm to pick at ``grasp_position`` (TCP point) and release at ``place_position``.
 
-    The other arms hold still. ``clearance_z`` is the travel height. Yields
-    the eight stages: above item, descend, close, lift, above target,
+    The other arms hold still. ``clearance_z`` is the travel height;
+    ``pregrasp`` is the gripper command while approaching (a partly closed
+    hand clears neighbours and bin walls: see :func:`pregrasp_command`).
+    Yields the eight stages: above item, descend, close, lift, above target,
     descend, open, retreat.
     """
     p = perturbation or Perturbation()
@@ -206,8 +208,8 @@ def pick_place_moves(
     target = np.asarray(p.place_override if p.place_override is not None else place_position, dtype=float)
     above_target = target.copy()
     above_target[2] = clearance_z
-    yield move(above, 0.0, speed=0.4, label="approach")
-    yield move(grasp, 0.0, speed=0.15, tol=0.005, label="descend")
+    yield move(above, pregrasp, speed=0.4, label="approach")
+    yield move(grasp, pregrasp, speed=0.15, tol=0.005, label="descend")
     yield move(grasp, 1.0, speed=0.05, dwell=0.5, tol=0.02, label="close")
     yield move(above, 1.0, speed=0.25, tol=0.015, label="lift")
     if p.release_early:
@@ -218,3 +220,41 @@ def pick_place_moves(
     yield move(target, 1.0, speed=0.15, tol=0.01, label="lower")
     yield move(target, 0.0, speed=0.05, dwell=0.4, tol=0.03, label="release")
     yield move(above_target, 0.0, speed=0.3, tol=0.02, label="retreat")
+
+
+def pregrasp_command(item_width: float, stroke: float, margin: float = 0.025) -> float:
+    """Gripper command (0 open .. 1 closed) that opens the jaws to ``item_width + margin``."""
+    return float(np.clip(1.0 - (item_width + margin) / stroke, 0.0, 1.0))
+
+
+PICK_PLACE_FAILURES = ("grasp_offset", "rushed_approach", "early_release", "collision_path", "wrong_bin")
+"""Failure modes every pick-and-place style task can inject through :func:`pick_place_perturbation`."""
+
+
+def pick_place_perturbation(failure: str, rng: np.random.Generator, wrong_place: np.ndarray) -> Perturbation:
+    """The :class:`Perturbation` for one of :data:`PICK_PLACE_FAILURES`.
+
+    ``grasp_offset``: 2.5 to 4 cm off along the gripper's open axis and 2 cm
+    high (the item slips or is pushed); ``rushed_approach``: 3x speed with
+    loose tolerances; ``early_release``: opens mid-transport;
+    ``collision_path``: drives 6 cm below the grasp point into the bin floor;
+    ``wrong_bin``: releases at ``wrong_place``.
+    """
+    if failure == "grasp_offset":
+        return Perturbation(grasp_offset=(float(rng.choice([-1, 1]) * rng.uniform(0.025, 0.04)), 0.0, 0.02))
+    if failure == "rushed_approach":
+        return Perturbation(speed_scale=3.0)
+    if failure == "early_release":
+        return Perturbation(release_early=True)
+    if failure == "collision_path":
+        return Perturbation(press_into_table=0.06)
+    if failure == "wrong_bin":
+        return Perturbation(place_override=np.asarray(wrong_place, dtype=float))
+    raise ValueError(f"unknown failure mode {failure!r}; choose from {PICK_PLACE_FAILURES}")
+
+
+def object_yaw(scene, name: str) -> float:
+    """Yaw of body ``name`` about world z, folded to [-pi/2, pi/2) (boxes and cylinders repeat every half turn)."""
+    R = scene.data.body(name).xmat.reshape(3, 3)
+    yaw = float(np.arctan2(R[1, 0], R[0, 0]))
+    return (yaw + np.pi / 2) % np.pi - np.pi / 2

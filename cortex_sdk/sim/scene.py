@@ -125,7 +125,8 @@ class SceneIndex:
     """Geom and body classes of a compiled scene.
 
     ``arm_of_geom[g]`` is the arm index of a robot geom and -1 otherwise;
-    ``gripper_geom`` marks geoms at or below an arm's end-effector body;
+    ``gripper_geom`` marks geoms the arm's last joint carries beyond its own link
+    (flange, gripper, fingers);
     ``finger_of_geom`` is, for a geom moved by a gripper (finger) joint, the body
     id of that finger's root, and -1 otherwise;
     ``object_body`` lists bodies with a free joint (the task's movable items).
@@ -156,13 +157,20 @@ class SceneIndex:
             robot_qpos.append(model.jnt_qposadr[jid])
             robot_qvel.append(model.jnt_dofadr[jid])
         arm_joint = {name: i for i, arm in enumerate(embodiment.arms) for name in arm.joints}
-        ee_bodies = {_body_of_frame(model, arm.ee_frame, embodiment.name) for arm in embodiment.arms}
+        for arm in embodiment.arms:
+            _body_of_frame(model, arm.ee_frame, embodiment.name)  # fail early on a missing frame
+        # The gripper is everything the arm's last joint carries beyond its own link (flange,
+        # mount, housing, fingers, TCP): contact there is handling, contact elsewhere is a collision.
+        wrist_bodies = {
+            int(model.jnt_bodyid[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, arm.joints[-1])])
+            for arm in embodiment.arms
+        }
         finger_root = np.full(model.nbody, -1)
         # Bodies come in tree order (parents first): inherit arm, gripper and finger membership.
         for b in range(1, model.nbody):
             parent = model.body_parentid[b]
             arm_of_body[b] = arm_of_body[parent]
-            gripper_body[b] = gripper_body[parent] or b in ee_bodies
+            gripper_body[b] = gripper_body[parent] or parent in wrist_bodies
             finger_root[b] = finger_root[parent]
             for j in range(model.body_jntadr[b], model.body_jntadr[b] + model.body_jntnum[b]):
                 name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j)

@@ -22,7 +22,14 @@ import numpy as np
 
 from cortex_sdk.contract import Outcome, Subtask, Task, Thresholds
 from cortex_sdk.control.rotations import axis_angle_to_matrix, matrix_to_quat
-from cortex_sdk.sim.expert import Perturbation, WaypointExpert, pick_place_moves
+from cortex_sdk.sim.expert import (
+    PICK_PLACE_FAILURES,
+    WaypointExpert,
+    object_yaw,
+    pick_place_moves,
+    pick_place_perturbation,
+    pregrasp_command,
+)
 from cortex_sdk.sim.objects import ItemSpec, add_bin, add_item, set_free_pose
 
 ITEM = ItemSpec(name="item", shape="box", size=(0.025, 0.02, 0.03), mass=0.12, rgba=(0.85, 0.25, 0.2, 1.0))
@@ -50,7 +57,7 @@ class PickPlace(Task):
         eps={"grasp": 0.02, "transport": 0.01, "place": 0.02},
         risk_weight=1.0, completion_weight=0.5, k=2, wm_horizon=5, time_limit_s=40.0, deadlock_s=10.0,
     )
-    failure_modes = ("grasp_offset", "rushed_approach", "early_release", "collision_path", "wrong_bin")
+    failure_modes = PICK_PLACE_FAILURES
 
     # ------------------------------------------------------------------ scene
 
@@ -137,38 +144,19 @@ class PickPlace(Task):
         def plan():
             while True:
                 p = self._item(scene)
-                yaw = _item_yaw(scene)
+                yaw = object_yaw(scene, ITEM.name)
                 ee = scene.ee_poses()[:, :3, 3]
                 arm = int(np.argmin(np.linalg.norm(ee[:, :2] - p[:2], axis=1)))
                 place = self.target.center + [0, 0, ITEM.half_height + 0.015]
-                perturb = _perturbation(failure, rng, self.source.center + [0, 0, ITEM.half_height + 0.015])
+                perturb = (pick_place_perturbation(failure, rng, self.source.center + [0, 0, ITEM.half_height + 0.015])
+                           if failure else None)
                 grasp = p.copy()
                 grasp[2] = max(p[2], self.source.center[2] + ITEM.half_height)
-                yield from pick_place_moves(arm, n_arms, grasp, yaw, place, CLEARANCE_Z + self.table.top_z, perturb)
+                gripper = scene.embodiment.arms[arm].gripper
+                pre = pregrasp_command(ITEM.grasp_width, gripper.stroke) if gripper else 0.0
+                yield from pick_place_moves(arm, n_arms, grasp, yaw, place, CLEARANCE_Z + self.table.top_z,
+                                            perturb, pregrasp=pre)
                 if self.target.contains(self._item(scene), margin=0.005):
                     return
 
         return WaypointExpert(plan, n_arms=n_arms, control_dt=scene.config.control_dt)
-
-
-def _item_yaw(scene) -> float:
-    """Yaw of the item about z, folded to (-pi/2, pi/2] (a box is symmetric under half turns)."""
-    R = scene.data.body(ITEM.name).xmat.reshape(3, 3)
-    yaw = float(np.arctan2(R[1, 0], R[0, 0]))
-    return (yaw + np.pi / 2) % np.pi - np.pi / 2
-
-
-def _perturbation(failure: str | None, rng: np.random.Generator, wrong_place: np.ndarray) -> Perturbation | None:
-    if failure is None:
-        return None
-    if failure == "grasp_offset":
-        return Perturbation(grasp_offset=(float(rng.choice([-1, 1]) * rng.uniform(0.025, 0.04)), 0.0, 0.02))
-    if failure == "rushed_approach":
-        return Perturbation(speed_scale=3.0)
-    if failure == "early_release":
-        return Perturbation(release_early=True)
-    if failure == "collision_path":
-        return Perturbation(press_into_table=0.06)
-    if failure == "wrong_bin":
-        return Perturbation(place_override=wrong_place)
-    raise ValueError(failure)
