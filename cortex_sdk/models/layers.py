@@ -34,9 +34,9 @@ def mlp(in_dim: int, hidden_dim: int, out_dim: int, layers: int) -> nn.Sequentia
 class PerEmbodimentLinear(nn.Module):
     """One affine map per embodiment, ``y_b = W[e_b] x_b + c[e_b]``, gathered per sample.
 
-    The weights of all embodiments live in one ``(E, in, out)`` tensor, so a
-    batch mixing embodiments is still one batched matmul, and checkpoints keep
-    a fixed shape for a fixed embodiment list.
+    The weights of all embodiments live in one ``(E, in, out)`` tensor (a
+    fixed checkpoint shape for a fixed embodiment list); a batch may mix
+    embodiments, each sample using only its own embodiment's map.
     """
 
     def __init__(self, num_embodiments: int, in_dim: int, out_dim: int) -> None:
@@ -47,12 +47,15 @@ class PerEmbodimentLinear(nn.Module):
         nn.init.uniform_(self.weight, -bound, bound)
 
     def forward(self, x: Tensor, embodiment_ids: Tensor) -> Tensor:
-        # x: (B, ..., in); ids: (B,). bmm over the gathered weights keeps samples independent.
-        w = self.weight[embodiment_ids]  # (B, in, out)
-        b = self.bias[embodiment_ids]  # (B, out)
-        shape = x.shape
-        y = torch.bmm(x.reshape(shape[0], -1, shape[-1]), w) + b[:, None, :]
-        return y.reshape(*shape[:-1], y.shape[-1])
+        # x: (B, ..., in); ids: (B,). One matmul per embodiment present in the batch (rows never mix).
+        if embodiment_ids.numel() and bool((embodiment_ids == embodiment_ids[0]).all()):
+            e = int(embodiment_ids[0])
+            return torch.matmul(x, self.weight[e]) + self.bias[e]
+        out = x.new_empty(*x.shape[:-1], self.weight.shape[-1])
+        for e in torch.unique(embodiment_ids).tolist():
+            rows = (embodiment_ids == e).nonzero(as_tuple=True)[0]
+            out[rows] = torch.matmul(x[rows], self.weight[e]) + self.bias[e]
+        return out
 
 
 class TransformerBlock(nn.Module):

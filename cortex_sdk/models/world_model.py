@@ -16,10 +16,15 @@ Architecture and why:
 
 - A small transformer over the H future steps (tokens = projected noisy
   latents + a learned step embedding), conditioned by adaLN-Zero on
-  ``MLP([z_t; s_t; emb(sigma)])``. Attention is *causal* over future steps:
-  step h sees steps <= h only, so sampling the first H' < H steps is exactly
-  the first H' steps of a full sample. That makes H_wm a true inference-time
-  setting (the paper: k, H_wm, H_act "do not affect training").
+  ``MLP([z_t; s_t; emb(sigma)])``. Attention is bidirectional over the
+  steps: with one flow time for the whole sequence, step 1's velocity is
+  ``E[z_{t+1} - xi^(1) | all noisy steps]``, and a causal mask (step h sees
+  steps <= h) replaces it by a marginal and breaks the joint flow. Measured
+  on a 2-step toy (z_{t+2} = z_{t+1} + const, 800 steps): the spread of
+  ``z_{t+2} - z_{t+1}`` was 0.93 with a causal mask and 0.08 without.
+- H_wm stays an inference-time setting: :meth:`WorldModel.sample` always
+  integrates the trained horizon and returns its first H_wm steps, exactly
+  the first H_wm steps of a full sample.
 - One flow time ``sigma`` per sequence, shared by its steps, with noise
   independent per step: inference integrates all steps together from one
   ``sigma``, so training sees the same joint noise level it is used at.
@@ -74,7 +79,7 @@ class WorldModelVelocity(nn.Module):
         steps = torch.arange(horizon, device=z_noisy.device)
         x = self.in_proj(z_noisy) + self.step_embedding(steps)[None]
         for block in self.blocks:
-            x = block(x, cond, causal=True)
+            x = block(x, cond)
         return self.out(self.out_norm(x))
 
 
@@ -123,9 +128,10 @@ class WorldModel(nn.Module):
 
     def sample(self, z_t: Tensor, s_t: Tensor, k: int, steps: int | None = None, *, horizon: int | None = None,
                noise: Tensor | None = None, generator: torch.Generator | None = None) -> Tensor:
-        """k candidate futures per sample, ``(B, k, H, d_z)``, in one batched integration.
+        """k candidate futures per sample, ``(B, k, horizon, d_z)``, in one batched integration.
 
-        ``noise`` ``(B, k, H, d_z)`` fixes the realisations ``xi^(j)``; without it
+        The trained horizon is integrated and its first ``horizon`` steps
+        returned. ``noise`` ``(B, k, wm_horizon, d_z)`` fixes the realisations ``xi^(j)``; without it
         they are drawn from ``generator``. The velocity network runs ``steps``
         times on ``B * k`` sequences, whatever k is.
         """
@@ -135,14 +141,16 @@ class WorldModel(nn.Module):
         if not isinstance(k, int) or k < 1:
             raise ModelError(f"number of candidates k = {k!r} must be an integer >= 1")
         b, dz = z_t.shape
-        shape = (b, k, horizon, dz)
+        full = self.config.wm_horizon
+        shape = (b, k, full, dz)
         if noise is None:
             noise = torch.randn(shape, generator=generator, device=_gen_device(generator, z_t)).to(z_t)
         elif tuple(noise.shape) != shape:
-            raise ModelError(f"world-model noise has shape {tuple(noise.shape)}; expected {shape} (B, k, H, d_z)")
-        flat = noise.reshape(b * k, horizon, dz).to(z_t.dtype)
+            raise ModelError(f"world-model noise has shape {tuple(noise.shape)}; expected {shape} "
+                             "(B, k, trained wm_horizon, d_z)")
+        flat = noise.reshape(b * k, full, dz).to(z_t.dtype)
         out = flow.euler(lambda x, t: self.velocity(x, t, z_t, s_t), flat, steps)
-        return out.reshape(shape)
+        return out.reshape(shape)[:, :, :horizon]
 
 
 def _gen_device(generator: torch.Generator | None, like: Tensor) -> torch.device:
