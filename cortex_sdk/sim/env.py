@@ -33,6 +33,9 @@ from cortex_sdk.sim.scene import SCENE_CAMERA, SceneIndex, SimConfig, build_scen
 from cortex_sdk.sim.telemetry import ContactMonitor, StepTelemetry
 
 Controller = Callable[["Observation"], np.ndarray]
+DROP_SPEED = 0.8
+"""m/s downward: faster than a placement from 1.5 cm (0.54 m/s), slower than a 3.3 cm fall."""
+DROP_WINDOW_S = 0.5
 
 
 @dataclasses.dataclass
@@ -132,7 +135,8 @@ class Simulation:
         self.deadlock = DeadlockDetector(task.thresholds.deadlock_s, self.intervention_config)
         self.interventions: list[Intervention] = []
         self._gripper_cmd = np.zeros(self.n_arms)
-        self._was_grasped = [-1] * self.n_arms
+        self._was_held: set[int] = set()
+        self._released: dict[int, float] = {}
         self.home = np.asarray(embodiment.home_configuration, dtype=float)
         self.task_state: dict[str, Any] = {}
         """Per-scene memory of the task (stages reached, item assignments); cleared on reset."""
@@ -167,7 +171,8 @@ class Simulation:
         self.mapper.reset(self.home, self._gripper_cmd)
         self.deadlock.reset()
         self.interventions = []
-        self._was_grasped = [-1] * self.n_arms
+        self._was_held = set()
+        self._released = {}
         self._settle(0.3)
         return self.observe()
 
@@ -275,11 +280,7 @@ class Simulation:
             mujoco.mj_step(self.model, self.data)
             self.monitor.observe(self.data)
         tele = self.monitor.finish()
-        for a in range(self.n_arms):
-            lost = self._was_grasped[a]
-            if lost >= 0 and tele.grasp[a] != lost and self._gripper_cmd[a] > 0.5:
-                tele.drop.append(lost)  # slipped out of a closed gripper
-            self._was_grasped[a] = tele.grasp[a]
+        self._detect_drops(tele)
         progress = float(self.task.progress(self))
         record = StepRecord(
             time_s=self.time, progress=progress, subtask=int(self.task.subtask_index(self)), telemetry=tele,
@@ -288,6 +289,26 @@ class Simulation:
         if self.intervention_config.enabled:
             record.intervention = self._check_interventions(tele, progress)
         return record
+
+    def _detect_drops(self, tele: StepTelemetry) -> None:
+        """A drop: an object leaves a grasp and then falls faster than ``DROP_SPEED``.
+
+        A placement releases the item a centimetre or two above its support
+        (it lands at about 0.5 m/s); a slip or an early release mid-air falls
+        further and faster. Watched for ``DROP_WINDOW_S`` after the release.
+        """
+        held_now = {o for o in tele.grasp if o >= 0}
+        for obj in self._was_held - held_now:
+            self._released[obj] = self.time
+        self._was_held = held_now
+        for obj, t_release in list(self._released.items()):
+            body = self.index.object_bodies[obj]
+            vz = self.data.cvel[body][5]  # linear velocity z (cvel is [angular, linear])
+            if obj in held_now or self.time - t_release > DROP_WINDOW_S:
+                del self._released[obj]
+            elif vz < -DROP_SPEED:
+                tele.drop.append(obj)
+                del self._released[obj]
 
     # ------------------------------------------------------------------ interventions
 
