@@ -25,8 +25,9 @@ arms are masked: their velocity is zero and sampling starts them at zero, so
 sampled chunks are exactly zero there. One model serves every embodiment in
 ``ModelConfig.embodiments``; a batch may mix them.
 
-Knowledge insulation: ``insulated = True`` (stage 1) detaches ``s_t, z_t, z*``
-inside :meth:`FlowPolicy.loss`.
+Knowledge insulation: ``insulated = True`` (stage 1) detaches ``s_t, z_t``
+inside :meth:`FlowPolicy.loss`; ``z*`` is always detached (in training it is
+an encoded real future, a target like the world model's).
 """
 
 from __future__ import annotations
@@ -160,7 +161,9 @@ class FlowPolicy(nn.Module):
             raise ModelError(f"action chunk has shape {tuple(actions.shape)}; expected {shape} (B, H_act, ACTION_DIM)")
         if self.insulated:
             z_t, s_t = z_t.detach(), s_t.detach()
-            goal = goal.detach() if goal is not None else None
+        # z* is a target-space latent (the encoded real future here, a world-model sample at inference):
+        # always detached, like the world model's targets.
+        goal = goal.detach() if goal is not None else None
         cond = self.conditioning(z_t, s_t, goal, indicator)
         ids = self.embodiment_ids(embodiment, b)
         mask = self.action_masks[ids][:, None, :]
