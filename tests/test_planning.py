@@ -149,3 +149,17 @@ def test_bad_inputs_fail_clearly(model) -> None:
         planner.decide(observations(model), wm_noise=torch.zeros(2, 3, 1, 1))
     with pytest.raises(ConfigError, match="planner.k"):
         PlannerConfig(k=0)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (CPU is the default path)")
+def test_cuda_bfloat16_decision_tracks_cpu(model) -> None:
+    cfg = model.config
+    obs = observations(model, batch=2)
+    g = torch.Generator().manual_seed(0)
+    wm_noise = torch.randn(2, 4, cfg.wm_horizon, cfg.latent_dim, generator=g)
+    act = torch.randn(2, cfg.action_horizon, 20, generator=g)
+    cpu = Planner(model, PlannerConfig(k=4, device="cpu")).decide(obs, wm_noise=wm_noise, action_noise=act)
+    gpu = Planner(model, PlannerConfig(k=4, device="cuda")).decide(obs, wm_noise=wm_noise.cuda(), action_noise=act.cuda())
+    model.to("cpu")
+    assert gpu.chunk.dtype == torch.float32 and torch.isfinite(gpu.chunk).all()
+    assert torch.allclose(gpu.latent.cpu(), cpu.latent, atol=0.1)

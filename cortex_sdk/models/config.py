@@ -147,7 +147,7 @@ class ModelConfig(Config):
 PRESETS: dict[str, dict] = {
     "tiny": {},
     "small": dict(
-        image_size=96, conv_channels=32, latent_dim=64, context_dim=64, text_dim=64, hidden_dim=256,
+        image_size=96, conv_channels=16, latent_dim=64, context_dim=64, text_dim=64, hidden_dim=256,
         text_vocab=4096, wm_dim=128, wm_layers=2, wm_heads=4, pro_dim=128, pro_layers=1, pro_heads=4,
         policy_dim=256, policy_layers=3, adapter_layers=1, state_dim=64,
     ),
