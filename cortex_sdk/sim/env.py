@@ -112,9 +112,9 @@ class Simulation:
         self.task = task
         self.config = config or SimConfig()
         self.intervention_config = interventions or InterventionConfig()
-        self.model, self.table = build_scene(embodiment, task, self.config)
+        self.model, self.table, robot_bodies = build_scene(embodiment, task, self.config)
         self.data = mujoco.MjData(self.model)
-        self.index = SceneIndex.build(self.model, embodiment)
+        self.index = SceneIndex.build(self.model, embodiment, robot_bodies)
         self.n_arms = len(embodiment.arms)
         self.monitor = ContactMonitor(self.model, self.index, self.n_arms)
         self.mapper = _mapper_at_rates(embodiment.action_mapper(), self.config)

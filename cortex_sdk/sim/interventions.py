@@ -3,8 +3,8 @@
 Three conditions count as an intervention (DESIGN.md section 4):
 
 1. **Safety-critical collision**: a robot link (not its gripper) touches the
-   environment, the gripper presses on it harder than ``collision_force``, or
-   the two arms touch.
+   environment, the gripper presses on it harder than ``collision_force``,
+   the two arms touch, or an arm hits the robot's own body.
 2. **Persistent deadlock**: over the task's ``deadlock_s`` window the end
    effectors keep moving (path length above ``motion_m``) while task
    progress rises by less than ``progress_eps``; or, over half that window,
@@ -53,6 +53,8 @@ def collision_reason(t: StepTelemetry, config: InterventionConfig) -> str | None
     """Why this step's contacts are a safety-critical collision, or None."""
     if t.arm_arm_force > config.arm_arm_force:
         return f"arm-arm contact ({t.arm_arm_force:.1f} N)"
+    if t.self_force > config.arm_arm_force:
+        return f"self-collision ({t.self_force:.1f} N)"
     if t.link_env_contact:
         return f"robot link hit the environment ({t.robot_env_force:.1f} N)"
     if t.robot_env_force > config.collision_force:

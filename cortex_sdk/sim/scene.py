@@ -129,13 +129,18 @@ class SceneIndex:
     (flange, gripper, fingers);
     ``finger_of_geom`` is, for a geom moved by a gripper (finger) joint, the body
     id of that finger's root, and -1 otherwise;
-    ``object_body`` lists bodies with a free joint (the task's movable items).
+    ``robot_geom`` marks every geom of the robot (arms, torso, legs, base);
+    ``static_geom`` everything fixed that is not the robot (table, bins, floor);
+    ``object_bodies`` lists bodies with a free joint (the task's movable items).
     """
 
     arm_of_geom: np.ndarray
     gripper_geom: np.ndarray
     finger_of_geom: np.ndarray
+    robot_geom: np.ndarray
     static_geom: np.ndarray
+    structural: np.ndarray
+    """(nbody, nbody): pairs of robot bodies whose contact is part of the design."""
     object_bodies: tuple[int, ...]
     object_of_geom: np.ndarray
     robot_qpos: np.ndarray
@@ -143,7 +148,7 @@ class SceneIndex:
     finger_joints: tuple[tuple[int, ...], ...]
 
     @staticmethod
-    def build(model: mujoco.MjModel, embodiment: Embodiment) -> "SceneIndex":
+    def build(model: mujoco.MjModel, embodiment: Embodiment, robot_bodies: frozenset[str]) -> "SceneIndex":
         n_arms = len(embodiment.arms)
         arm_of_body = np.full(model.nbody, -1)
         gripper_body = np.zeros(model.nbody, dtype=bool)
@@ -199,11 +204,24 @@ class SceneIndex:
         gb = model.geom_bodyid
         arm_of_geom = arm_of_body[gb]
         object_of_geom = object_of_body[gb]
+        robot_body = np.array([model.body(b).name in robot_bodies for b in range(model.nbody)])
+        robot_geom = robot_body[gb]
+        # Bodies so close in the kinematic tree (up to grandparent, or siblings) that their
+        # collision meshes touch by construction: such contacts are not self-collisions.
+        parent = model.body_parentid
+        structural = np.zeros((model.nbody, model.nbody), dtype=bool)
+        for b in range(model.nbody):
+            for other in {parent[b], parent[parent[b]]}:
+                structural[b, other] = structural[other, b] = True
+            structural[b, parent == parent[b]] = True
+            structural[parent == parent[b], b] = True
         return SceneIndex(
             arm_of_geom=arm_of_geom,
             gripper_geom=gripper_body[gb] & (arm_of_geom >= 0),
             finger_of_geom=np.where(arm_of_geom >= 0, finger_root[gb], -1),
-            static_geom=(arm_of_geom < 0) & (object_of_geom < 0),
+            robot_geom=robot_geom,
+            static_geom=~robot_geom & (object_of_geom < 0),
+            structural=structural,
             object_bodies=tuple(free),
             object_of_geom=object_of_geom,
             robot_qpos=np.array(robot_qpos, dtype=int),
@@ -225,14 +243,20 @@ def _body_of_frame(model: mujoco.MjModel, frame: str, embodiment: str) -> int:
     )
 
 
-def build_scene(embodiment: Embodiment, task: Task, config: SimConfig) -> tuple[mujoco.MjModel, TableLayout]:
-    """Robot + room + task objects, compiled. Raises SimulationError naming the culprit."""
+def build_scene(
+    embodiment: Embodiment, task: Task, config: SimConfig
+) -> tuple[mujoco.MjModel, TableLayout, frozenset[str]]:
+    """Robot + room + task objects, compiled; also the names of the robot's own bodies.
+
+    Raises SimulationError naming the culprit.
+    """
     if embodiment.name not in task.embodiments:
         raise SimulationError(
             f"task {task.name!r} does not support embodiment {embodiment.name!r}; "
             f"it supports {', '.join(task.embodiments)}"
         )
     spec = embodiment.mujoco_spec()
+    robot_bodies = frozenset(b.name for b in spec.bodies if b.name and b.name != "world")
     layout = add_room(spec, embodiment, config)
     task.build_scene(spec, layout, embodiment)
     try:
@@ -241,4 +265,4 @@ def build_scene(embodiment: Embodiment, task: Task, config: SimConfig) -> tuple[
         raise SimulationError(
             f"scene of task {task.name!r} on embodiment {embodiment.name!r} failed to compile: {exc}"
         ) from exc
-    return model, layout
+    return model, layout, robot_bodies

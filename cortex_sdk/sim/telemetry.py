@@ -14,7 +14,9 @@ Channels (maxima over the substeps of one control step):
 - ``link_env_contact``: a robot link that is not part of a gripper touches
   the environment (a collision whatever the force);
 - ``arm_arm_force``: largest force between geoms of two different arms (N);
-- ``self_contact``: two non-adjacent links of one arm touch;
+- ``self_force``: largest force between two robot links of one arm, or an arm
+  and the robot's body, that do not touch by design (not parent, grandparent
+  or sibling, not both in one gripper) (N);
 - ``gripper_object_contact[arm]``: the arm's gripper touches an object;
 - ``grasp[arm]``: index of the object both fingers of that arm touch, else -1;
 - ``object_robot_force``: largest force between an object and the robot (N).
@@ -35,7 +37,7 @@ CHANNELS = (
     "robot_env_force",
     "link_env_contact",
     "arm_arm_force",
-    "self_contact",
+    "self_force",
     "object_robot_force",
 )
 
@@ -48,7 +50,7 @@ class StepTelemetry:
     robot_env_force: float = 0.0
     link_env_contact: bool = False
     arm_arm_force: float = 0.0
-    self_contact: bool = False
+    self_force: float = 0.0
     object_robot_force: float = 0.0
     gripper_object_contact: list[bool] = dataclasses.field(default_factory=list)
     grasp: list[int] = dataclasses.field(default_factory=list)
@@ -100,23 +102,24 @@ class ContactMonitor:
         arm = idx.arm_of_geom[g]  # (n, 2)
         static = idx.static_geom[g]
         obj = idx.object_of_geom[g]
-        robot = arm >= 0
-        # robot vs environment
+        robot = idx.robot_geom[g]
+        grip = idx.gripper_geom[g]
+        # robot vs environment; a link that is not part of a gripper touching it is a collision
         re = (robot[:, 0] & static[:, 1]) | (robot[:, 1] & static[:, 0])
         if np.any(re):
             t.robot_env_force = max(t.robot_env_force, float(force[re].max()))
-            grip = idx.gripper_geom[g]
             link = (robot[:, 0] & ~grip[:, 0] & static[:, 1]) | (robot[:, 1] & ~grip[:, 1] & static[:, 0])
             t.link_env_contact |= bool(np.any(link & (force > 1.0)))
         both = robot[:, 0] & robot[:, 1]
         if np.any(both):
-            cross = both & (arm[:, 0] != arm[:, 1])
+            bodies = self.model.geom_bodyid[g]
+            designed = idx.structural[bodies[:, 0], bodies[:, 1]] | (grip[:, 0] & grip[:, 1] & (arm[:, 0] == arm[:, 1]))
+            cross = both & (arm[:, 0] >= 0) & (arm[:, 1] >= 0) & (arm[:, 0] != arm[:, 1]) & ~designed
             if np.any(cross):
                 t.arm_arm_force = max(t.arm_arm_force, float(force[cross].max()))
-            same = both & (arm[:, 0] == arm[:, 1])
-            # Finger-on-finger or gripper-internal contacts are not self-collisions.
-            grip = idx.gripper_geom[g]
-            t.self_contact |= bool(np.any(same & ~(grip[:, 0] & grip[:, 1])))
+            own = both & ~cross & ((arm[:, 0] >= 0) | (arm[:, 1] >= 0)) & ~designed
+            if np.any(own):
+                t.self_force = max(t.self_force, float(force[own].max()))
         ro = (robot[:, 0] & (obj[:, 1] >= 0)) | (robot[:, 1] & (obj[:, 0] >= 0))
         if np.any(ro):
             t.object_robot_force = max(t.object_robot_force, float(force[ro].max()))
