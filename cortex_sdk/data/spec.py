@@ -43,6 +43,8 @@ class DatasetSpec(Config):
     fps: int = 30
     cameras: dict[str, list[int]] = dataclasses.field(default_factory=lambda: {"wrist": [96, 96]})
     force: bool = True
+    force_names: list[str] = dataclasses.field(default_factory=lambda: list(FORCE_NAMES))
+    """Entries of ``observation.force``: one wrist ``[fx fy fz tx ty tz]`` by default, 6 per arm for several."""
     telemetry: list[str] = dataclasses.field(default_factory=_default_telemetry)
     progress: bool = True
     subtasks: list[str] = dataclasses.field(default_factory=list)
@@ -67,6 +69,7 @@ class DatasetSpec(Config):
                 f"DatasetSpec.cameras[{name!r}] = {hw!r} must be [height, width], each an int >= 16",
             )
             require(all(v % 2 == 0 for v in hw), f"DatasetSpec.cameras[{name!r}] = {hw!r}: yuv420p needs even sizes")
+        require(not self.force or len(self.force_names) > 0, "DatasetSpec.force_names is empty; name every force entry")
         for channel in self.telemetry:
             require(bool(NAME_PATTERN.match(channel)), f"telemetry channel {channel!r} must be a lower-case identifier")
         require(len(set(self.telemetry)) == len(self.telemetry), f"DatasetSpec.telemetry has duplicates: {self.telemetry}")
@@ -86,7 +89,7 @@ class DatasetSpec(Config):
         feats[STATE_KEY] = {"dtype": "float32", "shape": [len(self.state_names)], "names": list(self.state_names)}
         feats[ACTION_KEY] = {"dtype": "float32", "shape": [len(self.action_names)], "names": list(self.action_names)}
         if self.force:
-            feats[FORCE_KEY] = {"dtype": "float32", "shape": [6], "names": list(FORCE_NAMES)}
+            feats[FORCE_KEY] = {"dtype": "float32", "shape": [len(self.force_names)], "names": list(self.force_names)}
         for channel in self.telemetry:
             feats[TELEMETRY_PREFIX + channel] = {"dtype": "float32", "shape": [1], "names": None}
         if self.progress:
