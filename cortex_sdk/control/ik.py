@@ -14,8 +14,9 @@ subject to
 * joint velocities: :math:`|\Delta q| \le s\, v_{max}\, dt` (``VelocityLimit``, scale :math:`s<1`
   leaves the jerk-limited stream room to follow),
 * the workspace box on every end effector (:class:`~cortex_sdk.control.limits.WorkspaceBoxLimit`),
-* arm-to-arm clearance :math:`d_{ij} \ge d_{min}` as a velocity damper
-  (``CollisionAvoidanceLimit``) for two-arm robots,
+* arm-to-arm clearance :math:`d_{ij} \ge d_{min} + b` as a velocity damper
+  (``CollisionAvoidanceLimit``) for two-arm robots, with a buffer :math:`b`
+  for the stream that follows the IK path,
 
 where :math:`e_e` is the SE(3) error of end effector :math:`e` to its target
 (weights :math:`W_e` split position and orientation costs). The QP is always
@@ -56,13 +57,16 @@ class IKConfig(Config):
     """Weight pulling redundant joints towards the home posture."""
     damping: float = 1e-6
     """Levenberg-Marquardt damping on every joint."""
-    velocity_scale: float = 0.6
+    velocity_scale: float = 0.5
     """Fraction of the joint velocity limit the IK may command."""
     configuration_gain: float = 0.95
     workspace_gain: float = 0.95
     collision_gain: float = 0.5
     collision_detection_margin: float = 0.10
     """The clearance constraint activates this far (m) beyond the minimum clearance."""
+    clearance_buffer: float = 0.03
+    """The IK keeps the arms this much (m) beyond the minimum clearance, so that the
+    jerk-limited stream, which lags and rounds off the IK path, still keeps the minimum."""
 
     def __post_init__(self) -> None:
         require(
@@ -76,6 +80,7 @@ class IKConfig(Config):
         for name in ("configuration_gain", "workspace_gain", "collision_gain"):
             require(0 < getattr(self, name) <= 1, f"ik.{name} must lie in (0, 1]")
         require(self.collision_detection_margin > 0, "ik.collision_detection_margin must be > 0")
+        require(self.clearance_buffer >= 0, "ik.clearance_buffer must be >= 0")
 
 
 def _pose(T: mink.SE3) -> np.ndarray:
@@ -96,7 +101,8 @@ class DifferentialIK:
         posture: joint configuration the posture task pulls towards.
         workspace: box every end effector stays in (None: no box).
         collision_groups: pairs of geom groups (ids or names) that must keep ``min_clearance``.
-        min_clearance: metres between the groups of each pair.
+        min_clearance: metres between the groups of each pair (the IK keeps
+            ``min_clearance + config.clearance_buffer``).
     """
 
     def __init__(
@@ -148,11 +154,12 @@ class DifferentialIK:
                 model,
                 geom_pairs=[(list(a), list(b)) for a, b in collision_groups],
                 gain=cfg.collision_gain,
-                minimum_distance_from_collisions=min_clearance,
-                collision_detection_distance=min_clearance + cfg.collision_detection_margin,
+                minimum_distance_from_collisions=min_clearance + cfg.clearance_buffer,
+                collision_detection_distance=min_clearance + cfg.clearance_buffer + cfg.collision_detection_margin,
             )
             self.limits.append(self.collision_limit)
         self.min_clearance = min_clearance
+        """The hard minimum; the IK's own target is ``min_clearance + config.clearance_buffer``."""
         self._fromto = np.zeros(6)
 
     @property

@@ -23,7 +23,9 @@ the 30 Hz loop:
     1 closed) to the gripper actuators. During tick ``k`` (time
     ``[k, k+1) * control_dt`` after ``map_chunk``) the jerk-limited stream
     (:class:`~cortex_sdk.control.streaming.JointStream`) is retargeted to
-    waypoint ``k``; after the last tick it holds the last waypoint. The
+    waypoint ``k``, with the path's velocity there
+    (:func:`waypoint_velocities`); after the last tick it comes to rest at
+    the last waypoint. The
     stream's state carries over between chunks, so motion stays continuous
     when a new chunk replaces an unfinished one. With MuJoCo at a 2 ms step,
     call ``step()`` once per physics step; ``stream()`` returns a whole chunk
@@ -199,6 +201,7 @@ class IKActionMapper:
         self._synced = False
         self._gripper = np.zeros(self.n_arms)
         self._waypoints = np.zeros((1, joint_limits.size))
+        self._waypoint_velocity = np.zeros((1, joint_limits.size))
         self._gripper_plan = np.zeros((1, self.n_arms))
         self._t = 0.0
         self._tick = -1
@@ -220,6 +223,7 @@ class IKActionMapper:
         self._synced = True
         self._gripper = np.zeros(self.n_arms) if gripper is None else np.clip(np.asarray(gripper, float), 0, 1)
         self._waypoints = q[None].copy()
+        self._waypoint_velocity = np.zeros_like(self._waypoints)
         self._gripper_plan = self._gripper[None].copy()
         self._t = 0.0
         self._tick = -1
@@ -324,6 +328,7 @@ class IKActionMapper:
                 )
 
         self._waypoints = waypoints
+        self._waypoint_velocity = waypoint_velocities(q0, waypoints, cfg.control_dt)
         self._gripper_plan = grip
         self._gripper = grip[-1].copy()
         self._t = 0.0
@@ -377,12 +382,16 @@ class IKActionMapper:
         return T, g_clamped, events
 
     def _keep_clearance(self, tick: int, q_prev: np.ndarray, q_new: np.ndarray) -> tuple[np.ndarray, SafetyEvent | None]:
-        """Shorten the step ``q_prev -> q_new`` until the arms keep their clearance (exact distances)."""
-        d_min = self.ik.min_clearance
-        if d_min is None or self.ik.collision_limit is None:
+        """Shorten the step ``q_prev -> q_new`` until the arms keep the IK's clearance (exact distances).
+
+        The IK's target is ``min_clearance + clearance_buffer``; a step may not end
+        below it, or below where it started if it started inside the buffer.
+        """
+        if self.ik.min_clearance is None or self.ik.collision_limit is None:
             return q_new, None
-        distmax = d_min + 0.05
-        floor = min(d_min, self.ik.clearance(q_prev, distmax)) - 1e-4
+        keep = self.ik.min_clearance + self.ik.config.clearance_buffer
+        distmax = keep + 0.05
+        floor = min(keep, self.ik.clearance(q_prev, distmax)) - 1e-4
         if self.ik.clearance(q_new, distmax) >= floor:
             return q_new, None
         for alpha in (0.5, 0.25, 0.125, 0.0625):
@@ -393,7 +402,8 @@ class IKActionMapper:
             q_try = q_prev
             alpha = 0.0
         return q_try, SafetyEvent(
-            tick, None, "clearance", f"IK step would bring the arms closer than {d_min} m; shortened to {alpha:.3g} of it"
+            tick, None, "clearance",
+            f"IK step would bring the arms closer than {keep:.3f} m; shortened to {alpha:.3g} of it",
         )
 
     def solve_pose(
@@ -430,7 +440,7 @@ class IKActionMapper:
         H = self._waypoints.shape[0]
         tick = min(int(self._t / self.config.control_dt + 1e-9), H - 1)
         if tick != self._tick:
-            self.stream_.set_target(self._waypoints[tick])
+            self.stream_.set_target(self._waypoints[tick], self._waypoint_velocity[tick])
             self._tick = tick
         state = self.stream_.step()
         self._t += self.config.stream_dt
@@ -450,6 +460,24 @@ class IKActionMapper:
         )
 
 
+
+
+def waypoint_velocities(q0: np.ndarray, waypoints: np.ndarray, dt: float) -> np.ndarray:
+    r"""Velocity to pass each waypoint with: the minmod of the backward and forward differences.
+
+    :math:`v_k = \operatorname{minmod}\big((w_k - w_{k-1})/dt,\ (w_{k+1} - w_k)/dt\big)` per joint
+    (the smaller magnitude when both have the same sign, else 0), with
+    :math:`w_{-1} = q_0` and the last waypoint at rest. Where the path stops
+    or turns back the stream arrives at rest, so it never runs past a
+    waypoint the IK stopped at (a joint limit, the workspace box, the
+    clearance between arms).
+    """
+    path = np.vstack((np.asarray(q0, dtype=float)[None], waypoints))
+    back = np.diff(path, axis=0)[:-1] / dt
+    fwd = np.diff(path, axis=0)[1:] / dt
+    vel = np.zeros_like(waypoints)
+    vel[:-1] = np.where(back * fwd > 0, np.sign(back) * np.minimum(np.abs(back), np.abs(fwd)), 0.0)
+    return vel
 
 
 def encode_action(start: np.ndarray, target: np.ndarray, gripper: np.ndarray | Sequence[float]) -> np.ndarray:
@@ -483,4 +511,5 @@ __all__ = [
     "StreamedTrajectory",
     "IKActionMapper",
     "encode_action",
+    "waypoint_velocities",
 ]

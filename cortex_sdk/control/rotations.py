@@ -75,18 +75,16 @@ def matrix_to_rot6d(R: Any) -> Any:
 def rot6d_degeneracy(r6: np.ndarray) -> np.ndarray:
     r"""How far ``(..., 6)`` inputs are from the degenerate set, as ``(...,)``.
 
-    :math:`\min(\lVert a_1\rVert,\ \lVert a_2 - (\hat a_1^\top a_2)\hat a_1\rVert / \lVert a_2\rVert)`
-    (the second term is :math:`\sin` of the angle between the columns). Values
-    below :data:`DEGENERATE_EPS` mean the input names no rotation.
+    :math:`\min(\lVert a_1\rVert,\ \lVert a_2 - (\hat a_1^\top a_2)\hat a_1\rVert)`: the lengths
+    Gram-Schmidt divides by. Values below :data:`DEGENERATE_EPS` mean the
+    input names no rotation (a zero column, or parallel columns).
     """
     r6 = np.asarray(r6, dtype=float)
     a1, a2 = r6[..., 0:3], r6[..., 3:6]
     n1 = np.linalg.norm(a1, axis=-1)
-    n2 = np.linalg.norm(a2, axis=-1)
     b1 = a1 / np.maximum(n1, 1e-300)[..., None]
     u2 = a2 - np.sum(b1 * a2, axis=-1, keepdims=True) * b1
-    sin = np.linalg.norm(u2, axis=-1) / np.maximum(n2, 1e-300)
-    return np.where(n2 > 0, np.minimum(n1, sin), 0.0)
+    return np.minimum(n1, np.linalg.norm(u2, axis=-1))
 
 
 def identity_rot6d() -> np.ndarray:

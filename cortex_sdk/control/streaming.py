@@ -5,9 +5,12 @@ position actuators want a smooth command at the physics / servo rate (the
 stream period ``dt``, 2 ms by default). :class:`JointStream` holds the
 commanded state :math:`(q, \dot q, \ddot q)` and, every ``dt``, asks Ruckig
 for the time-optimal jerk-limited motion from that state to the *current*
-waypoint with zero target velocity, then advances one ``dt`` along it.
-Retargeting to the next waypoint each control tick streams the whole chunk
-without Ruckig's (cloud-only) intermediate waypoints.
+waypoint, then advances one ``dt`` along it. Retargeting to the next
+waypoint each control tick streams the whole chunk without Ruckig's
+(cloud-only) intermediate waypoints. Intermediate waypoints are passed with
+the path's velocity there (see
+:func:`cortex_sdk.control.mapper.waypoint_velocities`), the last at rest: with zero target velocity everywhere the stream would brake towards
+every waypoint and trail the path by about :math:`v^2 / 2a`.
 
 Guarantees (per degree of freedom, at every sample):
 
@@ -15,13 +18,15 @@ Guarantees (per degree of freedom, at every sample):
   finite-difference jerk :math:`|\ddot q_{k+1} - \ddot q_k|/dt \le j_{max}`
   (Ruckig's profiles are piecewise constant in jerk);
 * :math:`q_{min} \le q \le q_{max}`: Ruckig's community version has no
-  position limits, so the stream keeps the invariant that it can always brake
-  to rest inside the limits. Targets are clipped into the limits, and each
-  DoF is planned on its own (no time synchronisation), so a time-optimal
-  profile towards a target inside the limits never runs past the target
-  unless it was already committed further; the limits are then checked every
-  sample and, should round-off ever cross them, the sample is clamped and
-  counted in :attr:`JointStream.clamp_count`.
+  position limits, so targets are clipped into the limits and the stream
+  relies on Ruckig's profiles towards a target at rest inside them; every
+  sample is still checked and, should one ever cross a limit, clamped and
+  counted in :attr:`JointStream.fault_count` (the property tests assert it
+  stays 0).
+
+The DoFs are phase-synchronised (time-synchronised where a phase profile is
+impossible) so the commanded path stays close to the IK's straight joint
+steps; a two-arm IK keeps a clearance buffer for what rounding remains.
 """
 
 from __future__ import annotations
@@ -65,9 +70,9 @@ class JointStream:
         self._inp.max_velocity = limits.velocity.tolist()
         self._inp.max_acceleration = limits.acceleration.tolist()
         self._inp.max_jerk = limits.jerk.tolist()
-        self._inp.synchronization = ruckig.Synchronization.No
+        self._inp.synchronization = ruckig.Synchronization.Phase
         self._target = None  # type: np.ndarray | None
-        self.clamp_count = 0
+        self.fault_count = 0
         self.reset(np.clip(np.zeros(n), limits.lower, limits.upper))
 
     @property
@@ -97,30 +102,77 @@ class JointStream:
     def target(self) -> np.ndarray:
         return self._target.copy()
 
-    def set_target(self, q_target: np.ndarray) -> None:
-        """Retarget to ``q_target`` (clipped into the position limits), to be reached at rest."""
+    def set_target(self, q_target: np.ndarray, dq_target: np.ndarray | None = None) -> None:
+        r"""Retarget to ``q_target`` (clipped into the position limits), passed with velocity ``dq_target``.
+
+        The target velocity (default 0: arrive at rest) lets the stream follow a
+        moving waypoint without stopping at each one. A component is zeroed when
+        braking from it, :math:`\dot q^2 / 2a + \dot q\,a / j`, would not fit
+        between the target and the limit it heads for.
+        """
         q_target = np.asarray(q_target, dtype=float).reshape(-1)
         if q_target.shape != (self.size,) or not np.all(np.isfinite(q_target)):
             raise SafetyError(f"stream target must be {self.size} finite joint positions, got {q_target}")
-        self._target = np.clip(q_target, self.limits.lower, self.limits.upper)
+        lim = self.limits
+        self._target = np.clip(q_target, lim.lower, lim.upper)
+        v = np.zeros(self.size) if dq_target is None else np.asarray(dq_target, dtype=float).reshape(-1)
+        if v.shape != (self.size,) or not np.all(np.isfinite(v)):
+            raise SafetyError(f"stream target velocity must be {self.size} finite numbers, got {v}")
+        v = np.clip(v, -0.95 * lim.velocity, 0.95 * lim.velocity)
+        room = np.where(v > 0, lim.upper - self._target, self._target - lim.lower)
+        brake = v**2 / (2 * lim.acceleration) + np.abs(v) * lim.acceleration / lim.jerk
+        # Round-off velocities (1e-15 rad/s) make Ruckig return NaN; they mean rest.
+        v = np.where((brake < room) & (np.abs(v) > 1e-6), v, 0.0)
         self._inp.target_position = self._target.tolist()
-        self._inp.target_velocity = [0.0] * self.size
+        self._inp.target_velocity = v.tolist()
         self._inp.target_acceleration = [0.0] * self.size
+
+    def _update(self) -> bool:
+        """One Ruckig update with a finite result; a phase-synchronised problem Ruckig
+        fails on (numerically degenerate ones do) is retried unsynchronised."""
+        ok = (ruckig.Result.Working, ruckig.Result.Finished)
+
+        def attempt() -> bool:
+            try:
+                result = self._otg.update(self._inp, self._out)
+            except ruckig.RuckigError:
+                return False
+            return result in ok and all(
+                np.all(np.isfinite(x)) for x in (self._out.new_position, self._out.new_velocity, self._out.new_acceleration)
+            )
+
+        if attempt():
+            return True
+        self._inp.synchronization = ruckig.Synchronization.No
+        try:
+            return attempt()
+        finally:
+            self._inp.synchronization = ruckig.Synchronization.Phase
 
     def step(self) -> StreamState:
         """Advance one period ``dt`` towards the target; returns the new commanded state."""
-        result = self._otg.update(self._inp, self._out)
-        if result not in (ruckig.Result.Working, ruckig.Result.Finished):
+        s = self._state
+        at_rest_target = not any(self._inp.target_velocity)
+        if (
+            at_rest_target
+            and np.max(np.abs(s.q - self._target)) < 1e-10
+            and np.max(np.abs(s.dq)) < 1e-9
+            and np.max(np.abs(s.ddq)) < 1e-9
+        ):
+            # Already there: hold exactly (Ruckig can fail on problems this small).
+            self.reset(s.q)
+            return self._state
+        if not self._update():
             # Ruckig refused (it should not for valid limits): hold the current position at rest.
-            self.clamp_count += 1
-            self.reset(self._state.q)
+            self.fault_count += 1
+            self.reset(s.q)
             return self._state
         q = np.asarray(self._out.new_position)
         dq = np.asarray(self._out.new_velocity)
         ddq = np.asarray(self._out.new_acceleration)
         self._out.pass_to_input(self._inp)
         if np.any(q < self.limits.lower) or np.any(q > self.limits.upper):
-            self.clamp_count += 1
+            self.fault_count += 1
             q = np.clip(q, self.limits.lower, self.limits.upper)
             self._inp.current_position = q.tolist()
         self._state = StreamState(q, dq, ddq)
