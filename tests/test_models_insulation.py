@@ -73,3 +73,17 @@ def test_stage_is_validated_and_the_reactive_model_has_no_planning_parts() -> No
     counts = reactive.parameter_counts()
     assert counts["world_model"] == counts["pro"] == 0
     assert counts["total"] == sum(p.numel() for p in reactive.parameters())
+
+
+def test_each_embodiment_has_its_own_adapter_and_copy_adapter_seeds_one() -> None:
+    model = tiny_model(seed=2)
+    cfg, policy = model.config, model.policy
+    g = torch.Generator().manual_seed(0)
+    z, s = torch.randn(2, cfg.latent_dim, generator=g), torch.randn(2, cfg.context_dim, generator=g)
+    goal, noise = torch.randn(2, cfg.latent_dim, generator=g), torch.randn(2, cfg.action_horizon, 20, generator=g)
+    with torch.no_grad():
+        dual = policy.sample(z, s, "dual_ur", goal=goal, indicator=1.0, noise=noise)
+        humanoid = policy.sample(z, s, "humanoid", goal=goal, indicator=1.0, noise=noise)
+        assert not torch.allclose(dual, humanoid)
+        policy.copy_adapter("dual_ur", "humanoid")
+        assert torch.equal(policy.sample(z, s, "humanoid", goal=goal, indicator=1.0, noise=noise), dual)

@@ -20,6 +20,14 @@ detaches the world model's and policy's conditioning (their losses do not
 reach encoder, text or context); stage 2 lets gradients through. PRO is
 frozen in both (stage 1 is the default at construction; PRO pretraining calls
 ``model.pro.unfreeze()``). The world model's targets are always detached.
+
+Latent collapse and PRO drift (DESIGN "Traps"): targets ``z_{t+h}`` and the
+policy's ``z*`` are gradient-stopped inside the losses, so no loss can pull
+the targets toward the prediction. There is one encoder, not a frozen copy
+for targets and PRO: a copy would cost a second encoder pass per decision
+(PRO must score ``z_t`` in the space the world model predicts in). The price
+is that stage 2 must keep the encoder's learning rate small and re-measure
+PRO's held-out AUROC afterwards; that belongs to the training code.
 """
 
 from __future__ import annotations
