@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import statistics
@@ -41,7 +42,7 @@ def observation(model: CortexModel) -> ObservationBatch:
 def measure(model: CortexModel, obs: ObservationBatch, repeats: int, device: str, **planner) -> dict:
     p = Planner(model, PlannerConfig(device=device, **planner))
     g = torch.Generator().manual_seed(0)
-    for _ in range(3):
+    for _ in range(10):  # warm-up: allocator and kernel selection
         p.decide(obs, generator=g)
     runs = [p.decide(obs, generator=g).timings_ms for _ in range(repeats)]
     return {"ms_per_decision": statistics.median(r["total"] for r in runs),
@@ -64,7 +65,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     result = {"benchmark": "planning", "threads": torch.get_num_threads(), "device": args.device,
               "torch": torch.__version__, "machine": platform.machine(), "processor": platform.processor(),
-              "repeats": args.repeats, "batch": 1, "cameras": list(CAMERAS), "presets": {}}
+              "repeats": args.repeats, "batch": 1, "cameras": list(CAMERAS),
+              "load_average_at_start": list(os.getloadavg()), "presets": {}}
     for name in args.presets:
         torch.manual_seed(0)
         model = CortexModel(preset(name)).eval()
