@@ -80,6 +80,10 @@ class GripperConfig(Config):
     tcp_offset: float = 0.11
     """Mount to TCP (pad centre) along +z (m)."""
     pad_friction: float = 1.2
+    finger_armature: float = 1.0
+    """Reflected drive inertia per finger (kg). It sets how stiff the pad contacts are:
+    MuJoCo's soft contacts scale with the effective mass, and a bare 45 g finger
+    would sink millimetres into what it squeezes."""
     closing_time: float = 0.3
     """Seconds to close fully at full force: finger damping ``c = max_force * closing_time / travel``."""
 
@@ -93,6 +97,7 @@ class GripperConfig(Config):
         )
         require(self.pad_friction > 0, "gripper.pad_friction must be > 0")
         require(self.closing_time > 0, "gripper.closing_time must be > 0")
+        require(self.finger_armature >= 0, "gripper.finger_armature must be >= 0")
 
     @property
     def finger_travel(self) -> float:
@@ -135,7 +140,7 @@ def add_parallel_gripper(
         finger.add_joint(
             name=f"{p}finger_{side}_joint", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, -sign, 0],
             range=[0.0, travel], limited=mujoco.mjtLimited.mjLIMITED_TRUE,
-            damping=cfg.max_force * cfg.closing_time / travel, armature=0.01,
+            damping=cfg.max_force * cfg.closing_time / travel, armature=cfg.finger_armature,
         )
         # Finger body behind the pad; the pad's inner face is at finger y = 0.
         _box(
@@ -145,7 +150,7 @@ def add_parallel_gripper(
         _box(
             finger, f"{p}finger_{side}_pad", (0.011, 0.002, pad_half_len), (0, sign * 0.002, pad_z),
             mass=finger_mass * 0.2, rgba=[0.1, 0.1, 0.1, 1], condim=4,
-            friction=[cfg.pad_friction, 0.02, 0.002], solref=[0.005, 1.0],
+            friction=[cfg.pad_friction, 0.02, 0.002], solref=[0.004, 1.0], solimp=[0.99, 0.999, 0.0005, 0.5, 2],
         )
         finger.add_site(
             name=f"{p}finger_{side}_pad_site", type=mujoco.mjtGeom.mjGEOM_BOX,
