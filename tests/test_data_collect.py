@@ -1,0 +1,182 @@
+"""`cortex collect`: real MuJoCo episodes of the scripted expert, real spawn workers, a real LeRobot v3.0 dataset."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections import Counter
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from cortex_sdk import registry  # noqa: E402
+from cortex_sdk.contract import ACTION_DIM, Intervention, InterventionCause  # noqa: E402
+from cortex_sdk.control.actions import to_relative  # noqa: E402
+from cortex_sdk.control.rotations import rot6d_to_matrix, rotation_error  # noqa: E402
+from cortex_sdk.data import open_dataset  # noqa: E402
+from cortex_sdk.data.collect import (  # noqa: E402
+    FAILURE_CAUSES,
+    CollectConfig,
+    _failure_index,
+    collect,
+    ee_poses_from_state,
+    plan_episodes,
+    state_names,
+)
+from cortex_sdk.errors import ConfigError, DatasetError, UnknownPluginError  # noqa: E402
+from cortex_sdk.sim.telemetry import CHANNELS, StepTelemetry  # noqa: E402
+
+TIME_LIMIT_S = 3.0
+SEED = 5  # failure rate 0.5 from seed 5 plans: clean, wrong_bin, rushed_approach
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+    out = tmp_path_factory.mktemp("collect") / "ds"
+    config = CollectConfig(task="pick_place", embodiment="single_ur", episodes=3, out=str(out), failure_rate=0.5,
+                           workers=2, seed=SEED, time_limit_s=TIME_LIMIT_S)
+    result = collect(config, progress=False)
+    return config, result
+
+
+def test_plan_is_seeded_per_episode_and_independent_of_workers():
+    task = registry.load_task("pick_place")
+    base = dict(task="pick_place", embodiment="single_ur", episodes=40, out="unused", failure_rate=0.5, seed=7)
+    one = plan_episodes(CollectConfig(**base, workers=1), task.failure_modes)
+    four = plan_episodes(CollectConfig(**base, workers=4), task.failure_modes)
+    assert one == four
+    assert [p.seed for p in one] == list(range(7, 47))
+    injected = [p.failure for p in one if p.failure]
+    assert 8 < len(injected) < 32 and set(injected) <= set(task.failure_modes)
+    # A longer run starts with the same episodes: episode i does not depend on how many follow.
+    assert plan_episodes(CollectConfig(**{**base, "episodes": 10}), task.failure_modes) == one[:10]
+    assert all(p.failure is None for p in plan_episodes(CollectConfig(**{**base, "failure_rate": 0.0}), task.failure_modes))
+    assert all(p.failure for p in plan_episodes(CollectConfig(**{**base, "failure_rate": 1.0}), task.failure_modes))
+
+
+def test_bad_configuration_fails_with_the_field_and_the_fix(tmp_path):
+    with pytest.raises(ConfigError, match="failure_rate"):
+        CollectConfig(task="pick_place", embodiment="single_ur", episodes=1, out="x", failure_rate=1.5)
+    with pytest.raises(ConfigError, match="episodes"):
+        CollectConfig(task="pick_place", embodiment="single_ur", episodes=0, out="x")
+    with pytest.raises(ConfigError, match="defines no failure modes"):
+        plan_episodes(CollectConfig(task="t", embodiment="e", episodes=1, out="x", failure_rate=0.1), ())
+    with pytest.raises(UnknownPluginError):
+        collect(CollectConfig(task="no_such_task", embodiment="single_ur", episodes=1, out=str(tmp_path / "a")))
+
+
+def test_failure_label_of_a_tick():
+    from cortex_sdk.sim.env import StepRecord
+
+    def record(drop=(), intervention=None):
+        tele = StepTelemetry(gripper_object_contact=[False], grasp=[-1], drop=list(drop))
+        return StepRecord(time_s=0.0, progress=0.0, subtask=0, telemetry=tele, joint_command=np.zeros(6),
+                          gripper_command=np.zeros(1), intervention=intervention)
+
+    labels = ("none", *FAILURE_CAUSES)
+    assert _failure_index(record()) == 0
+    assert labels[_failure_index(record(drop=[0]))] == "drop"
+    hit = Intervention(InterventionCause.COLLISION, 1.0, "arm hit the table", "re-homed")
+    assert labels[_failure_index(record(drop=[0], intervention=hit))] == "collision"  # the counted event wins
+
+
+def test_collected_dataset_has_the_documented_features(collected):
+    config, result = collected
+    assert result.errors == [] and result.missing == [] and not result.interrupted
+    reader = open_dataset(config.out)
+    assert reader.num_episodes == 3 and reader.info["codebase_version"] == "v3.0"
+    feats = reader.features
+    emb = registry.load_embodiment("single_ur")
+    for cam in ("arm_wrist_camera", "scene"):
+        assert feats[f"observation.images.{cam}"]["dtype"] == "video"
+        assert feats[f"observation.images.{cam}"]["shape"] == [96, 96, 3]
+    assert feats["observation.state"]["shape"] == [2 * 6 + 9 + 1]
+    assert feats["observation.state"]["names"] == state_names(emb)
+    assert feats["observation.force"]["shape"] == [6]
+    assert feats["action"]["shape"] == [ACTION_DIM]
+    for channel in (*CHANNELS, "grasp", "drop"):
+        assert feats[f"telemetry.{channel}"]["shape"] == [1]
+        assert np.all(np.isfinite(reader.column(f"telemetry.{channel}")))
+    assert feats["subtask_index"]["info"]["labels"] == ["grasp", "transport", "place"]
+    assert feats["failure"]["info"]["labels"] == ["none", *FAILURE_CAUSES]
+    progress = reader.column("progress")
+    assert np.all((progress >= 0) & (progress <= 1)) and progress.max() > 0.1  # the gripper approached the item
+    assert reader.info["robot_type"] == "single_ur"
+    # Camera frames decode and show a scene, not a blank image.
+    frames = reader.episode_frames("observation.images.scene", 0)
+    assert frames.shape == (reader.episodes[0]["length"], 96, 96, 3) and frames.std() > 10
+
+
+def test_frames_match_executed_ticks_and_outcomes_are_recorded(collected):
+    config, result = collected
+    reader = open_dataset(config.out)
+    planned = {p.index: p.failure for p in plan_episodes(config, registry.load_task("pick_place").failure_modes)}
+    assert Counter(planned.values()) == Counter([None, "wrong_bin", "rushed_approach"])
+    for e in result.episodes:
+        assert e.failure == planned[e.index] and e.seed == SEED + e.index
+        assert e.frames == round(e.sim_time_s * 30)  # one frame per executed 30 Hz tick
+        assert TIME_LIMIT_S * 30 <= e.frames < TIME_LIMIT_S * 30 + 12  # ran to the limit, then ended its chunk
+    recorded = Counter((ep["failure_cause"], ep["length"], ep["success"], ep["interventions"]) for ep in reader.episodes)
+    summaries = Counter((e.failure, e.frames, e.success, len(e.interventions)) for e in result.episodes)
+    assert recorded == summaries
+    for ep in reader.episodes:
+        assert ep["embodiment"] == "single_ur" and 0.0 <= ep["credit"] <= 1.0 and ep["success"] is not None
+    frame_index = reader.column("frame_index")
+    for ep in reader.episodes:
+        assert np.array_equal(frame_index[ep["dataset_from_index"]:ep["dataset_to_index"]], np.arange(ep["length"]))
+
+
+def test_actions_are_absolute_targets(collected):
+    config, _ = collected
+    reader = open_dataset(config.out)
+    actions = reader.column("action")
+    state = reader.column("observation.state")
+    names = reader.features["observation.state"]["names"]
+    for ep in reader.episodes:
+        start = ep["dataset_from_index"]
+        poses = ee_poses_from_state(state[start], names)
+        assert poses.shape == (1, 4, 4)
+        relative = to_relative(actions[start:start + 12].astype(np.float64), poses)
+        step = np.linalg.norm(relative[0, :3])
+        # One 30 Hz tick from the measured pose: at most 4 cm even for the 3x rushed approach.
+        assert step < (0.045 if ep["failure_cause"] == "rushed_approach" else 0.02)
+        assert np.rad2deg(rotation_error(rot6d_to_matrix(relative[0, 3:9]), np.eye(3))) < 10
+        # Absolute, not relative: the stored target sits where the end effector is, far from the origin.
+        assert np.linalg.norm(actions[start, :3] - poses[0, :3, 3]) < 0.045 < np.linalg.norm(actions[start, :3])
+        assert np.all(actions[start:ep["dataset_to_index"], 10:] == 0)  # the absent second arm slot stays zero
+    # Along an episode the targets move (the expert approaches the item), and the robot follows them.
+    ep = reader.episodes[0]
+    a, s = actions[ep["dataset_from_index"]:ep["dataset_to_index"]], state[ep["dataset_from_index"]:ep["dataset_to_index"]]
+    ee = ee_poses_from_state(s, names)[:, 0, :3, 3]
+    assert np.linalg.norm(a[-1, :3] - a[0, :3]) > 0.05
+    assert np.linalg.norm(ee[-1] - a[-13, :3]) < 0.05
+
+
+def test_foreign_state_names_give_a_clear_error():
+    with pytest.raises(DatasetError, match="ee.x"):
+        ee_poses_from_state(np.zeros(6), [f"q{i}" for i in range(6)])
+
+
+def test_cli_appends_and_prints_the_summary(collected, tmp_path, capsys):
+    from cortex_cli.main import main
+
+    config, _ = collected
+    root = tmp_path / "ds"
+    shutil.copytree(config.out, root)
+    rc = main(["collect", "--task", "pick_place", "--embodiment", "single_ur", "--episodes", "1", "--seed", "3",
+               "--time-limit", "12", "--workers", "1", "--out", str(root), "--no-progress"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "collected 1 of 1 episodes of pick_place on single_ur" in out
+    assert "success   100.0% of 1 episodes" in out  # the clean expert places the item within 12 s
+    assert "dataset   4 episodes" in out
+    reader = open_dataset(root)
+    assert reader.num_episodes == 4
+    assert reader.episodes[3]["success"] is True and reader.episodes[3]["failure_cause"] is None
+    assert reader.summary()["success_rate"] == pytest.approx(0.25)
+    # Appending with different features is refused before any worker starts.
+    rc = main(["collect", "--task", "pick_place", "--embodiment", "single_ur", "--episodes", "1",
+               "--camera-size", "64", "--out", str(root), "--no-progress"])
+    assert rc == 2 and "record into a new directory" in capsys.readouterr().err.lower()
