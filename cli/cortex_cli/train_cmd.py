@@ -1,0 +1,171 @@
+"""``cortex pretrain-encoder``, ``cortex pretrain-pro``, ``cortex finetune``: the training verbs.
+
+Each trains into ``--out`` (a checkpoint directory) and can continue an
+interrupted run with ``--resume``. ``--nproc N`` re-runs the command under
+``torchrun`` with N data-parallel processes (gloo on CPU, NCCL on GPU).
+Settings without a flag of their own: ``--train key=value`` (the loop, see
+``cortex_sdk.training.TrainConfig``), ``--objective key=value`` (the verb's
+objective) and, for ``pretrain-encoder``, ``--set key=value`` (the model).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from typing import Any
+
+from cortex_cli.output import print_json
+
+_FLAGS: dict[str, list[tuple[str, str, str]]] = {}
+"""verb -> (flag, dest, kind) of every option, to rebuild the command line for --nproc."""
+
+
+def _add(parser: argparse.ArgumentParser, verb: str, flag: str, kind: str = "value", **kwargs: Any) -> None:
+    action = parser.add_argument(flag, **kwargs)
+    _FLAGS.setdefault(verb, []).append((flag, action.dest, kind))
+
+
+def _common(parser: argparse.ArgumentParser, verb: str) -> None:
+    _add(parser, verb, "--data", required=True, help="dataset directory (LeRobot v3.0, e.g. from `cortex collect`)")
+    _add(parser, verb, "--out", required=True, help="checkpoint directory to write")
+    _add(parser, verb, "--steps", type=int, default=None, help="optimiser steps (default 1000)")
+    _add(parser, verb, "--batch-size", type=int, default=None, help="samples per step over all processes (default 32)")
+    _add(parser, verb, "--lr", type=float, default=None, help="peak learning rate (default 3e-4)")
+    _add(parser, verb, "--seed", type=int, default=None)
+    _add(parser, verb, "--save-every", type=int, default=None, help="steps between checkpoints (default 100)")
+    _add(parser, verb, "--val-every", type=int, default=None, help="steps between validations (default 100)")
+    _add(parser, verb, "--device", default=None, help="auto (default), cpu, cuda or cuda:N")
+    _add(parser, verb, "--train", kind="list", action="append", default=[], metavar="KEY=VALUE",
+         help="any TrainConfig field, e.g. --train warmup_steps=20")
+    _add(parser, verb, "--objective", kind="list", action="append", default=[], metavar="KEY=VALUE",
+         help="any field of this verb's objective config")
+    _add(parser, verb, "--resume", kind="flag", action="store_true", help="continue the checkpoint in --out")
+    _add(parser, verb, "--nproc", type=int, default=1, help="data-parallel processes on this machine (torchrun)")
+    _add(parser, verb, "--no-progress", kind="flag", action="store_true", help="no progress bar")
+    _add(parser, verb, "--json", kind="flag", action="store_true", help="print the results as JSON")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    enc = sub.add_parser("pretrain-encoder", help="pretrain the visual encoder (reconstruction) on every frame")
+    _common(enc, "pretrain-encoder")
+    _add(enc, "pretrain-encoder", "--preset", default="tiny", help="model preset: tiny, small or base")
+    _add(enc, "pretrain-encoder", "--set", kind="list", action="append", default=[], metavar="KEY=VALUE",
+         help="any ModelConfig field, e.g. --set state_dim=64")
+    enc.set_defaults(handler=_pretrain_encoder, train_verb="pretrain-encoder")
+
+    pro = sub.add_parser("pretrain-pro", help="pretrain PRO's value/risk/termination heads on labelled episodes")
+    _common(pro, "pretrain-pro")
+    _add(pro, "pretrain-pro", "--encoder", required=True, help="checkpoint from `cortex pretrain-encoder`")
+    pro.set_defaults(handler=_pretrain_pro, train_verb="pretrain-pro")
+
+    fin = sub.add_parser("finetune", help="train world model and action head (knowledge insulation, PRO frozen)")
+    _common(fin, "finetune")
+    _add(fin, "finetune", "--task", required=True, help="task plugin name (its eps, lambda, beta give I_t)")
+    _add(fin, "finetune", "--embodiment", default=None, help="train on this embodiment's episodes only")
+    _add(fin, "finetune", "--stage", default=None, choices=["1", "2", "both"],
+         help="1: backbone insulated; 2: end to end; both (default): 1 then 2")
+    _add(fin, "finetune", "--preset", default=None, help="check the encoder checkpoint has this preset")
+    _add(fin, "finetune", "--encoder", default=None, help="checkpoint from `cortex pretrain-encoder`")
+    _add(fin, "finetune", "--pro", default=None, help="checkpoint from `cortex pretrain-pro`")
+    _add(fin, "finetune", "--reactive", kind="flag", action="store_true",
+         help="the reactive ablation: no world model, no PRO, no rollout conditioning")
+    fin.set_defaults(handler=_finetune, train_verb="finetune")
+
+
+def _argv(args: argparse.Namespace) -> list[str]:
+    """The verb's command line without --nproc (what each torchrun process runs)."""
+    out = [args.train_verb]
+    for flag, dest, kind in _FLAGS[args.train_verb]:
+        value = getattr(args, dest)
+        if flag == "--nproc" or value is None or value is False:
+            continue
+        if kind == "flag":
+            out.append(flag)
+        elif kind == "list":
+            for item in value:
+                out += [flag, item]
+        else:
+            out += [flag, str(value)]
+    return out
+
+
+def _train_config(args: argparse.Namespace):
+    from cortex_sdk.training import TrainConfig
+
+    values = {"steps": args.steps, "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
+              "save_every": args.save_every, "val_every": args.val_every, "device": args.device}
+    config = TrainConfig(**{k: v for k, v in values.items() if v is not None})
+    if args.no_progress:
+        config.progress = False
+    return config.override(args.train) if args.train else config
+
+
+def _launch_if_needed(args: argparse.Namespace) -> int | None:
+    if args.nproc > 1 and int(os.environ.get("WORLD_SIZE", "1")) == 1:
+        from cortex_sdk.training.distributed import launch
+
+        return launch(args.nproc, _argv(args))
+    return None
+
+
+def _report(args: argparse.Namespace, results: dict[str, Any]) -> int:
+    if int(os.environ.get("RANK", "0")) != 0:
+        return 0
+    if args.json:
+        print_json(results)
+        return 0
+    print(f"{args.train_verb}: checkpoint {args.out}")
+    for key, value in results.items():
+        if isinstance(value, dict):
+            inner = ", ".join(f"{k} {_fmt(v)}" for k, v in value.items() if not isinstance(v, dict))
+            print(f"  {key}: {inner}")
+        else:
+            print(f"  {key}: {_fmt(value)}")
+    return 0
+
+
+def _fmt(value: Any) -> str:
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
+
+
+def _pretrain_encoder(args: argparse.Namespace) -> int:
+    code = _launch_if_needed(args)
+    if code is not None:
+        return code
+    from cortex_sdk.training import EncoderObjectiveConfig, pretrain_encoder
+
+    objective = EncoderObjectiveConfig().override(args.objective) if args.objective else EncoderObjectiveConfig()
+    results = pretrain_encoder(args.data, args.out, preset_name=args.preset, model_overrides=args.set,
+                               train=_train_config(args), objective=objective, resume=args.resume)
+    return _report(args, results)
+
+
+def _pretrain_pro(args: argparse.Namespace) -> int:
+    code = _launch_if_needed(args)
+    if code is not None:
+        return code
+    from cortex_sdk.training import PROObjectiveConfig, pretrain_pro
+
+    objective = PROObjectiveConfig().override(args.objective) if args.objective else PROObjectiveConfig()
+    results = pretrain_pro(args.data, args.encoder, args.out, train=_train_config(args), objective=objective,
+                           resume=args.resume)
+    return _report(args, results)
+
+
+def _finetune(args: argparse.Namespace) -> int:
+    code = _launch_if_needed(args)
+    if code is not None:
+        return code
+    from cortex_sdk.training import FinetuneConfig, finetune
+
+    objective = FinetuneConfig()
+    if args.objective:
+        objective = objective.override(args.objective)
+    if args.stage is not None:
+        objective.stage = args.stage
+    if args.reactive:
+        objective.reactive = True
+    objective = FinetuneConfig.from_dict(objective.to_dict())  # re-validate
+    results = finetune(args.data, args.task, args.out, encoder=args.encoder, pro=args.pro, preset_name=args.preset,
+                       embodiment=args.embodiment, train=_train_config(args), objective=objective, resume=args.resume)
+    return _report(args, results)

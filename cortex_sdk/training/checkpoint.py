@@ -1,0 +1,287 @@
+"""Checkpoints: a directory of safetensors files and one ``record.json``; nothing is ever unpickled.
+
+Layout of a checkpoint directory ``C``::
+
+    record.json            kind, model config, training/objective config, dataset identity and
+                           normalisation, embodiments, task, horizons and stride, training state
+                           (step, epoch, position, Python/NumPy RNG), parents, metrics, file digests
+    model.safetensors      the live weights of the whole CortexModel (+ ``decoder.*`` for encoders)
+    ema.safetensors        EMA copies of the trained parameters (what inference loads by default)
+    optimizer.safetensors  AdamW moments and step counts, keyed by parameter name
+    rng.safetensors        torch CPU (and CUDA) generator states and the loss-noise generator
+    anchor.safetensors     finetune only: the frozen pretrained text + encoder (PRO inputs, WM targets)
+
+Crash safety (a redo log). A save writes every file into ``C/.incoming/``,
+fsyncs it, then writes ``C/.incoming/COMPLETE``; only then are the files
+moved over the old ones (``os.replace``, ``record.json`` last) and the
+staging directory removed. :func:`recover` runs before every read: a staging
+directory with ``COMPLETE`` is rolled forward (the crash hit while moving),
+one without is discarded (the crash hit while writing, and the previous
+checkpoint is intact). A SIGKILL therefore loses at most the steps since the
+last save.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import random
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from cortex_sdk.errors import CheckpointError, CheckpointMismatchError
+
+FORMAT = "cortex-checkpoint/1"
+RECORD = "record.json"
+STAGING = ".incoming"
+COMPLETE = "COMPLETE"
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def weights_digest(state: dict[str, torch.Tensor], prefixes: tuple[str, ...] = ("",)) -> str:
+    """A short sha256 of the tensors whose names start with one of ``prefixes`` (names and bytes)."""
+    h = hashlib.sha256()
+    for name in sorted(state):
+        if name.startswith(prefixes):
+            t = state[name].detach().cpu().contiguous()
+            h.update(name.encode())
+            h.update(str(t.dtype).encode())
+            h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()[:16]
+
+
+def recover(directory: str | Path) -> None:
+    """Finish or discard an interrupted save in ``directory`` (see the module docstring)."""
+    root = Path(directory)
+    staging = root / STAGING
+    if not staging.is_dir():
+        return
+    if (staging / COMPLETE).is_file():
+        names = [p.name for p in staging.iterdir() if p.name not in (COMPLETE, RECORD)]
+        for name in sorted(names):
+            os.replace(staging / name, root / name)
+        if (staging / RECORD).is_file():
+            os.replace(staging / RECORD, root / RECORD)
+    shutil.rmtree(staging, ignore_errors=True)
+
+
+def save(directory: str | Path, tensors: dict[str, dict[str, torch.Tensor]], record: dict[str, Any]) -> Path:
+    """Write a checkpoint: ``tensors`` maps a file stem (``"model"``) to a flat state dict."""
+    root = Path(directory)
+    root.mkdir(parents=True, exist_ok=True)
+    recover(root)
+    staging = root / STAGING
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir()
+    digests = {}
+    for stem, state in tensors.items():
+        path = staging / f"{stem}.safetensors"
+        save_file({k: v.detach().contiguous().cpu() for k, v in state.items()}, str(path), metadata={"format": FORMAT})
+        _fsync(path)
+        digests[path.name] = file_digest(path)
+    record = dict(record, format=FORMAT, files=digests)
+    (staging / RECORD).write_text(json.dumps(record, indent=2, sort_keys=True, default=_json_default) + "\n")
+    _fsync(staging / RECORD)
+    (staging / COMPLETE).write_text("ok\n")
+    _fsync(staging / COMPLETE)
+    _fsync(staging)
+    recover(root)
+    return root
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (np.floating,)):
+        return float(value)
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, tuple):
+        return list(value)
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
+@dataclasses.dataclass
+class Checkpoint:
+    """A checkpoint directory opened for reading (its record parsed, its files verified on access)."""
+
+    path: Path
+    record: dict[str, Any]
+
+    @classmethod
+    def open(cls, directory: str | Path, kind: str | tuple[str, ...] | None = None) -> "Checkpoint":
+        root = Path(directory)
+        if not root.is_dir():
+            raise CheckpointError(f"checkpoint {root} does not exist; pass the --out directory of a training run")
+        recover(root)
+        record_path = root / RECORD
+        if not record_path.is_file():
+            raise CheckpointError(f"{root} holds no {RECORD}; it is not a Cortex checkpoint (or its first save never finished)")
+        try:
+            record = json.loads(record_path.read_text())
+        except json.JSONDecodeError as exc:
+            raise CheckpointError(f"{record_path} is not valid JSON ({exc}); the checkpoint is corrupt, retrain or restore it") from None
+        if record.get("format") != FORMAT:
+            raise CheckpointError(f"{root} has format {record.get('format')!r}; this SDK reads {FORMAT!r}")
+        ckpt = cls(root, record)
+        kinds = (kind,) if isinstance(kind, str) else kind
+        if kinds is not None and record.get("kind") not in kinds:
+            raise CheckpointMismatchError(
+                f"checkpoint {root} is a {record.get('kind')!r} checkpoint; this slot takes {' or '.join(map(repr, kinds))} "
+                f"(made by `cortex {'pretrain-encoder' if kinds[0] == 'encoder' else 'pretrain-pro' if kinds[0] == 'pro' else 'finetune'}`)"
+            )
+        return ckpt
+
+    @property
+    def kind(self) -> str:
+        return str(self.record["kind"])
+
+    @property
+    def step(self) -> int:
+        return int(self.record["state"]["step"])
+
+    def has(self, stem: str) -> bool:
+        return (self.path / f"{stem}.safetensors").is_file()
+
+    def tensors(self, stem: str) -> dict[str, torch.Tensor]:
+        """The state dict stored in ``<stem>.safetensors`` (its digest checked against the record)."""
+        path = self.path / f"{stem}.safetensors"
+        if not path.is_file():
+            raise CheckpointError(f"checkpoint {self.path} lacks {path.name}; it is incomplete, retrain or restore it")
+        expected = self.record.get("files", {}).get(path.name)
+        if expected is not None and file_digest(path) != expected:
+            raise CheckpointError(f"{path} does not match the digest in {RECORD}; the file is corrupt or was replaced")
+        try:
+            return load_file(str(path))
+        except Exception as exc:  # safetensors raises its own error types
+            raise CheckpointError(f"{path} is not a readable safetensors file ({exc})") from None
+
+
+# ---------------------------------------------------------------------- compatibility checks
+
+ENCODER_FIELDS = ("preset", "cameras", "image_size", "state_dim", "force_dim", "object_state_dim", "embodiments",
+                  "text_vocab", "text_max_tokens", "text_dim", "text_backbone_dir", "vision_backbone_dir",
+                  "conv_channels", "latent_dim", "hidden_dim")
+"""Model settings that shape text + encoder: a checkpoint reused for them must agree on all of these."""
+
+
+def check_model(record: dict[str, Any], model: dict[str, Any], fields: tuple[str, ...], what: str, path: Path) -> None:
+    """Raise :class:`CheckpointMismatchError` naming the first differing model setting (preset and embodiments first)."""
+    stored = record.get("model", {})
+    for field in fields:
+        a, b = stored.get(field), model.get(field)
+        if isinstance(a, list):
+            a = tuple(a)
+        if isinstance(b, list):
+            b = tuple(b)
+        if a != b:
+            if field == "preset":
+                fix = f"pass --preset {a} or retrain the {what} with --preset {b}"
+            elif field == "embodiments":
+                fix = "train on the same embodiments (model.embodiments) or retrain the " + what
+            else:
+                fix = f"use the same model.{field} or retrain the {what}"
+            raise CheckpointMismatchError(f"{what} checkpoint {path} differs in model.{field}: it has {a!r}, "
+                                          f"this run asks for {b!r}; {fix}")
+
+
+def check_dataset(record: dict[str, Any], fingerprint: str, root: str, what: str, path: Path) -> None:
+    stored = record.get("dataset", {})
+    if stored.get("fingerprint") != fingerprint:
+        raise CheckpointMismatchError(
+            f"{what} checkpoint {path} was trained on dataset {stored.get('root')!r} (fingerprint "
+            f"{stored.get('fingerprint')}), this run reads {root!r} (fingerprint {fingerprint}); the dataset differs: "
+            "pass the same --data or start a new run in another --out directory"
+        )
+
+
+# ---------------------------------------------------------------------- optimizer and RNG state
+
+def optimizer_tensors(optimizer: torch.optim.Optimizer, names: dict[int, str]) -> dict[str, torch.Tensor]:
+    """AdamW state as flat tensors ``<slot>/<parameter name>`` (``names``: id(param) -> name)."""
+    out: dict[str, torch.Tensor] = {}
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            state = optimizer.state.get(p)
+            if not state:
+                continue
+            name = names[id(p)]
+            for slot, value in state.items():
+                out[f"{slot}/{name}"] = value if isinstance(value, torch.Tensor) else torch.tensor(value)
+    return out
+
+
+def load_optimizer_tensors(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor],
+                           names: dict[int, str]) -> None:
+    """Inverse of :func:`optimizer_tensors` (state tensors moved to each parameter's device)."""
+    by_name: dict[str, dict[str, torch.Tensor]] = {}
+    for key, value in tensors.items():
+        slot, _, name = key.partition("/")
+        by_name.setdefault(name, {})[slot] = value
+    known = set(names.values())
+    unknown = sorted(set(by_name) - known)
+    if unknown:
+        raise CheckpointMismatchError(f"optimizer state names parameters this model lacks: {unknown[:5]}; "
+                                      "the checkpoint was made by a different model or objective")
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            slots = by_name.get(names[id(p)])
+            if slots:
+                optimizer.state[p] = {k: (v.to(p.device) if k != "step" else v) for k, v in slots.items()}
+
+
+def rng_state(generators: dict[str, torch.Generator]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Random state of torch (CPU, CUDA), the given generators, NumPy and Python: (tensors, JSON)."""
+    tensors = {"torch_cpu": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        for i, s in enumerate(torch.cuda.get_rng_state_all()):
+            tensors[f"torch_cuda_{i}"] = s
+    for name, gen in generators.items():
+        tensors[f"gen_{name}"] = gen.get_state()
+    np_state = np.random.get_state()
+    py_state = random.getstate()
+    meta = {
+        "numpy": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
+        "python": [py_state[0], list(py_state[1]), py_state[2]],
+    }
+    return tensors, meta
+
+
+def set_rng_state(tensors: dict[str, torch.Tensor], meta: dict[str, Any], generators: dict[str, torch.Generator]) -> None:
+    torch.set_rng_state(tensors["torch_cpu"])
+    if torch.cuda.is_available():
+        states = [tensors[k] for k in sorted(tensors) if k.startswith("torch_cuda_")]
+        if len(states) == torch.cuda.device_count():
+            torch.cuda.set_rng_state_all(states)
+    for name, gen in generators.items():
+        key = f"gen_{name}"
+        if key in tensors:
+            gen.set_state(tensors[key])
+    n = meta["numpy"]
+    np.random.set_state((n[0], np.asarray(n[1], dtype=np.uint32), n[2], n[3], n[4]))
+    p = meta["python"]
+    random.setstate((p[0], tuple(p[1]), p[2]))

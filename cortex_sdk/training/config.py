@@ -1,0 +1,155 @@
+"""Typed configurations of training runs (saved in every checkpoint's ``record.json``).
+
+:class:`TrainConfig` holds what every run shares (the optimisation loop);
+:class:`EncoderObjectiveConfig`, :class:`PROObjectiveConfig` and
+:class:`FinetuneConfig` hold what each verb adds. Horizons and stride come
+from the :class:`~cortex_sdk.models.ModelConfig` (the trained maxima) and
+never from planner settings: k, H_wm and H_act at inference change nothing
+here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+from cortex_sdk.config import Config, require
+
+
+@dataclasses.dataclass
+class TrainConfig(Config):
+    """The optimisation loop: AdamW, warm-up + cosine, clipping, EMA, checkpoints, logging.
+
+    Learning rate at step ``n`` (0-based, ``W`` warm-up steps, ``N`` total)::
+
+        lr(n) = lr * (n + 1) / W                                       n < W
+        lr(n) = lr * (m + (1 - m) * (1 + cos(pi * (n - W) / (N - W))) / 2)   otherwise
+
+    with ``m = min_lr_ratio``. It is a pure function of the step, so resuming
+    restores the schedule exactly by restoring the step. EMA weights follow
+    ``e <- d_n e + (1 - d_n) w`` with ``d_n = min(ema_decay, (1 + n) / (10 + n))``
+    (the usual warm-up, so short runs still get a useful average).
+    """
+
+    steps: int = 1000
+    batch_size: int = 32
+    """Samples per optimiser step summed over all processes (each of P processes takes batch_size / P)."""
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    """AdamW decoupled weight decay, applied to matrices only (not to biases, norms or embeddings)."""
+    betas: tuple[float, float] = (0.9, 0.95)
+    warmup_steps: int = 50
+    min_lr_ratio: float = 0.1
+    grad_clip: float = 1.0
+    """Global gradient-norm clip (0 disables)."""
+    ema_decay: float = 0.995
+    """0 disables the EMA (the EMA file then equals the live weights)."""
+    seed: int = 0
+    save_every: int = 100
+    """Steps between checkpoints (a SIGKILL loses at most this many); the last step is always saved."""
+    val_every: int = 100
+    val_batches: int = 4
+    """Validation batches (fixed order, fixed noise) per evaluation; 0 skips validation."""
+    log_every: int = 10
+    val_fraction: float = 0.1
+    """Episodes held out for validation (seeded split by episode)."""
+    device: str = "auto"
+    """"auto" (CUDA when available, else CPU), "cpu", "cuda" or "cuda:N"."""
+    autocast: bool = True
+    """bfloat16 autocast on CUDA (never on CPU)."""
+    progress: bool = True
+    """A tqdm progress bar with loss and throughput on rank 0."""
+    threads: int = 0
+    """torch intra-op threads per process (0: on CPU, half the cores per process, at least 1; on CUDA torch's default)."""
+
+    def __post_init__(self) -> None:
+        self.betas = tuple(float(b) for b in self.betas)
+        for name in ("steps", "batch_size", "save_every", "val_every", "log_every"):
+            value = getattr(self, name)
+            require(isinstance(value, int) and value >= 1, f"train.{name} = {value!r} must be an integer >= 1")
+        for name in ("warmup_steps", "val_batches", "threads"):
+            value = getattr(self, name)
+            require(isinstance(value, int) and value >= 0, f"train.{name} = {value!r} must be an integer >= 0")
+        require(self.lr > 0, f"train.lr = {self.lr} must be > 0")
+        require(self.weight_decay >= 0, f"train.weight_decay = {self.weight_decay} must be >= 0")
+        require(len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas), f"train.betas = {self.betas} must be two numbers in [0, 1)")
+        require(0 <= self.min_lr_ratio <= 1, f"train.min_lr_ratio = {self.min_lr_ratio} must be in [0, 1]")
+        require(self.grad_clip >= 0, f"train.grad_clip = {self.grad_clip} must be >= 0 (0 disables clipping)")
+        require(0 <= self.ema_decay < 1, f"train.ema_decay = {self.ema_decay} must be in [0, 1)")
+        require(0 <= self.val_fraction < 1, f"train.val_fraction = {self.val_fraction} must be in [0, 1)")
+        require(self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),
+                f"train.device = {self.device!r} must be 'auto', 'cpu' or 'cuda[:N]'")
+
+
+@dataclasses.dataclass
+class EncoderObjectiveConfig(Config):
+    """Weights of the encoder-pretraining reconstruction terms (see :mod:`cortex_sdk.training.objectives`)."""
+
+    image_weight: float = 1.0
+    state_weight: float = 0.1
+    decoder_channels: int = 0
+    """Channels of the image decoder (0: the model's conv_channels)."""
+
+    def __post_init__(self) -> None:
+        require(self.image_weight > 0, f"encoder.image_weight = {self.image_weight} must be > 0")
+        require(self.state_weight >= 0, f"encoder.state_weight = {self.state_weight} must be >= 0")
+        require(self.decoder_channels >= 0, f"encoder.decoder_channels = {self.decoder_channels} must be >= 0")
+
+
+@dataclasses.dataclass
+class PROObjectiveConfig(Config):
+    """Weights of PRO's three pretraining terms."""
+
+    progress_weight: float = 1.0
+    risk_weight: float = 1.0
+    termination_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("progress_weight", "risk_weight", "termination_weight"):
+            require(getattr(self, name) >= 0, f"pro.{name} = {getattr(self, name)} must be >= 0")
+
+
+@dataclasses.dataclass
+class FinetuneConfig(Config):
+    """World model + action head training, ``L = L_FM + lambda_wm L_WM (+ lambda_sub L_sub)``.
+
+    ``stage`` 1 keeps encoder and text frozen and detaches the world model's
+    and policy's conditioning (knowledge insulation); 2 trains everything
+    but PRO end to end; ``both`` runs stage 1 for ``stage1_fraction`` of the
+    steps, then stage 2. ``indicator_candidates`` is how many world-model
+    candidates the real future is scored against for ``I_t``; it is a
+    training setting of its own, independent of the planner's k.
+    """
+
+    stage: Literal["1", "2", "both"] = "both"
+    stage1_fraction: float = 0.5
+    lambda_wm: float = 1.0
+    lambda_subtask: float = 0.1
+    """Weight of the context's subtask cross-entropy (the backbone's own loss, active in both stages)."""
+    encoder_lr_scale: float = 0.1
+    """Stage 2 learning-rate factor of encoder and text: keeps them near the frozen anchor PRO was trained on."""
+    indicator_candidates: int = 2
+    indicator_wm_steps: int = 0
+    """Euler steps of the candidates scored for I_t (0: model.wm_steps)."""
+    reactive: bool = False
+    """Reactive ablation: no world model, no PRO, no rollout conditioning; same data, encoder, head, budget."""
+    min_action_scale: float = 0.01
+    """Floor of the per-dimension scale of relative actions (a near-constant dimension is not blown up)."""
+
+    def __post_init__(self) -> None:
+        self.stage = str(self.stage)
+        require(self.stage in ("1", "2", "both"), f"finetune.stage = {self.stage!r} must be 1, 2 or both")
+        require(0 < self.stage1_fraction < 1, f"finetune.stage1_fraction = {self.stage1_fraction} must be in (0, 1)")
+        require(self.lambda_wm >= 0, f"finetune.lambda_wm = {self.lambda_wm} must be >= 0")
+        require(self.lambda_subtask >= 0, f"finetune.lambda_subtask = {self.lambda_subtask} must be >= 0")
+        require(0 <= self.encoder_lr_scale <= 1, f"finetune.encoder_lr_scale = {self.encoder_lr_scale} must be in [0, 1]")
+        require(isinstance(self.indicator_candidates, int) and self.indicator_candidates >= 1,
+                f"finetune.indicator_candidates = {self.indicator_candidates!r} must be an integer >= 1")
+        require(self.indicator_wm_steps >= 0, f"finetune.indicator_wm_steps = {self.indicator_wm_steps} must be >= 0")
+        require(self.min_action_scale > 0, f"finetune.min_action_scale = {self.min_action_scale} must be > 0")
+
+    def stage_at(self, step: int, total: int) -> int:
+        """Knowledge-insulation stage (1 or 2) of 0-based ``step`` in a run of ``total`` steps."""
+        if self.stage != "both":
+            return int(self.stage)
+        return 1 if step < round(self.stage1_fraction * total) else 2
