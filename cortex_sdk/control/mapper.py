@@ -45,7 +45,10 @@ Safety (every event is recorded with its reason in ``traj.events``):
   feasible motion.
 * ``solver``: the QP failed; the configuration is held.
 * ``clearance``: an IK step that would bring the arms closer than the
-  minimum clearance is shortened.
+  minimum clearance plus ``ik.clearance_buffer`` is shortened. The buffer
+  (3 cm) absorbs the stream's corner rounding and braking; under adversarial
+  chunks the streamed commands stay within 2 mm of the minimum clearance
+  (property test), not exactly above it.
 
 Joint waypoints never leave the position limits; the stream never exceeds
 the velocity, acceleration and jerk limits.
@@ -278,20 +281,7 @@ class IKActionMapper:
             self._synced = True
 
         start = self.ik.ee_poses(q0)
-        targets = np.empty((H, self.n_arms, 4, 4))
-        grip = np.empty((H, self.n_arms))
-        rejected = np.zeros((H, self.n_arms), dtype=bool)
-        clipped = np.zeros((H, self.n_arms), dtype=bool)
-        prev_T = start.copy()
-        prev_g = self._gripper.copy()
-        for i in range(H):
-            for a, name in enumerate(self.arm_names):
-                T, g, evs = self._sanitise(i, name, actions[i, a], start[a], prev_T[a], prev_g[a])
-                events.extend(evs)
-                rejected[i, a] = any(e.kind == "rejected" for e in evs)
-                clipped[i, a] = any(e.kind == "clipped" for e in evs)
-                targets[i, a], grip[i, a] = T, g
-                prev_T[a], prev_g[a] = T, g
+        targets, grip, rejected, clipped = self._decode(actions, start, events)
 
         waypoints = np.empty((H, self.joint_limits.size))
         reached = np.empty_like(targets)
@@ -339,47 +329,64 @@ class IKActionMapper:
             rejected=rejected, clipped=clipped, unreachable=unreachable, events=tuple(events),
         )
 
-    def _sanitise(
-        self, tick: int, arm: str, a: np.ndarray, start: np.ndarray, prev_T: np.ndarray, prev_g: float
-    ) -> tuple[np.ndarray, float, list[SafetyEvent]]:
-        """One arm's action -> (target pose, gripper command, events)."""
+    def _decode(
+        self, actions: np.ndarray, start: np.ndarray, events: list[SafetyEvent]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Actions ``(H, n_arms, 10)`` -> targets ``(H, n_arms, 4, 4)``, gripper, rejected and clipped flags.
+
+        Vectorised over the chunk; a Python loop only walks the (rare) flagged entries.
+        """
         cfg = self.config
-        events: list[SafetyEvent] = []
-        if not np.all(np.isfinite(a)):
-            bad = np.flatnonzero(~np.isfinite(a)).tolist()
-            events.append(SafetyEvent(tick, arm, "rejected", f"non-finite values at action indices {bad}; holding the previous target"))
-            return prev_T, prev_g, events
-        r6 = a[3:9]
-        if rot6d_degeneracy(r6) < DEGENERATE_EPS:
-            events.append(
-                SafetyEvent(tick, arm, "rejected", "the 6D rotation is degenerate (zero or parallel columns); holding the previous target")
-            )
-            return prev_T, prev_g, events
-        d = a[0:3]
+        H = actions.shape[0]
+        finite = np.isfinite(actions).all(axis=-1)
+        safe = np.where(finite[..., None], actions, 0.0)
+        degenerate = rot6d_degeneracy(safe[..., 3:9]) < DEGENERATE_EPS
+        rejected = ~finite | degenerate
+        d = safe[..., 0:3]
         d_clamped = np.clip(d, -cfg.max_translation, cfg.max_translation)
-        if np.any(d_clamped != d):
-            events.append(
-                SafetyEvent(tick, arm, "clamped", f"translation {d.tolist()} m exceeds +-{cfg.max_translation} m per axis; clamped")
-            )
-        g = float(a[9])
-        g_clamped = min(max(g, 0.0), 1.0)
-        if g_clamped != g:
-            events.append(SafetyEvent(tick, arm, "clamped", f"gripper command {g} outside [0, 1]; clamped"))
-        T = np.eye(4)
-        T[:3, :3] = rot6d_to_matrix(r6) @ start[:3, :3]
-        p = start[:3, 3] + d_clamped
-        if not self.workspace.contains(p):
-            p_box = self.workspace.clip(p)
-            events.append(
-                SafetyEvent(
-                    tick, arm, "clipped",
-                    f"target {np.round(p, 4).tolist()} is outside the workspace box "
-                    f"[{self.workspace.lower.tolist()}, {self.workspace.upper.tolist()}]; moved to {np.round(p_box, 4).tolist()}",
-                )
-            )
-            p = p_box
-        T[:3, 3] = p
-        return T, g_clamped, events
+        g = safe[..., 9]
+        g_clamped = np.clip(g, 0.0, 1.0)
+        targets = np.zeros((H, self.n_arms, 4, 4))
+        targets[..., 3, 3] = 1.0
+        targets[..., :3, :3] = rot6d_to_matrix(safe[..., 3:9]) @ start[None, :, :3, :3]
+        p = start[None, :, :3, 3] + d_clamped
+        p_box = np.clip(p, self.workspace.lower, self.workspace.upper)
+        clipped = np.any(p_box != p, axis=-1) & ~rejected
+        targets[..., :3, 3] = p_box
+
+        for i, a in zip(*np.nonzero(rejected | clipped | np.any(d_clamped != d, axis=-1) | (g_clamped != g))):
+            arm = self.arm_names[a]
+            if rejected[i, a]:
+                if not finite[i, a]:
+                    bad = np.flatnonzero(~np.isfinite(actions[i, a])).tolist()
+                    why = f"non-finite values at action indices {bad}"
+                else:
+                    why = "the 6D rotation is degenerate (zero or parallel columns)"
+                events.append(SafetyEvent(int(i), arm, "rejected", f"{why}; holding the previous target"))
+                continue
+            if np.any(d_clamped[i, a] != d[i, a]):
+                events.append(SafetyEvent(
+                    int(i), arm, "clamped",
+                    f"translation {d[i, a].tolist()} m exceeds +-{cfg.max_translation} m per axis; clamped",
+                ))
+            if g_clamped[i, a] != g[i, a]:
+                events.append(SafetyEvent(int(i), arm, "clamped", f"gripper command {g[i, a]} outside [0, 1]; clamped"))
+            if clipped[i, a]:
+                events.append(SafetyEvent(
+                    int(i), arm, "clipped",
+                    f"target {np.round(p[i, a], 4).tolist()} is outside the workspace box "
+                    f"[{self.workspace.lower.tolist()}, {self.workspace.upper.tolist()}]; "
+                    f"moved to {np.round(p_box[i, a], 4).tolist()}",
+                ))
+        # Rejected entries hold the previous tick's target and gripper (the chunk start before tick 0).
+        if rejected.any():
+            prev_T, prev_g = start.copy(), self._gripper.copy()
+            for i in range(H):
+                for a in range(self.n_arms):
+                    if rejected[i, a]:
+                        targets[i, a], g_clamped[i, a] = prev_T[a], prev_g[a]
+                    prev_T[a], prev_g[a] = targets[i, a], g_clamped[i, a]
+        return targets, g_clamped, rejected, clipped
 
     def _keep_clearance(self, tick: int, q_prev: np.ndarray, q_new: np.ndarray) -> tuple[np.ndarray, SafetyEvent | None]:
         """Shorten the step ``q_prev -> q_new`` until the arms keep the IK's clearance (exact distances).

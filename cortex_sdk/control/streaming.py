@@ -126,6 +126,14 @@ class JointStream:
         self._inp.target_position = self._target.tolist()
         self._inp.target_velocity = v.tolist()
         self._inp.target_acceleration = [0.0] * self.size
+        self._target_at_rest = not v.any()
+        s = self._state
+        self._at_rest_on_target = bool(
+            self._target_at_rest
+            and np.abs(s.q - self._target).max() < 1e-10
+            and np.abs(s.dq).max() < 1e-9
+            and np.abs(s.ddq).max() < 1e-9
+        )
 
     def _update(self) -> bool:
         """One Ruckig update with a finite result; a phase-synchronised problem Ruckig
@@ -152,30 +160,26 @@ class JointStream:
     def step(self) -> StreamState:
         """Advance one period ``dt`` towards the target; returns the new commanded state."""
         s = self._state
-        at_rest_target = not any(self._inp.target_velocity)
-        if (
-            at_rest_target
-            and np.max(np.abs(s.q - self._target)) < 1e-10
-            and np.max(np.abs(s.dq)) < 1e-9
-            and np.max(np.abs(s.ddq)) < 1e-9
-        ):
-            # Already there: hold exactly (Ruckig can fail on problems this small).
-            self.reset(s.q)
-            return self._state
+        if self._at_rest_on_target:
+            return s  # holding exactly (Ruckig can fail on problems this small)
         if not self._update():
             # Ruckig refused (it should not for valid limits): hold the current position at rest.
             self.fault_count += 1
             self.reset(s.q)
             return self._state
-        q = np.asarray(self._out.new_position)
-        dq = np.asarray(self._out.new_velocity)
-        ddq = np.asarray(self._out.new_acceleration)
-        self._out.pass_to_input(self._inp)
-        if np.any(q < self.limits.lower) or np.any(q > self.limits.upper):
+        out = self._out
+        q = np.array(out.new_position)
+        dq = np.array(out.new_velocity)
+        ddq = np.array(out.new_acceleration)
+        out.pass_to_input(self._inp)
+        lim = self.limits
+        if (q < lim.lower).any() or (q > lim.upper).any():
             self.fault_count += 1
-            q = np.clip(q, self.limits.lower, self.limits.upper)
+            q = np.clip(q, lim.lower, lim.upper)
             self._inp.current_position = q.tolist()
         self._state = StreamState(q, dq, ddq)
+        if self._target_at_rest and np.abs(q - self._target).max() < 1e-10 and np.abs(dq).max() < 1e-9 and np.abs(ddq).max() < 1e-9:
+            self._at_rest_on_target = True
         return self._state
 
 

@@ -1,0 +1,107 @@
+"""Control-stack timings per embodiment: one 30 Hz IK tick and one stream update.
+
+    .venv/bin/python benchmarks/control.py [--ticks 600]
+
+Writes ``benchmarks/results/control.json``. An IK tick is what
+``IKActionMapper.map_chunk`` spends per action: target decoding, the
+``ik_iterations`` QP solves (mink + daqp on the arms-only kinematic model),
+the clearance check for two arms and forward kinematics of the result,
+measured here as ``map_chunk`` time / chunk length over chunks that sweep
+the end effectors through the workspace. A stream update is one
+``IKActionMapper.step()`` (one Ruckig update plus bookkeeping), the call made
+every 2 ms physics step. Single-threaded numpy/BLAS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+from cortex_sdk import registry  # noqa: E402
+from cortex_sdk.control.mapper import encode_action  # noqa: E402
+
+H = 12
+
+
+def sweep_chunk(emb, start: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A chunk moving each TCP towards a random point of the workspace box (rotation held)."""
+    box = emb.limits.workspace
+    goal = start.copy()
+    for a in range(len(emb.arms)):
+        goal[a, :3, 3] = rng.uniform(box.lower, box.upper)
+    rows = []
+    for k in range(1, H + 1):
+        T = start.copy()
+        T[:, :3, 3] = start[:, :3, 3] + (goal[:, :3, 3] - start[:, :3, 3]) * k / H * 0.3
+        rows.append(encode_action(start, T, np.zeros(len(emb.arms))))
+    return np.array(rows)
+
+
+def bench(name: str, ticks: int, seed: int = 0) -> dict:
+    emb = registry.load_embodiment(name)
+    mapper = emb.action_mapper()
+    rng = np.random.default_rng(seed)
+    q = emb.home_configuration
+    mapper.reset(q)
+    tick_us: list[float] = []
+    stream_us: list[float] = []
+    for i in range(ticks // H + 2):
+        chunk = sweep_chunk(emb, mapper.ee_poses(q), rng)
+        t0 = time.perf_counter()
+        mapper.map_chunk(q, chunk)
+        dt = time.perf_counter() - t0
+        if i >= 2:  # warm-up chunks excluded
+            tick_us.append(dt / H * 1e6)
+        steps = int(round(H * mapper.config.control_dt / mapper.config.stream_dt))
+        for _ in range(steps):
+            t0 = time.perf_counter()
+            cmd = mapper.step()
+            stream_us.append((time.perf_counter() - t0) * 1e6)
+        q = cmd.q
+        if i % 5 == 4:
+            q = emb.home_configuration  # stay in the useful part of the workspace
+            mapper.reset(q)
+    t = np.array(tick_us)
+    s = np.array(stream_us[200:])
+    return {
+        "joints": len(emb.joint_names),
+        "arms": len(emb.arms),
+        "ik_iterations_per_tick": mapper.config.ik_iterations,
+        "ik_us_median": round(float(np.median(t)), 1),
+        "ik_us_p95": round(float(np.percentile(t, 95)), 1),
+        "stream_us_median": round(float(np.median(s)), 2),
+        "stream_us_p95": round(float(np.percentile(s, 95)), 2),
+        "ik_ticks_measured": int(t.size * H),
+        "stream_updates_measured": int(s.size),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ticks", type=int, default=600, help="IK ticks per embodiment")
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "control.json"))
+    args = parser.parse_args()
+    results = {name: bench(name, args.ticks) for name in ("single_ur", "dual_ur", "humanoid")}
+    report = {
+        "benchmark": "control",
+        "machine": f"{platform.machine()} {os.cpu_count()} cpu, {platform.python_implementation()} {platform.python_version()}",
+        "control_dt_s": 1 / 30,
+        "stream_dt_s": 0.002,
+        "embodiments": results,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
+    print(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()
