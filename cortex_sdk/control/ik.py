@@ -83,13 +83,6 @@ class IKConfig(Config):
         require(self.clearance_buffer >= 0, "ik.clearance_buffer must be >= 0")
 
 
-def _pose(T: mink.SE3) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = T.rotation().as_matrix()
-    out[:3, 3] = T.translation()
-    return out
-
-
 class DifferentialIK:
     """One QP per tick driving several end-effector bodies of a MuJoCo kinematic model.
 
@@ -131,6 +124,7 @@ class DifferentialIK:
         for body in self.ee_bodies:
             if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body) < 0:
                 raise EmbodimentError(f"IK end-effector body {body!r} is not in the kinematic model")
+        self._ee_ids = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in self.ee_bodies])
         self.configuration = mink.Configuration(model)
         self.frame_tasks = [
             mink.FrameTask(b, "body", position_cost=cfg.position_cost, orientation_cost=cfg.orientation_cost)
@@ -198,7 +192,12 @@ class DifferentialIK:
     def ee_poses(self, q: np.ndarray) -> np.ndarray:
         """World poses ``(n_ee, 4, 4)`` of the end effectors at ``q`` (MuJoCo forward kinematics)."""
         self.configuration.update(np.asarray(q, dtype=float))
-        return np.stack([_pose(self.configuration.get_transform_frame_to_world(b, "body")) for b in self.ee_bodies])
+        data = self.configuration.data
+        out = np.zeros((len(self._ee_ids), 4, 4))
+        out[:, 3, 3] = 1.0
+        out[:, :3, :3] = data.xmat[self._ee_ids].reshape(-1, 3, 3)
+        out[:, :3, 3] = data.xpos[self._ee_ids]
+        return out
 
     def clearance(self, q: np.ndarray, distmax: float = 1.0) -> float:
         """Smallest distance (m) between the collision groups at ``q``; ``inf`` without groups.

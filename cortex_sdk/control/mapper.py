@@ -202,6 +202,7 @@ class IKActionMapper:
         self.workspace = workspace
         self.stream_ = JointStream(joint_limits, self.config.stream_dt)
         self._synced = False
+        self._last_clearance: tuple[np.ndarray, float] | None = None
         self._gripper = np.zeros(self.n_arms)
         self._waypoints = np.zeros((1, joint_limits.size))
         self._waypoint_velocity = np.zeros((1, joint_limits.size))
@@ -398,8 +399,14 @@ class IKActionMapper:
             return q_new, None
         keep = self.ik.min_clearance + self.ik.config.clearance_buffer
         distmax = keep + 0.05
-        floor = min(keep, self.ik.clearance(q_prev, distmax)) - 1e-4
-        if self.ik.clearance(q_new, distmax) >= floor:
+        if self._last_clearance is not None and np.array_equal(self._last_clearance[0], q_prev):
+            prev = self._last_clearance[1]  # the previous tick's result
+        else:
+            prev = self.ik.clearance(q_prev, distmax)
+        floor = min(keep, prev) - 1e-4
+        now = self.ik.clearance(q_new, distmax)
+        if now >= floor:
+            self._last_clearance = (q_new.copy(), now)
             return q_new, None
         for alpha in (0.5, 0.25, 0.125, 0.0625):
             q_try = q_prev + alpha * (q_new - q_prev)
@@ -408,6 +415,7 @@ class IKActionMapper:
         else:
             q_try = q_prev
             alpha = 0.0
+        self._last_clearance = None
         return q_try, SafetyEvent(
             tick, None, "clearance",
             f"IK step would bring the arms closer than {keep:.3f} m; shortened to {alpha:.3g} of it",
