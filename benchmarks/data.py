@@ -4,9 +4,14 @@
 
 Camera frames are real MuJoCo renders (96x96, a wrist-like camera moving
 over a table with randomised boxes), so the MP4 sizes reflect real image
-content. Writes ``benchmarks/results/data.json``. Collected frames per
-second per worker is measured by the collection benchmark once
-``cortex collect`` exists; it is not reported here.
+content. Writes ``benchmarks/results/data.json``.
+
+The ``collect`` section times ``cortex collect`` itself (pick_place on
+single_ur: real MuJoCo physics, IK, two 96x96 cameras rendered and H.264
+encoded per tick) with 1 and 2 spawn workers: ``frames_per_s_per_worker``
+divides the recorded frames by the workers' own time inside episodes;
+``frames_per_s_total`` divides them by the whole run's wall time, worker
+start-up and finalizing included. ``--collect-episodes 0`` skips it.
 """
 
 from __future__ import annotations
@@ -64,11 +69,35 @@ def render_episode(model, data, renderer, rng, length):
     return frames
 
 
+def collect_throughput(workers: int, episodes: int, time_limit_s: float, work: Path) -> dict:
+    """Frames per second of ``cortex collect`` for pick_place on single_ur with ``workers`` processes."""
+    from cortex_sdk.data.collect import CollectConfig, collect
+
+    config = CollectConfig(task="pick_place", embodiment="single_ur", episodes=episodes, workers=workers,
+                           failure_rate=0.5, seed=0, time_limit_s=time_limit_s, out=str(work / f"collect-{workers}"))
+    load = os.getloadavg()[0]  # the machine is shared: say how busy it was
+    result = collect(config, progress=False)
+    if result.errors or result.missing:
+        raise RuntimeError(f"collection benchmark with {workers} workers failed: {result.errors or result.missing}")
+    return {
+        "workers": workers,
+        "episodes": len(result.episodes),
+        "frames": result.frames,
+        "wall_s": round(result.wall_s, 2),
+        "frames_per_s_per_worker": round(result.frames_per_s_per_worker(), 1),
+        "frames_per_s_total": round(result.frames / result.wall_s, 1),
+        "success_rate": result.success_rate,
+        "load_average_1m_before": round(load, 2),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=12)
     parser.add_argument("--length", type=int, default=60)
     parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--collect-episodes", type=int, default=6, help="episodes per collection run (0 skips it)")
+    parser.add_argument("--collect-time-limit", type=float, default=10.0, help="seconds per collected episode")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "data.json"))
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -145,6 +174,14 @@ def main() -> None:
             "loader_samples_per_s_latent_cache": round(latents, 1),
             "latent_cache_build_s": round(cache_build_s, 3),
         }
+        if args.collect_episodes > 0:
+            runs = [collect_throughput(w, args.collect_episodes, args.collect_time_limit, work) for w in (1, 2)]
+            result["collect"] = {
+                "task": "pick_place", "embodiment": "single_ur", "failure_rate": 0.5,
+                "time_limit_s": args.collect_time_limit,
+                "cameras": "arm_wrist_camera + scene, 96x96, H.264", "runs": runs,
+            }
+            result["collected_frames_per_s_per_worker"] = runs[0]["frames_per_s_per_worker"]
     finally:
         shutil.rmtree(work, ignore_errors=True)
     out = Path(args.out)
