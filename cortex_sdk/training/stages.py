@@ -468,7 +468,7 @@ def finetune(data: str | Path, task: str, out: str | Path, *, encoder: str | Pat
 
         def finish(t: Trainer) -> dict[str, Any]:
             results: dict[str, Any] = {}
-            enc_change = max(float((p - q).abs().max()) for p, q in zip(model.encoder.parameters(), anchor.encoder.parameters()))
+            enc_change = max(float((p.detach() - q).abs().max()) for p, q in zip(model.encoder.parameters(), anchor.encoder.parameters()))
             results["encoder_max_change"] = enc_change
             episodes = td.val_episodes or td.train_episodes
             with t.ema.applied():

@@ -1,0 +1,199 @@
+"""Training end to end on a small collected dataset: every loss falls, insulation and PRO freezing hold,
+checkpoints round-trip and mismatches fail with the differing part named.
+
+One real dataset (8 scripted-expert pick-and-place episodes on single_ur, 32 px cameras, two with a
+drop event) is collected once per session; the encoder, PRO and finetune runs are shared by the tests
+of this module (tiny preset, a few dozen steps each).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from cortex_sdk.errors import CheckpointError, CheckpointMismatchError, DatasetError  # noqa: E402
+from cortex_sdk.training import (  # noqa: E402
+    Checkpoint,
+    FinetuneConfig,
+    TrainConfig,
+    finetune,
+    load_action_normalizer,
+    load_decoder,
+    load_model,
+    pretrain_encoder,
+    pretrain_pro,
+)
+from cortex_sdk.training.metrics import MetricsLog  # noqa: E402
+from cortex_sdk.training.stages import model_state  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+def collected(tmp_path_factory, name: str, episodes: int, seed: int, time_limit_s: float) -> Path:
+    """A real dataset from `cortex collect`'s API, built once per session."""
+    from cortex_sdk.data.collect import CollectConfig, collect
+
+    root = tmp_path_factory.getbasetemp() / f"training-data-{name}"
+    if not (root / "meta" / "info.json").is_file():
+        result = collect(CollectConfig(task="pick_place", embodiment="single_ur", episodes=episodes, out=str(root),
+                                       failure_rate=0.5, camera_size=32, time_limit_s=time_limit_s, seed=seed,
+                                       workers=2), progress=False)
+        assert not result.errors, result.errors
+    return root
+
+
+def fast(steps: int, **kw) -> TrainConfig:
+    values = dict(steps=steps, batch_size=16, lr=1e-3, warmup_steps=5, save_every=steps, val_every=max(1, steps // 2),
+                  val_batches=2, log_every=5, progress=False, val_fraction=0.25, seed=1)
+    values.update(kw)
+    return TrainConfig(**values)
+
+
+def val_curve(path: Path, key: str) -> list[float]:
+    return [r[key] for r in MetricsLog(path).read() if r["split"] == "val" and r.get(key) is not None]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    # Seed 64 puts drops (early_release) in episodes 0 and 1; split seed 1 holds out episodes 0 and 5
+    # (one drop-and-fail, one success), so held-out risk and termination AUROC are defined.
+    data = collected(tmp_path_factory, "pp8", episodes=8, seed=64, time_limit_s=9.0)
+    out = tmp_path_factory.mktemp("runs")
+    r = {"data": data, "out": out}
+    r["encoder"] = out / "encoder"
+    r["encoder_results"] = pretrain_encoder(data, r["encoder"], train=fast(60))
+    r["pro"] = out / "pro"
+    r["pro_results"] = pretrain_pro(data, r["encoder"], r["pro"], train=fast(80, batch_size=32))
+    r["both"] = out / "both"
+    r["both_results"] = finetune(data, "pick_place", r["both"], encoder=r["encoder"], pro=r["pro"],
+                                 train=fast(60), objective=FinetuneConfig(stage="both"))
+    return r
+
+
+def test_encoder_reconstruction_loss_falls(runs):
+    curve = val_curve(runs["encoder"], "loss")
+    assert curve[-1] < 0.7 * curve[0], curve
+    assert val_curve(runs["encoder"], "image")[-1] < val_curve(runs["encoder"], "image")[0]
+    assert Path(runs["encoder_results"]["reconstruction_preview"]).is_file()
+    assert (runs["encoder"] / "curves.png").stat().st_size > 1000
+    decoder = load_decoder(runs["encoder"])
+    model, _ = load_model(runs["encoder"])
+    z = torch.randn(2, model.config.latent_dim)
+    assert decoder.images(z, "scene").shape == (2, 3, 32, 32)
+
+
+def test_pro_losses_fall_and_heldout_scores_are_reported(runs):
+    for key in ("progress", "risk", "termination"):
+        curve = val_curve(runs["pro"], key)
+        assert curve[-1] < curve[0], (key, curve)
+    held = runs["pro_results"]["pro_heldout"]
+    assert held["risk_positive_fraction"] > 0 and held["risk_auroc"] is not None
+    assert held["termination_auroc"] is not None
+    assert held["value_progress_corr"] > 0.5, held
+    record = Checkpoint.open(runs["pro"]).record
+    assert record["results"]["pro_heldout"] == held
+    assert record["wm_stride"] == record["model"]["wm_stride"] == 12
+
+
+def test_finetune_losses_fall_with_pro_frozen_and_stride_recorded(runs):
+    for key in ("fm", "wm", "subtask"):
+        curve = val_curve(runs["both"], key)
+        assert curve[-1] < curve[0], (key, curve)
+    ft = Checkpoint.open(runs["both"], "finetune")
+    pro_before = {k: v for k, v in model_state(Checkpoint.open(runs["pro"])).items() if k.startswith("pro.")}
+    pro_after = {k: v for k, v in ft.tensors("model").items() if k.startswith("pro.")}
+    assert pro_before.keys() == pro_after.keys() and pro_before
+    assert all(torch.equal(pro_before[k], pro_after[k]) for k in pro_before)
+    assert not any(k.startswith("model:pro.") for k in ft.tensors("ema"))  # PRO was never an optimised parameter
+    # Stage 2 moved the encoder a little; PRO's held-out scores are measured on both encoders' latents.
+    results = ft.record["results"]
+    assert results["encoder_max_change"] > 0
+    assert results["pro_heldout_finetuned_encoder"]["risk_auroc"] is not None
+    assert results["latents"]["online_std"] > 0.5  # no latent collapse
+    assert ft.record["horizons"] == {"action_horizon": 12, "wm_horizon": 5, "wm_stride": 12, "goal_step": 1, "fps": 30}
+    normalizer = load_action_normalizer(ft)
+    assert normalizer.scale.shape == (20,) and bool((normalizer.scale[10:] == 1).all())
+
+
+def test_stage1_insulation_leaves_encoder_and_text_unchanged(runs):
+    out = runs["out"] / "stage1"
+    finetune(runs["data"], "pick_place", out, encoder=runs["encoder"], pro=runs["pro"], train=fast(20, val_batches=0),
+             objective=FinetuneConfig(stage="1"))
+    before = model_state(Checkpoint.open(runs["encoder"]))
+    after = Checkpoint.open(out).tensors("model")
+    backbone = [k for k in before if k.startswith(("encoder.", "text."))]
+    assert backbone and all(torch.equal(before[k], after[k]) for k in backbone)
+    heads = [k for k in after if k.startswith(("world_model.", "policy.", "context."))]
+    fresh = load_model(runs["encoder"])[0].state_dict()
+    assert any(not torch.equal(after[k], fresh[k]) for k in heads)  # the heads did train
+    assert Checkpoint.open(out).record["results"]["encoder_max_change"] == 0.0
+
+
+def test_reactive_ablation_same_budget_no_world_model(runs):
+    out = runs["out"] / "reactive"
+    results = finetune(runs["data"], "pick_place", out, encoder=runs["encoder"], train=fast(60),
+                       objective=FinetuneConfig(stage="both", reactive=True))
+    curve = val_curve(out, "fm")
+    assert curve[-1] < curve[0], curve
+    rec, planning = Checkpoint.open(out).record, Checkpoint.open(runs["both"]).record
+    assert rec["model"]["reactive"] is True
+    assert rec["train"] == planning["train"] and rec["dataset"] == planning["dataset"]
+    assert not any(k.startswith(("world_model.", "pro.")) for k in Checkpoint.open(out).tensors("model"))
+    assert "pro_heldout_anchor_encoder" not in results
+
+
+def test_trained_model_loads_and_plans(runs):
+    from cortex_sdk.models import ObservationBatch
+    from cortex_sdk.planning import Planner, PlannerConfig
+
+    model, ckpt = load_model(runs["both"])
+    ema = ckpt.tensors("ema")
+    assert torch.equal(model.state_dict()["policy.velocity.in_proj.weight"], ema["model:policy.velocity.in_proj.weight"])
+    obs = ObservationBatch(images={"scene": torch.rand(1, 3, 32, 32)}, state=torch.zeros(1, 22), embodiment="single_ur",
+                           instruction=["pick up the item and place it in the target bin"])
+    decision = Planner(model, PlannerConfig(k=3, device="cpu")).decide(obs, generator=torch.Generator().manual_seed(0))
+    assert decision.candidates.shape == (1, 3, 5, model.config.latent_dim)
+    assert torch.isfinite(load_action_normalizer(ckpt).unnormalize(decision.chunk)).all()
+
+
+def test_mismatched_checkpoints_name_the_differing_part(runs, tmp_path, tmp_path_factory):
+    data = runs["data"]
+    with pytest.raises(CheckpointMismatchError, match="preset"):
+        finetune(data, "pick_place", tmp_path / "a", encoder=runs["encoder"], pro=runs["pro"], preset_name="small",
+                 train=fast(2))
+    single = tmp_path / "single_only"
+    pretrain_encoder(data, single, model_overrides=['embodiments={"single_ur": 1}'], train=fast(2, val_batches=0))
+    with pytest.raises(CheckpointMismatchError, match="embodiments"):
+        finetune(data, "pick_place", tmp_path / "b", encoder=single, pro=runs["pro"], embodiment="dual_ur", train=fast(2))
+    with pytest.raises(CheckpointMismatchError, match="embodiments"):  # PRO built for other adapters
+        finetune(data, "pick_place", tmp_path / "c", encoder=single, pro=runs["pro"], train=fast(2))
+    with pytest.raises(CheckpointMismatchError, match="a 'pro' checkpoint|'encoder' checkpoint"):
+        finetune(data, "pick_place", tmp_path / "d", encoder=runs["encoder"], pro=runs["encoder"], train=fast(2))
+    other = pretrain_encoder(data, tmp_path / "other_encoder", train=fast(2, val_batches=0, seed=5))
+    assert other["encoder_digest"] != runs["encoder_results"]["encoder_digest"]
+    with pytest.raises(CheckpointMismatchError, match="encoder differs"):
+        finetune(data, "pick_place", tmp_path / "e", encoder=tmp_path / "other_encoder", pro=runs["pro"], train=fast(2))
+    small_data = collected(tmp_path_factory, "pp2", episodes=2, seed=3, time_limit_s=3.0)
+    with pytest.raises(CheckpointMismatchError, match="dataset differs"):
+        finetune(small_data, "pick_place", runs["both"], encoder=runs["encoder"], pro=runs["pro"], train=fast(60),
+                 resume=True)
+    with pytest.raises(CheckpointError, match="--resume"):
+        finetune(data, "pick_place", runs["both"], encoder=runs["encoder"], pro=runs["pro"], train=fast(60))
+    with pytest.raises(DatasetError, match="dual_ur"):
+        finetune(data, "pick_place", tmp_path / "f", encoder=runs["encoder"], pro=runs["pro"], embodiment="dual_ur",
+                 train=fast(2))
+
+
+def test_cli_reports_mismatch_as_error(runs, tmp_path, capsys):
+    from cortex_cli.main import main
+
+    code = main(["finetune", "--task", "pick_place", "--data", str(runs["data"]), "--encoder", str(runs["encoder"]),
+                 "--pro", str(runs["pro"]), "--preset", "base", "--out", str(tmp_path / "x"), "--steps", "2"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "error:" in err and "model.preset" in err and "'tiny'" in err
