@@ -90,10 +90,12 @@ def main() -> None:
     parser.add_argument("--ticks", type=int, default=600, help="IK ticks per embodiment")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "control.json"))
     args = parser.parse_args()
+    load = round(os.getloadavg()[0], 2)  # the machine is shared; a busy one inflates every number
     results = {name: bench(name, args.ticks) for name in ("single_ur", "dual_ur", "humanoid")}
     report = {
         "benchmark": "control",
         "machine": f"{platform.machine()} {os.cpu_count()} cpu, {platform.python_implementation()} {platform.python_version()}",
+        "load_average_1min_at_start": load,
         "control_dt_s": 1 / 30,
         "stream_dt_s": 0.002,
         "embodiments": results,
