@@ -72,7 +72,6 @@ import sys
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -500,6 +499,8 @@ def collect(config: CollectConfig, progress: bool = True,
     configuration, and :class:`~cortex_sdk.errors.SimulationError` when no
     worker could start; per-episode failures are returned in
     :attr:`CollectResult.errors` instead, beside the episodes that worked.
+    A Ctrl-C stops the workers, publishes the finished episodes and returns
+    with :attr:`CollectResult.interrupted` set (the CLI then exits 130).
     """
     import multiprocessing as mp
 
