@@ -74,7 +74,8 @@ def test_early_release_is_a_drop(pick_sim):
     result = run_trial(pick_sim, expert_factory("early_release"), seed=2, time_limit_s=12.0,
                        on_step=lambda _o, r: drops.extend(r.telemetry.drop))
     assert drops and drops[0] == 0
-    assert not result.success or result.interventions  # the injected failure shows in the outcome or log
+    clean = run_trial(pick_sim, expert_factory(), seed=2)
+    assert clean.success and (not result.success or result.completion_time_s > clean.completion_time_s + 1.0)
 
 
 def test_link_collision_is_an_intervention_and_rehomes(pick_sim):
