@@ -14,10 +14,13 @@ Layout of a checkpoint directory ``C``::
 Crash safety (a redo log). A save writes every file into ``C/.incoming/``,
 fsyncs it, then writes ``C/.incoming/COMPLETE``; only then are the files
 moved over the old ones (``os.replace``, ``record.json`` last) and the
-staging directory removed. :func:`recover` runs before every read: a staging
-directory with ``COMPLETE`` is rolled forward (the crash hit while moving),
-one without is discarded (the crash hit while writing, and the previous
-checkpoint is intact). A SIGKILL therefore loses at most the steps since the
+staging directory removed. The writer runs :func:`recover` before it trains
+on or saves into ``C``: a staging directory with ``COMPLETE`` is rolled
+forward (the crash hit while moving), one without is discarded (the crash
+hit while writing, and the previous checkpoint is intact). Readers
+(:meth:`Checkpoint.open`) never modify the directory: with a complete
+staging directory present they read the staged files, which are the newest
+consistent checkpoint. A SIGKILL therefore loses at most the steps since the
 last save.
 """
 
@@ -131,14 +134,19 @@ class Checkpoint:
 
     path: Path
     record: dict[str, Any]
+    source: Path | None = None
+    """Where the files are read from: ``path``, or its complete staging directory after a cut save."""
 
     @classmethod
     def open(cls, directory: str | Path, kind: str | tuple[str, ...] | None = None) -> "Checkpoint":
         root = Path(directory)
         if not root.is_dir():
             raise CheckpointError(f"checkpoint {root} does not exist; pass the --out directory of a training run")
-        recover(root)
-        record_path = root / RECORD
+        source = root
+        staged = root / STAGING
+        if (staged / COMPLETE).is_file() and (staged / RECORD).is_file():
+            source = staged  # a save was cut while moving files: the staged set is complete and newest
+        record_path = source / RECORD
         if not record_path.is_file():
             raise CheckpointError(f"{root} holds no {RECORD}; it is not a Cortex checkpoint (or its first save never finished)")
         try:
@@ -147,7 +155,7 @@ class Checkpoint:
             raise CheckpointError(f"{record_path} is not valid JSON ({exc}); the checkpoint is corrupt, retrain or restore it") from None
         if record.get("format") != FORMAT:
             raise CheckpointError(f"{root} has format {record.get('format')!r}; this SDK reads {FORMAT!r}")
-        ckpt = cls(root, record)
+        ckpt = cls(root, record, source)
         kinds = (kind,) if isinstance(kind, str) else kind
         if kinds is not None and record.get("kind") not in kinds:
             raise CheckpointMismatchError(
@@ -164,12 +172,20 @@ class Checkpoint:
     def step(self) -> int:
         return int(self.record["state"]["step"])
 
+    def _file(self, name: str) -> Path:
+        # Inside a staging directory a file may already have been moved up one level.
+        source = self.source or self.path
+        path = source / name
+        if not path.is_file() and source != self.path:
+            return self.path / name
+        return path
+
     def has(self, stem: str) -> bool:
-        return (self.path / f"{stem}.safetensors").is_file()
+        return self._file(f"{stem}.safetensors").is_file()
 
     def tensors(self, stem: str) -> dict[str, torch.Tensor]:
         """The state dict stored in ``<stem>.safetensors`` (its digest checked against the record)."""
-        path = self.path / f"{stem}.safetensors"
+        path = self._file(f"{stem}.safetensors")
         if not path.is_file():
             raise CheckpointError(f"checkpoint {self.path} lacks {path.name}; it is incomplete, retrain or restore it")
         expected = self.record.get("files", {}).get(path.name)

@@ -239,6 +239,7 @@ class Trainer:
             g.lr_scale = float(state.get("groups", {}).get(g.name, g.lr_scale))
         ckpt.set_rng_state(c.tensors("rng"), state["rng"], {})
         self.record["results"] = c.record.get("results", {})
+        self.results["resumed_from_step"] = self.step
         if self.dist.is_main:
             self.log.truncate_after(self.step)
         return True
