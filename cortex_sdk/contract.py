@@ -162,6 +162,8 @@ class GripperSpec:
     """Grip force (N) at full command."""
     touch_sensors: tuple[str, ...] = ()
     """MuJoCo touch sensors on the finger pads."""
+    tip_depth: float = 0.0
+    """How far the finger tips reach beyond the end-effector (TCP) frame along the approach axis (m)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "touch_sensors", tuple(self.touch_sensors))

@@ -235,6 +235,7 @@ class URDFEmbodiment(Embodiment):
                     gripper=GripperSpec(
                         actuator=f"{arm.name}_gripper", stroke=g.stroke, max_force=g.max_force,
                         touch_sensors=(f"{arm.name}_finger_a_touch", f"{arm.name}_finger_b_touch"),
+                        tip_depth=g.tip_depth,
                     ),
                     camera=CameraSpec(
                         f"{arm.name}_wrist_camera", self.config.camera_width, self.config.camera_height, self.config.camera_fovy

@@ -103,6 +103,11 @@ class GripperConfig(Config):
     def finger_travel(self) -> float:
         return self.stroke / 2.0
 
+    @property
+    def tip_depth(self) -> float:
+        """Finger tips beyond the TCP along the approach axis (m)."""
+        return self.palm_length + self.finger_length - self.tcp_offset
+
 
 def _box(body: mujoco.MjsBody, name: str, half: Iterable[float], pos: Iterable[float], **kw) -> mujoco.MjsGeom:
     geom = body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(half), pos=list(pos), **kw)
@@ -180,6 +185,7 @@ def add_parallel_gripper(
     return GripperSpec(
         actuator=f"{p}gripper", stroke=cfg.stroke, max_force=cfg.max_force,
         touch_sensors=(f"{p}finger_a_touch", f"{p}finger_b_touch"),
+        tip_depth=cfg.tip_depth,
     )
 
 

@@ -222,6 +222,12 @@ def pick_place_moves(
     yield move(above_target, 0.0, speed=0.3, tol=0.02, label="retreat")
 
 
+def grasp_height(center_z: float, support_z: float, tip_depth: float, clearance: float = 0.004) -> float:
+    """TCP height for a top-down grasp of an item centred at ``center_z`` on a support at ``support_z``:
+    the item's centre, unless that would drive the finger tips into the support."""
+    return max(center_z, support_z + tip_depth + clearance)
+
+
 def pregrasp_command(item_width: float, stroke: float, margin: float = 0.025) -> float:
     """Gripper command (0 open .. 1 closed) that opens the jaws to ``item_width + margin``."""
     return float(np.clip(1.0 - (item_width + margin) / stroke, 0.0, 1.0))

@@ -28,6 +28,7 @@ from cortex_sdk.sim.expert import (
     object_yaw,
     pick_place_moves,
     pick_place_perturbation,
+    grasp_height,
     pregrasp_command,
 )
 from cortex_sdk.sim.objects import ItemSpec, add_bin, add_item, set_free_pose
@@ -150,9 +151,10 @@ class PickPlace(Task):
                 place = self.target.center + [0, 0, ITEM.half_height + 0.015]
                 perturb = (pick_place_perturbation(failure, rng, self.source.center + [0, 0, ITEM.half_height + 0.015])
                            if failure else None)
-                grasp = p.copy()
-                grasp[2] = max(p[2], self.source.center[2] + ITEM.half_height)
                 gripper = scene.embodiment.arms[arm].gripper
+                grasp = p.copy()
+                grasp[2] = grasp_height(max(p[2], self.source.center[2] + ITEM.half_height), self.source.center[2],
+                                        gripper.tip_depth if gripper else 0.0)
                 pre = pregrasp_command(ITEM.grasp_width, gripper.stroke) if gripper else 0.0
                 yield from pick_place_moves(arm, n_arms, grasp, yaw, place, CLEARANCE_Z + self.table.top_z,
                                             perturb, pregrasp=pre)

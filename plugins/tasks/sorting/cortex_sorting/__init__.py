@@ -27,6 +27,7 @@ from cortex_sdk.sim.expert import (
     object_yaw,
     pick_place_moves,
     pick_place_perturbation,
+    grasp_height,
     pregrasp_command,
 )
 from cortex_sdk.sim.objects import ItemSpec, add_bin, add_item, set_free_pose
@@ -191,15 +192,16 @@ class Sorting(Task):
                 arm = int(np.argmin(np.linalg.norm(ee[:, :2] - target_bin.center[:2], axis=1)))
                 p = self._pos(scene, slot)
                 item = self._spec(slot)
+                gripper = scene.embodiment.arms[arm].gripper
                 grasp = p.copy()
-                grasp[2] = max(p[2], self.tote.center[2] + item.half_height)
+                grasp[2] = grasp_height(max(p[2], self.tote.center[2] + item.half_height), self.tote.center[2],
+                                        gripper.tip_depth if gripper else 0.0)
                 place = np.array([*target_bin.random_xy(rng, margin=0.045),
                                   target_bin.center[2] + 2 * item.half_height + 0.02])
                 perturb = None
                 if failure is not None and not injected["done"]:
                     injected["done"] = True
                     perturb = pick_place_perturbation(failure, rng, self.bins[not cat.trash].center + [0, 0, 0.08])
-                gripper = scene.embodiment.arms[arm].gripper
                 pre = pregrasp_command(item.grasp_width, gripper.stroke) if gripper else 0.0
                 yield from pick_place_moves(arm, n_arms, grasp, object_yaw(scene, self.slots[slot]), place,
                                             CLEARANCE_Z + self.table.top_z, perturb, pregrasp=pre)
