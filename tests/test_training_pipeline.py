@@ -197,3 +197,21 @@ def test_cli_reports_mismatch_as_error(runs, tmp_path, capsys):
     assert code == 2
     err = capsys.readouterr().err
     assert "error:" in err and "model.preset" in err and "'tiny'" in err
+
+
+def test_recipe_runs_every_part_and_a_rerun_skips_them(runs, tmp_path):
+    import shutil
+
+    from cortex_sdk.training.recipe import RecipeConfig, run_recipe
+
+    run = tmp_path / "recipe"
+    shutil.copytree(runs["data"], run / "data")  # the recipe collects only when RUN/data is empty
+    config = RecipeConfig(task="pick_place", embodiment="single_ur", out=str(run), preset="tiny", encoder_steps=6,
+                          pro_steps=6, finetune_steps=6, batch_size=8, progress=False)
+    summary = run_recipe(config)
+    assert set(summary["seconds"]) == {"encoder", "pro", "cortex", "reactive"}
+    for part in ("encoder", "pro", "cortex", "reactive"):
+        assert Checkpoint.open(run / part).step == 6
+    assert Checkpoint.open(run / "reactive").record["model"]["reactive"] is True
+    again = run_recipe(config)
+    assert again["seconds"] == summary["seconds"]  # nothing re-ran

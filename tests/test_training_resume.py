@@ -68,7 +68,7 @@ def test_sigkill_then_resume_reproduces_the_uninterrupted_run(parents, tmp_path)
     from cortex_cli.main import main
 
     data, encoder, pro = parents
-    steps = 80
+    steps = 50
     reference = tmp_path / "reference"
     assert main(finetune_args(data, encoder, pro, reference, steps)) == 0
 

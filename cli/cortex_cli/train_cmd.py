@@ -1,4 +1,4 @@
-"""``cortex pretrain-encoder``, ``cortex pretrain-pro``, ``cortex finetune``: the training verbs.
+"""``cortex pretrain-encoder``, ``cortex pretrain-pro``, ``cortex finetune`` and ``cortex train`` (the recipe).
 
 Each trains into ``--out`` (a checkpoint directory) and can continue an
 interrupted run with ``--resume``. ``--nproc N`` re-runs the command under
@@ -70,6 +70,51 @@ def register(sub: argparse._SubParsersAction) -> None:
     _add(fin, "finetune", "--reactive", kind="flag", action="store_true",
          help="the reactive ablation: no world model, no PRO, no rollout conditioning")
     fin.set_defaults(handler=_finetune, train_verb="finetune")
+    register_recipe(sub)
+
+
+def register_recipe(sub: argparse._SubParsersAction) -> None:
+    rec = sub.add_parser("train", help="the whole recipe: collect, pretrain encoder and PRO, finetune, reactive baseline")
+    rec.add_argument("--task", required=True)
+    rec.add_argument("--embodiment", required=True)
+    rec.add_argument("--out", required=True, help="run directory (data, encoder, pro, cortex, reactive)")
+    rec.add_argument("--preset", default="small")
+    rec.add_argument("--episodes", type=int, default=None)
+    rec.add_argument("--workers", type=int, default=None, help="collection processes")
+    rec.add_argument("--encoder-steps", type=int, default=None)
+    rec.add_argument("--pro-steps", type=int, default=None)
+    rec.add_argument("--finetune-steps", type=int, default=None)
+    rec.add_argument("--batch-size", type=int, default=None)
+    rec.add_argument("--no-reactive", action="store_true", help="skip the reactive baseline")
+    rec.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any RecipeConfig field")
+    rec.add_argument("--no-progress", action="store_true")
+    rec.add_argument("--json", action="store_true")
+    rec.set_defaults(handler=_recipe)
+
+
+def _recipe(args: argparse.Namespace) -> int:
+    from cortex_sdk.training.recipe import RecipeConfig, run_recipe
+
+    values = {"task": args.task, "embodiment": args.embodiment, "out": args.out, "preset": args.preset,
+              "episodes": args.episodes, "workers": args.workers, "encoder_steps": args.encoder_steps,
+              "pro_steps": args.pro_steps, "finetune_steps": args.finetune_steps, "batch_size": args.batch_size}
+    config = RecipeConfig(**{k: v for k, v in values.items() if v is not None})
+    if args.no_reactive:
+        config.reactive = False
+    if args.no_progress:
+        config.progress = False
+    if args.set:
+        config = config.override(args.set)
+    summary = run_recipe(config)
+    if args.json:
+        print_json(summary)
+    else:
+        print(f"train: {args.task} on {args.embodiment} in {args.out} ({summary['total_seconds']:.0f} s)")
+        for part, seconds in summary["seconds"].items():
+            print(f"  {part:9s} {seconds:8.1f} s")
+        for key, value in summary["results"].items():
+            print(f"  {key}: {value}")
+    return 0
 
 
 def _argv(args: argparse.Namespace) -> list[str]:

@@ -94,7 +94,7 @@ def wrap(module: nn.Module, info: Distributed) -> nn.Module:
     from torch.nn.parallel import DistributedDataParallel
 
     ids = [info.device.index] if info.device.type == "cuda" else None
-    return DistributedDataParallel(module, device_ids=ids, broadcast_buffers=False)
+    return DistributedDataParallel(module, device_ids=ids)
 
 
 def max_parameter_difference(module: nn.Module, info: Distributed) -> float:

@@ -1,0 +1,116 @@
+"""The one-command recipe: collect, pretrain the encoder, pretrain PRO, finetune, and train the reactive baseline.
+
+``cortex train --task T --embodiment E --out RUN`` lays out::
+
+    RUN/data        scripted-expert episodes with injected failures (cortex collect)
+    RUN/encoder     pretrain-encoder checkpoint
+    RUN/pro         pretrain-pro checkpoint (PRO frozen from here on)
+    RUN/cortex      finetune checkpoint, stage 1 then stage 2 (the plan-and-act model)
+    RUN/reactive    the reactive ablation: same data, encoder, head and budget, no world model / PRO
+    RUN/recipe.json what ran, how long each part took, and the headline results
+
+Every part resumes: a part whose checkpoint is complete is skipped, a cut
+one continues from its last save, so rerunning the same command after a
+crash finishes the job.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from cortex_sdk.config import Config, require
+from cortex_sdk.training.config import FinetuneConfig, TrainConfig
+from cortex_sdk.training.stages import finetune, pretrain_encoder, pretrain_pro
+
+
+@dataclasses.dataclass
+class RecipeConfig(Config):
+    """Sizes of the recipe (defaults: the ``small`` preset in well under an hour on a 2-core CPU)."""
+
+    task: str
+    embodiment: str
+    out: str
+    preset: str = "small"
+    episodes: int = 40
+    failure_rate: float = 0.4
+    workers: int = 1
+    camera_size: int = 96
+    time_limit_s: float | None = None
+    encoder_steps: int = 1500
+    pro_steps: int = 1000
+    finetune_steps: int = 1500
+    batch_size: int = 32
+    lr: float = 3e-4
+    reactive: bool = True
+    """Also train the reactive baseline (same budget) for the ablation."""
+    seed: int = 0
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "encoder_steps", "pro_steps", "finetune_steps", "batch_size", "workers"):
+            require(getattr(self, name) >= 1, f"recipe.{name} = {getattr(self, name)} must be >= 1")
+
+
+def _train(config: RecipeConfig, steps: int) -> TrainConfig:
+    return TrainConfig(steps=steps, batch_size=config.batch_size, lr=config.lr, seed=config.seed,
+                       save_every=max(50, steps // 10), val_every=max(50, steps // 10), progress=config.progress,
+                       warmup_steps=min(100, steps // 10))
+
+
+def _done(out: Path, steps: int) -> bool:
+    record = out / "record.json"
+    return record.is_file() and json.loads(record.read_text())["state"]["step"] >= steps
+
+
+def run_recipe(config: RecipeConfig) -> dict[str, Any]:
+    """Run (or finish) every part of the recipe; returns and writes ``RUN/recipe.json``."""
+    from cortex_sdk.data.collect import CollectConfig, collect
+
+    run = Path(config.out)
+    run.mkdir(parents=True, exist_ok=True)
+    summary_path = run / "recipe.json"
+    summary: dict[str, Any] = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    summary["config"] = config.to_dict()
+    seconds: dict[str, float] = summary.setdefault("seconds", {})
+
+    def part(name: str, fn, steps: int | None = None) -> Any:
+        out = run / name
+        if steps is not None and _done(out, steps):
+            return json.loads((out / "record.json").read_text())["results"]
+        start = time.perf_counter()
+        result = fn(out, (out / "record.json").is_file())
+        seconds[name] = round(seconds.get(name, 0.0) + time.perf_counter() - start, 1)
+        summary_path.write_text(json.dumps(summary, indent=2, default=str) + "\n")
+        return result
+
+    data = run / "data"
+    if not (data / "meta" / "info.json").is_file():
+        part("data", lambda out, _: collect(CollectConfig(
+            task=config.task, embodiment=config.embodiment, episodes=config.episodes, out=str(out),
+            failure_rate=config.failure_rate, workers=config.workers, seed=config.seed,
+            time_limit_s=config.time_limit_s, camera_size=config.camera_size), progress=config.progress).to_dict())
+    enc = part("encoder", lambda out, resume: pretrain_encoder(
+        data, out, preset_name=config.preset, train=_train(config, config.encoder_steps), resume=resume),
+        config.encoder_steps)
+    pro = part("pro", lambda out, resume: pretrain_pro(
+        data, run / "encoder", out, train=_train(config, config.pro_steps), resume=resume), config.pro_steps)
+    cortex = part("cortex", lambda out, resume: finetune(
+        data, config.task, out, encoder=run / "encoder", pro=run / "pro", embodiment=config.embodiment,
+        train=_train(config, config.finetune_steps), objective=FinetuneConfig(stage="both"), resume=resume),
+        config.finetune_steps)
+    summary["results"] = {"encoder": enc.get("final_val"), "pro_heldout": pro.get("pro_heldout"),
+                          "cortex_val": cortex.get("final_val"),
+                          "pro_heldout_after_finetune": cortex.get("pro_heldout_finetuned_encoder")}
+    if config.reactive:
+        reactive = part("reactive", lambda out, resume: finetune(
+            data, config.task, out, encoder=run / "encoder", embodiment=config.embodiment,
+            train=_train(config, config.finetune_steps), objective=FinetuneConfig(stage="both", reactive=True),
+            resume=resume), config.finetune_steps)
+        summary["results"]["reactive_val"] = reactive.get("final_val")
+    summary["total_seconds"] = round(sum(seconds.values()), 1)
+    summary_path.write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    return summary
