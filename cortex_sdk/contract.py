@@ -242,6 +242,9 @@ class Embodiment(abc.ABC):
 
     name: ClassVar[str]
     summary: ClassVar[str] = ""
+    tasks: ClassVar[tuple[str, ...]] = ()
+    """Tasks this embodiment opts in to beyond those whose ``Task.embodiments`` name it (a
+    third-party robot joining a built-in task whose scene derives from the workspace box)."""
 
     @property
     @abc.abstractmethod

@@ -14,6 +14,7 @@ keeps its traceback.
     │   └── DuplicatePluginError
     ├── EmbodimentError
     │   └── URDFError
+    │       └── AmbiguousURDFError
     ├── IKError
     │   └── UnreachableTargetError
     ├── SafetyError
@@ -69,6 +70,14 @@ class EmbodimentError(CortexError):
 
 class URDFError(EmbodimentError):
     """A URDF file is missing, malformed or lacks a required element."""
+
+
+class AmbiguousURDFError(URDFError):
+    """A URDF admits several arm chains or end-effector frames; the message lists them and the flag that picks one."""
+
+    def __init__(self, message: str, candidates: tuple[str, ...] = ()) -> None:
+        super().__init__(message)
+        self.candidates = tuple(candidates)
 
 
 class IKError(CortexError):

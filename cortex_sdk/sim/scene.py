@@ -250,10 +250,10 @@ def build_scene(
 
     Raises SimulationError naming the culprit.
     """
-    if embodiment.name not in task.embodiments:
+    if embodiment.name not in task.embodiments and task.name not in embodiment.tasks:
         raise SimulationError(
             f"task {task.name!r} does not support embodiment {embodiment.name!r}; "
-            f"it supports {', '.join(task.embodiments)}"
+            f"it supports {', '.join(task.embodiments)} (an embodiment may opt in with tasks = ({task.name!r},))"
         )
     spec = embodiment.mujoco_spec()
     robot_bodies = frozenset(b.name for b in spec.bodies if b.name and b.name != "world")
