@@ -125,3 +125,63 @@ def set_free_pose(model: mujoco.MjModel, data: mujoco.MjData, body: str, pos: np
 def yaw_quat(yaw: float) -> np.ndarray:
     """Quaternion (w, x, y, z) of a rotation by ``yaw`` about the world z axis."""
     return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+@dataclasses.dataclass(frozen=True)
+class CompartmentBox:
+    """A static open box divided into a row of compartments along its local y axis.
+
+    ``compartments[i]`` is a :class:`Bin` (floor centre, inner half extents) for
+    compartment ``i``; :meth:`compartment_of` says which one holds a point.
+    """
+
+    name: str
+    compartments: tuple[Bin, ...]
+
+    def compartment_of(self, point: np.ndarray, margin: float = 0.0) -> int:
+        """Index of the compartment whose volume holds ``point``, or -1."""
+        for i, c in enumerate(self.compartments):
+            if c.contains(point, margin=margin):
+                return i
+        return -1
+
+
+def add_compartment_box(
+    spec: mujoco.MjSpec,
+    name: str,
+    center_xy: np.ndarray,
+    top_z: float,
+    n_compartments: int,
+    compartment_half: tuple[float, float],
+    wall_height: float = 0.04,
+    thickness: float = 0.01,
+    rgba: tuple[float, float, float, float] = (0.75, 0.2, 0.15, 1.0),
+) -> CompartmentBox:
+    """A static toolbox: ``n_compartments`` cells of inner half size ``compartment_half`` in a row along y.
+
+    One body, one floor, two long walls and ``n + 1`` cross walls (the
+    dividers); cell ``i`` runs from the -y end (``i = 0``) to the +y end.
+    """
+    if n_compartments < 1:
+        raise SimulationError(f"compartment box {name!r}: n_compartments must be >= 1, got {n_compartments}")
+    hx, hy = compartment_half
+    t = thickness
+    total_y = n_compartments * 2 * hy + (n_compartments + 1) * t
+    body = spec.worldbody.add_body(name=name, pos=[center_xy[0], center_xy[1], top_z])
+    box = mujoco.mjtGeom.mjGEOM_BOX
+    h = wall_height / 2
+    body.add_geom(name=f"{name}_floor", type=box, size=[hx + t, total_y / 2, t / 2], pos=[0, 0, t / 2], rgba=rgba)
+    for side, px in (("xp", hx + t / 2), ("xn", -hx - t / 2)):
+        body.add_geom(name=f"{name}_wall_{side}", type=box, size=[t / 2, total_y / 2, h], pos=[px, 0, t + h],
+                      rgba=rgba)
+    cells = []
+    y = -total_y / 2
+    for i in range(n_compartments + 1):
+        body.add_geom(name=f"{name}_divider_{i}", type=box, size=[hx, t / 2, h], pos=[0, y + t / 2, t + h],
+                      rgba=rgba)
+        if i < n_compartments:
+            cy = y + t + hy
+            cells.append(Bin(name=f"{name}_{i}", center=np.array([center_xy[0], center_xy[1] + cy, top_z + t]),
+                             inner_half=np.array([hx, hy]), wall_height=wall_height))
+        y += t + 2 * hy
+    return CompartmentBox(name=name, compartments=tuple(cells))
