@@ -1,0 +1,170 @@
+"""``cortex deploy``: the 30 Hz plan-and-act loop (sim by default), and ``cortex deploy summary LOG``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from cortex_sdk import registry
+from cortex_sdk.errors import ConfigError
+
+from cortex_cli.output import print_json, print_table
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "deploy", help="run plan-and-act control at 30 Hz (simulation by default); `deploy summary LOG` reads a log",
+        description="Run the plan-and-act loop: `cortex deploy --embodiment E [--task T] [--checkpoint C]`. "
+                    "`cortex deploy summary LOG` summarises a deploy log.")
+    parser.add_argument("action", nargs="?", choices=("summary",), help="summary: summarise the log LOG")
+    parser.add_argument("log_file", nargs="?", metavar="LOG", help="deploy log (JSON lines) for `summary`")
+    parser.add_argument("--embodiment", help="embodiment plugin, e.g. single_ur")
+    parser.add_argument("--task", help="task plugin (default: the checkpoint's task)")
+    parser.add_argument("--checkpoint", type=Path, help="finetune checkpoint directory (cortex finetune / cortex train)")
+    parser.add_argument("--preset", default="tiny",
+                        help="without --checkpoint or --remote: a freshly initialised model of this preset (random motions)")
+    parser.add_argument("--remote", metavar="URL", help="plan on a `cortex serve` server, e.g. ws://127.0.0.1:8765")
+    parser.add_argument("--k", type=int, default=None, help="candidate futures per decision (default: the task's k)")
+    parser.add_argument("--wm-steps", type=int, default=None, help="Euler steps of world-model sampling")
+    parser.add_argument("--backend", choices=("sim", "ur"), default="sim")
+    parser.add_argument("--ur-config", type=Path, help="JSON file of URConfig fields (backend ur)")
+    parser.add_argument("--seconds", type=float, default=None, help="robot seconds (default: the task's time limit)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--real-time", action="store_true", help="pace ticks to the wall clock (30 Hz)")
+    parser.add_argument("--lead-ticks", type=int, default=6, help="request the next chunk this many ticks before "
+                                                                  "the current one runs out")
+    parser.add_argument("--camera-size", type=int, default=96, help="rendered camera side in pixels")
+    parser.add_argument("--video", type=Path, help="write the scene camera to this MP4")
+    parser.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer (needs a display)")
+    parser.add_argument("--log", type=Path, default=None,
+                        help="decision log path (default runs/deploy/<embodiment>-<task>-seed<seed>.jsonl)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of the local planner")
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    parser.set_defaults(handler=_handle)
+
+
+def _handle(args: argparse.Namespace) -> int:
+    if args.action == "summary":
+        if not args.log_file:
+            raise ConfigError("`cortex deploy summary` needs the log file: cortex deploy summary runs/deploy/x.jsonl")
+        from cortex_sdk.runtime.log import summarize
+
+        report = summarize(args.log_file)
+        print_json(report) if args.json else print_report(report)
+        return 0
+    if args.log_file:
+        raise ConfigError(f"unexpected argument {args.log_file!r}; did you mean `cortex deploy summary {args.log_file}`?")
+    if not args.embodiment:
+        raise ConfigError("cortex deploy needs --embodiment (e.g. --embodiment single_ur)")
+    if args.backend == "ur":
+        return _ur_dry_run(args)
+    return _run_sim(args)
+
+
+def _policy(args: argparse.Namespace, embodiment: Any, task: Any) -> Any:
+    from cortex_sdk.data.collect import camera_names, state_names
+    from cortex_sdk.runtime.policy import LocalPolicy
+
+    if args.remote:
+        from cortex_sdk.runtime.serve import RemotePolicy
+
+        return RemotePolicy(args.remote)
+    import torch
+
+    torch.set_num_threads(max(1, args.threads))
+    if args.checkpoint is not None:
+        return LocalPolicy.from_checkpoint(args.checkpoint, task, seed=args.seed, k=args.k, wm_steps=args.wm_steps)
+    print(f"note: no --checkpoint: planning with a freshly initialised {args.preset!r} model, so the motions are "
+          "random small steps (train one with `cortex train`)", file=sys.stderr)
+    return LocalPolicy.untrained(args.preset, camera_names(embodiment), embodiment.name, len(embodiment.arms),
+                                 len(state_names(embodiment)), task, seed=args.seed, k=args.k, wm_steps=args.wm_steps)
+
+
+def _task_name(args: argparse.Namespace) -> str:
+    if args.task:
+        return args.task
+    if args.checkpoint is not None:
+        from cortex_sdk.training import Checkpoint
+
+        task = Checkpoint.open(args.checkpoint).record.get("task")
+        if task:
+            return task
+    raise ConfigError("cortex deploy needs --task (e.g. --task pick_place), or a --checkpoint that records one")
+
+
+def _run_sim(args: argparse.Namespace) -> int:
+    from cortex_sdk.data.collect import camera_names
+    from cortex_sdk.runtime import DeployConfig, SimBackend, deploy
+
+    embodiment = registry.load_embodiment(args.embodiment)
+    task = registry.load_task(_task_name(args))
+    if embodiment.name not in task.embodiments:
+        raise ConfigError(f"task {task.name!r} does not support embodiment {embodiment.name!r}; it supports "
+                          f"{', '.join(task.embodiments)}")
+    config = DeployConfig(seed=args.seed, seconds=args.seconds, lead_ticks=args.lead_ticks, real_time=args.real_time,
+                          video=None if args.video is None else str(args.video), viewer=args.viewer)
+    log = args.log or Path("runs/deploy") / f"{embodiment.name}-{task.name}-seed{args.seed}.jsonl"
+    policy = _policy(args, embodiment, task)
+    backend = SimBackend(embodiment, task, camera_size=args.camera_size)
+    try:
+        report = deploy(backend, policy, config, log_path=log, cameras=camera_names(embodiment))
+    finally:
+        backend.close()
+        policy.close()
+    print_json(report) if args.json else print_report(report)
+    return 0
+
+
+def _ur_dry_run(args: argparse.Namespace) -> int:
+    from cortex_sdk.runtime.backends import URBackend, URConfig
+
+    embodiment = registry.load_embodiment(args.embodiment)
+    config = URConfig.from_json(args.ur_config) if args.ur_config else URConfig(
+        hosts=tuple(f"192.168.1.{10 + i}" for i in range(len(embodiment.arms))))
+    if not config.dry_run:
+        raise ConfigError("the UR backend drives real arms only with cameras wired into observations, which no "
+                          "embodiment plugin provides yet; set \"dry_run\": true to validate the set-up")
+    report = URBackend(embodiment, config).dry_run(seconds=args.seconds or 1.0).to_dict()
+    if args.json:
+        print_json(report)
+    else:
+        print(f"UR dry run for {report['embodiment']} ({', '.join(report['hosts'])}): configuration valid, "
+              f"{report['commands_sent']} commands sent")
+        for check in report["checks"]:
+            print(f"  ok  {check}")
+        if not report["ur_rtde_installed"]:
+            print("  ur_rtde is not installed (pip install 'cortex-sdk[ur]'); nothing could have moved")
+    return 0
+
+
+def _ms(stats: dict[str, Any]) -> str:
+    if stats.get("p50") is None:
+        return "-"
+    return f"p50 {stats['p50']:.1f} / p95 {stats['p95']:.1f} / max {stats['max']:.1f} ms"
+
+
+def print_report(report: dict[str, Any]) -> None:
+    """The short human report of a deployment (also what `deploy summary` prints)."""
+    outcome = "SUCCESS" if report.get("success") else "no success"
+    print(f"{report.get('task')} on {report.get('embodiment')} (k = {report.get('k')}, "
+          f"{report.get('pacing')}): {outcome}"
+          + (f" ({report['detail']})" if report.get("detail") else ""))
+    rows = [
+        ("completion time", f"{report.get('completion_time_s', report.get('robot_seconds'))} s robot time"
+                            + (f", {report['wall_s']} s wall" if "wall_s" in report else "")),
+        ("interventions", str(len(report.get("interventions", [])))),
+        ("decisions", f"{report['decisions']} ({report.get('decisions_per_s')} per s)"),
+        ("deadline misses", f"{report['deadline_misses']} ({report.get('deadline_misses_per_min')} per min)"),
+        ("holds", json.dumps(report.get("holds", {}))),
+        ("decision latency", _ms(report.get("latency_ms", {}))),
+        ("obs -> first action", _ms(report.get("e2e_ms", {}))),
+    ]
+    print_table(("metric", "value"), rows)
+    for item in report.get("interventions", []):
+        print(f"  intervention at tick {item.get('tick')}: {item.get('cause')}: {item.get('detail')}")
+    for key in ("video", "log"):
+        if report.get(key):
+            print(f"{key}: {report[key]}")

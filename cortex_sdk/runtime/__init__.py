@@ -1,0 +1,20 @@
+"""The deploy runtime: the 30 Hz plan-and-act loop, robot backends, the decision log, remote inference.
+
+    backend = SimBackend(embodiment, task)                      # or URBackend(embodiment, URConfig(...)).dry_run()
+    policy  = LocalPolicy.from_checkpoint("runs/pp/cortex", task, k=2)   # or RemotePolicy("ws://127.0.0.1:8765")
+    report  = deploy(backend, policy, DeployConfig(seconds=20), log_path="deploy.jsonl")
+    summarize("deploy.jsonl")                                   # = `cortex deploy summary deploy.jsonl`
+
+See :mod:`cortex_sdk.runtime.loop` for how time, deadlines and holds are counted.
+"""
+
+from cortex_sdk.runtime.backends import Backend, DryRunReport, SimBackend, Tick, URBackend, URConfig, validate_ur_config
+from cortex_sdk.runtime.log import DecisionLog, read_log, summarize
+from cortex_sdk.runtime.loop import DeployConfig, Deployment, chunk_problem, deploy, open_viewer
+from cortex_sdk.runtime.policy import LocalPolicy, PlanResult, check_packet, observation_packet, untrained_action_normalizer
+
+__all__ = [
+    "Backend", "DecisionLog", "DeployConfig", "Deployment", "DryRunReport", "LocalPolicy", "PlanResult", "SimBackend",
+    "Tick", "URBackend", "URConfig", "check_packet", "chunk_problem", "deploy", "observation_packet", "open_viewer",
+    "read_log", "summarize", "untrained_action_normalizer", "validate_ur_config",
+]

@@ -1,0 +1,129 @@
+"""The deploy log: one JSON object per line, and its summary (``cortex deploy summary LOG``).
+
+Record types (field ``type``)::
+
+    start     the run's settings (embodiment, task, checkpoint, k, tick period, pacing)
+    decision  one planner decision: obs_tick, due_tick, ready_tick, start_tick (robot ticks),
+              latency_ms (wall, packet -> chunk), e2e_ms (observation -> first commanded tick, robot time),
+              late, outcome (loaded | invalid | stale | discarded), chosen, scores, candidates,
+              advantage, indicator, subtask, timings_ms, safety (mapper event kinds)
+    event     hold (why: late | invalid | stale), intervention (cause, detail, remedy)
+    end       the run's report (success, completion time, interventions, misses, latencies)
+
+Lines are flushed as they are written, so a crashed run leaves a readable log.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from cortex_sdk.errors import ConfigError
+
+
+class DecisionLog:
+    """Append JSON-lines records to ``path`` (or keep them in memory when ``path`` is None)."""
+
+    def __init__(self, path: str | Path | None = None) -> None:
+        self.path = None if path is None else Path(path)
+        self.records: list[dict[str, Any]] = []
+        self._file: IO[str] | None = None
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = self.path.open("w")
+
+    def write(self, record: dict[str, Any]) -> None:
+        self.records.append(record)
+        if self._file is not None:
+            self._file.write(json.dumps(record, default=_plain) + "\n")
+            self._file.flush()
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return str(value)
+
+
+def read_log(path: str | Path) -> list[dict[str, Any]]:
+    """Every record of a deploy log; a torn last line (a crash mid-write) is skipped."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"deploy log {path} does not exist; pass the file `cortex deploy --log` wrote")
+    records = []
+    lines = path.read_text().splitlines()
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            if number == len(lines):
+                break
+            raise ConfigError(f"deploy log {path} line {number} is not JSON; the file is not a deploy log") from None
+    if not records or records[0].get("type") != "start":
+        raise ConfigError(f"{path} does not start with a deploy 'start' record; it is not a deploy log")
+    return records
+
+
+def _percentiles(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"mean": None, "p50": None, "p95": None, "max": None}
+    arr = np.asarray(values, dtype=float)
+    return {"mean": round(float(arr.mean()), 3), "p50": round(float(np.percentile(arr, 50)), 3),
+            "p95": round(float(np.percentile(arr, 95)), 3), "max": round(float(arr.max()), 3)}
+
+
+def summarize(records: list[dict[str, Any]] | str | Path) -> dict[str, Any]:
+    """Counts and latency statistics of a deploy log (records or a path)."""
+    if not isinstance(records, list):
+        records = read_log(records)
+    start = records[0]
+    decisions = [r for r in records if r.get("type") == "decision"]
+    events = [r for r in records if r.get("type") == "event"]
+    end = next((r for r in records if r.get("type") == "end"), None)
+    tick_s = float(start["tick_s"])
+    last_tick = max([r.get("tick", 0) for r in records if "tick" in r] + [end.get("ticks", 0) if end else 0])
+    robot_s = last_tick * tick_s
+    holds: dict[str, int] = {}
+    for e in events:
+        if e.get("kind") == "hold":
+            holds[e["why"]] = holds.get(e["why"], 0) + 1
+    misses = sum(1 for d in decisions if d.get("late"))
+    chosen: dict[str, int] = {}
+    for d in decisions:
+        if d.get("chosen") is not None:
+            chosen[str(d["chosen"])] = chosen.get(str(d["chosen"]), 0) + 1
+    out = {
+        "embodiment": start.get("embodiment"), "task": start.get("task"), "checkpoint": start.get("checkpoint"),
+        "k": start.get("k"), "pacing": start.get("pacing"), "robot_seconds": round(robot_s, 3),
+        "decisions": len(decisions),
+        "decisions_per_s": round(len(decisions) / robot_s, 3) if robot_s > 0 else None,
+        "deadline_misses": misses,
+        "deadline_misses_per_min": round(60.0 * misses / robot_s, 3) if robot_s > 0 else None,
+        "holds": holds,
+        "outcomes": {o: sum(1 for d in decisions if d.get("outcome") == o)
+                     for o in sorted({d.get("outcome") for d in decisions if d.get("outcome")})},
+        "latency_ms": _percentiles([d["latency_ms"] for d in decisions if d.get("latency_ms") is not None]),
+        "inference_ms": _percentiles([d["timings_ms"]["inference"] for d in decisions
+                                      if d.get("timings_ms") and "inference" in d["timings_ms"]]),
+        "e2e_ms": _percentiles([d["e2e_ms"] for d in decisions if d.get("e2e_ms") is not None]),
+        "chosen_candidate": chosen,
+        "interventions": [{k: e[k] for k in ("tick", "cause", "detail") if k in e}
+                          for e in events if e.get("kind") == "intervention"],
+    }
+    if end is not None:
+        for key in ("success", "credit", "completion_time_s", "detail", "wall_s"):
+            if key in end:
+                out[key] = end[key]
+    return out

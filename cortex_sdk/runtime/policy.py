@@ -1,0 +1,247 @@
+r"""Observation packets in, relative canonical chunks out: the policy side of the deploy loop.
+
+A *packet* is what the robot computer sends the planner once per decision,
+as plain NumPy (locally) or JSON (over ``cortex serve``)::
+
+    embodiment   str                      the embodiment plugin's name
+    instruction  str                      the task prompt l_t
+    state        (S,) float               Observation.state_vector() (raw, unnormalised)
+    force        (6 n_arms,) float | None wrist force/torque (raw)
+    images       {camera: (H, W, 3) uint8} one frame per camera
+
+:meth:`LocalPolicy.plan` normalises state and force with the checkpoint's
+dataset statistics (``x_n = (x - shift) / scale``, exactly as training read
+them), resizes images to the model's side by area averaging (the training
+loader's :func:`~cortex_sdk.training.data.observation_batch`), runs one
+:meth:`~cortex_sdk.planning.Planner.decide` and un-normalises the sampled
+chunk, ``a = a_n * scale_a + shift_a``: a chunk of RELATIVE canonical actions
+``(H_act, ACTION_DIM)`` anchored at the end-effector poses of the packet's
+observation (:mod:`cortex_sdk.control.actions`).
+
+A freshly initialised model (tests, benchmarks) has no dataset statistics:
+state and force pass through unchanged and :func:`untrained_action_normalizer`
+maps its N(0, 1) samples to small motions (about 2 cm and 1 degree per
+action), so the loop, not a policy, is what such a run exercises.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from cortex_sdk.contract import ACTION_DIM, ARM_ACTION_DIM, MAX_ARMS, Task
+from cortex_sdk.errors import ModelError
+from cortex_sdk.models.model import CortexModel
+from cortex_sdk.planning import Planner, PlannerConfig
+from cortex_sdk.training.data import ActionNormalizer, observation_batch
+
+STATE_KEY = "observation.state"
+FORCE_KEY = "observation.force"
+IDENTITY_ROT6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+
+
+@dataclasses.dataclass
+class PlanResult:
+    """One decision as the deploy loop sees it."""
+
+    chunk: np.ndarray
+    """(H_act, ACTION_DIM) relative canonical actions, anchored at the packet's observation."""
+    chosen: int | None
+    scores: list[float] | None
+    candidates: list[dict[str, float]] | None
+    """Per candidate: score S_j and its parts dp_j, rho_j, d_j (None when reactive)."""
+    advantage: float | None
+    indicator: float | None
+    subtask: int
+    timings_ms: dict[str, float]
+    """Planner stages plus ``inference`` (packet -> chunk, the server-side time over ``cortex serve``)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["chunk"] = self.chunk.tolist()
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "PlanResult":
+        fields = {f.name for f in dataclasses.fields(cls)}
+        missing = sorted(fields - set(data))
+        if missing:
+            raise ModelError(f"plan reply lacks {missing}; the server speaks another protocol version")
+        values = {k: data[k] for k in fields}
+        values["chunk"] = np.asarray(data["chunk"], dtype=np.float64)
+        return cls(**values)
+
+
+def untrained_action_normalizer() -> ActionNormalizer:
+    """Shift/scale for a model without training data: N(0, 1) samples -> small relative motions."""
+    shift = torch.zeros(ACTION_DIM)
+    scale = torch.ones(ACTION_DIM)
+    for a in range(MAX_ARMS):
+        s = a * ARM_ACTION_DIM
+        scale[s:s + 3] = 0.02
+        shift[s + 3:s + 9] = torch.tensor(IDENTITY_ROT6D)
+        scale[s + 3:s + 9] = 0.02
+        shift[s + 9], scale[s + 9] = 0.5, 0.5
+    return ActionNormalizer(shift, scale)
+
+
+class LocalPolicy:
+    """A :class:`~cortex_sdk.planning.Planner` behind the packet interface (see the module docstring).
+
+    Args:
+        model: the Cortex model (trained, or freshly initialised).
+        planner: planner settings (k, ODE steps, lambda, beta, eps).
+        actions: the checkpoint's action normaliser (or :func:`untrained_action_normalizer`).
+        inputs: feature key -> ``(shift, scale)`` of ``observation.state`` / ``observation.force``;
+            missing keys pass through unnormalised.
+        seed: seed of the planner's generator (decisions are reproducible given the packets).
+        description: what to report in health checks (checkpoint path, preset).
+    """
+
+    def __init__(self, model: CortexModel, planner: PlannerConfig | None = None,
+                 actions: ActionNormalizer | None = None,
+                 inputs: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+                 seed: int = 0, description: dict[str, Any] | None = None) -> None:
+        self.model = model.eval()
+        self.planner = Planner(model, planner)
+        self.actions = actions or untrained_action_normalizer()
+        self.inputs = {k: (np.asarray(s, np.float32), np.asarray(c, np.float32)) for k, (s, c) in (inputs or {}).items()}
+        self.generator = torch.Generator(device=self.planner.device).manual_seed(int(seed))
+        self.description = {"preset": model.config.preset, "k": self.planner.config.k,
+                            "cameras": list(model.config.cameras), "embodiments": sorted(model.config.embodiments),
+                            **(description or {})}
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, task: Task | None = None, seed: int = 0,
+                        **planner_overrides: Any) -> "LocalPolicy":
+        """A finetune checkpoint's EMA model, its normalisers, and planner settings from ``task``."""
+        from cortex_sdk.training import load_action_normalizer, load_model
+
+        model, ckpt = load_model(path)
+        actions = load_action_normalizer(ckpt)
+        features = ckpt.record.get("dataset", {}).get("normalization", {}).get("features", {})
+        inputs = {k: (np.asarray(v["shift"]), np.asarray(v["scale"])) for k, v in features.items()
+                  if k in (STATE_KEY, FORCE_KEY)}
+        overrides = {k: v for k, v in planner_overrides.items() if v is not None}
+        config = (PlannerConfig.from_thresholds(task.thresholds, task.subtasks, **overrides) if task is not None
+                  else PlannerConfig(**overrides))
+        return cls(model, config, actions, inputs, seed,
+                   {"checkpoint": str(path), "task": ckpt.record.get("task"),
+                    "cameras_trained": ckpt.record.get("dataset", {}).get("cameras")})
+
+    @classmethod
+    def untrained(cls, preset_name: str, cameras: tuple[str, ...], embodiment: str, n_arms: int, state_width: int,
+                  task: Task | None = None, seed: int = 0, **planner_overrides: Any) -> "LocalPolicy":
+        """A freshly initialised ``preset_name`` model sized for one embodiment (tests and benchmarks)."""
+        from cortex_sdk.models.config import preset
+
+        base = preset(preset_name)
+        config = preset(preset_name, cameras=tuple(base.cameras) + tuple(c for c in cameras if c not in base.cameras),
+                        state_dim=max(base.state_dim, state_width),
+                        embodiments={**base.embodiments, embodiment: n_arms})
+        torch.manual_seed(seed)
+        model = CortexModel(config)
+        overrides = {k: v for k, v in planner_overrides.items() if v is not None}
+        planner = (PlannerConfig.from_thresholds(task.thresholds, task.subtasks, **overrides) if task is not None
+                   else PlannerConfig(**overrides))
+        return cls(model, planner, None, None, seed, {"checkpoint": None, "untrained": True})
+
+    # ------------------------------------------------------------------ one decision
+    def _normalise(self, key: str, x: np.ndarray) -> torch.Tensor:
+        x = np.asarray(x, dtype=np.float32).reshape(1, -1)
+        if key in self.inputs:
+            shift, scale = self.inputs[key]
+            if shift.shape[-1] != x.shape[1]:
+                raise ModelError(f"packet {key} has {x.shape[1]} values but the checkpoint was trained on "
+                                 f"{shift.shape[-1]}; deploy on the embodiment it was trained for")
+            x = (x - shift) / scale
+        return torch.from_numpy(x)
+
+    def batch(self, packet: dict[str, Any]):
+        """The :class:`~cortex_sdk.models.encoder.ObservationBatch` of one packet (validated)."""
+        check_packet(packet)
+        fields: dict[str, Any] = {STATE_KEY: self._normalise(STATE_KEY, packet["state"]),
+                                  "embodiment": [packet["embodiment"]], "task": [packet["instruction"]]}
+        if packet.get("force") is not None:
+            fields[FORCE_KEY] = self._normalise(FORCE_KEY, packet["force"])
+        known = set(self.model.config.cameras)
+        for name, image in packet["images"].items():
+            if name in known:
+                fields["observation.images." + name] = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None]
+        if packet["images"] and not any(k.startswith("observation.images.") for k in fields):
+            raise ModelError(f"none of the packet's cameras {sorted(packet['images'])} is known to the model "
+                             f"(it knows {sorted(known)}); deploy on the embodiment it was trained for")
+        return observation_batch(fields, self.model.config)
+
+    def plan(self, packet: dict[str, Any]) -> PlanResult:
+        """Packet -> :class:`PlanResult` (module docstring)."""
+        start = time.perf_counter()
+        decision = self.planner.decide(self.batch(packet), generator=self.generator)
+        chunk = self.actions.unnormalize(decision.chunk[0]).double().cpu().numpy()
+        timings = dict(decision.timings_ms)
+        timings["inference"] = (time.perf_counter() - start) * 1e3
+        candidates = scores = chosen = adv = ind = None
+        if decision.scores is not None:
+            scores = decision.scores[0].tolist()
+            candidates = [{"score": s, "progress": p, "risk": r, "termination": d} for s, p, r, d in zip(
+                scores, decision.progress[0].tolist(), decision.risk[0].tolist(), decision.termination[0].tolist())]
+            chosen, adv, ind = int(decision.chosen[0]), float(decision.advantage[0]), float(decision.indicator[0])
+        return PlanResult(chunk=chunk, chosen=chosen, scores=scores, candidates=candidates, advantage=adv,
+                          indicator=ind, subtask=int(decision.subtask[0]), timings_ms=timings)
+
+    def health(self) -> dict[str, Any]:
+        return {"ok": True, "device": str(self.planner.device), **self.description}
+
+    def close(self) -> None:
+        pass
+
+
+def check_packet(packet: Any) -> None:
+    """Raise :class:`~cortex_sdk.errors.ModelError` naming what is wrong with an observation packet."""
+    if not isinstance(packet, dict):
+        raise ModelError(f"an observation packet must be an object, got {type(packet).__name__}")
+    for key, kind in (("embodiment", str), ("instruction", str), ("images", dict)):
+        if not isinstance(packet.get(key), kind):
+            raise ModelError(f"observation packet field {key!r} must be a {kind.__name__}, "
+                             f"got {type(packet.get(key)).__name__}")
+    for key in ("state", "force"):
+        value = packet.get(key)
+        if value is None and key == "force":
+            continue
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ModelError(f"observation packet field {key!r} must be a list of numbers") from None
+        if arr.ndim != 1 or arr.size == 0 or not np.all(np.isfinite(arr)):
+            raise ModelError(f"observation packet field {key!r} must be a non-empty flat list of finite numbers, "
+                             f"got shape {arr.shape}")
+    for name, image in packet["images"].items():
+        if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+            raise ModelError(f"camera {name!r}: expected an (H, W, 3) uint8 image, got "
+                             f"{getattr(image, 'shape', type(image).__name__)} {getattr(image, 'dtype', '')}")
+        if min(image.shape[:2]) < 16:
+            raise ModelError(f"camera {name!r}: image {image.shape[:2]} is smaller than 16 px; render larger")
+
+
+def observation_packet(obs: Any, embodiment: str, cameras: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """The packet of a simulated (or real) :class:`~cortex_sdk.sim.env.Observation`."""
+    images = {k: v for k, v in obs.images.items() if cameras is None or k in cameras}
+    return {"embodiment": embodiment, "instruction": obs.instruction, "state": obs.state_vector(),
+            "force": np.asarray(obs.force_torque, dtype=np.float32).reshape(-1), "images": images}
+
+
+def hold_chunk(gripper: np.ndarray, n_arms: int) -> np.ndarray:
+    """A one-tick relative chunk that holds every arm where it is with its gripper command unchanged."""
+    chunk = np.zeros((1, ACTION_DIM))
+    for a in range(n_arms):
+        s = a * ARM_ACTION_DIM
+        chunk[0, s + 3:s + 9] = IDENTITY_ROT6D
+        chunk[0, s + 9] = float(gripper[a])
+    return chunk
+
