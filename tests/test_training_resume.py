@@ -29,7 +29,7 @@ def collected(tmp_path_factory, name: str, episodes: int, seed: int, time_limit_
     if not (root / "meta" / "info.json").is_file():
         result = collect(CollectConfig(task="pick_place", embodiment="single_ur", episodes=episodes, out=str(root),
                                        failure_rate=0.5, camera_size=32, time_limit_s=time_limit_s, seed=seed,
-                                       workers=2), progress=False)
+                                       workers=1), progress=False)  # one worker: episode order is the seed order
         assert not result.errors, result.errors
     return root
 
