@@ -1,0 +1,449 @@
+r"""URDF analysis for plugin generation: arm chains, end-effector frames, the URDF's own hand, meshes, limits.
+
+:func:`analyze_urdf` reads a URDF (no network, no ROS) and answers what
+``cortex add-embodiment`` needs to write a :class:`~cortex_sdk.robots.URDFEmbodimentConfig`:
+
+Tree
+    Links and joints; *movable* joints are ``revolute`` and ``prismatic``
+    (``continuous`` joints are reported: give them limits). Exactly one root link.
+
+Hand (the URDF's own gripper)
+    A joint is a *hand joint* when its name contains ``finger``, ``gripper``,
+    ``jaw`` or ``hand``, or it is the joint given with ``--gripper JOINT``, or
+    it lies below a link where two or more movable branches start (the fingers
+    of a parallel hand). The hand root (the parent link of the topmost hand
+    joints, or the child of ``--gripper JOINT``) is dropped with everything
+    below it, and the Cortex parallel-jaw gripper is mounted on the flange
+    instead, so grasp physics is the same on every robot. ``--gripper none``
+    turns hand detection off (no link is dropped; joints outside the arm are
+    locked at 0).
+
+Arm chains
+    For every link ``L`` that is the child of a movable non-hand joint, the
+    chain is the movable joints from the root to ``L``. ``L`` is an *arm tip*
+    when no movable non-hand joint lies below it. A chain of 6 or 7 joints is
+    an arm; a longer chain (a torso or a mobile base above the arm) needs
+    ``--base-frame`` (the joints above it are locked at 0). Several tips (two
+    arms, arm plus head) need ``--ee-frame`` (one per arm).
+
+Flange (end-effector frame)
+    The tip link and the links fixed to it (outside the hand). If they form a
+    line the deepest is the flange; otherwise a link called ``tool0`` or
+    ``*flange*`` wins; otherwise ``--ee-frame`` picks one. The gripper mount's
+    ``+z`` is the flange's ``+z`` (the ROS-Industrial ``tool0`` convention:
+    out of the flange).
+
+Meshes
+    Every ``<mesh filename>`` is resolved (``package://``, ``file://``,
+    relative to the URDF) with :func:`cortex_sdk.robots.urdf.resolve_mesh`,
+    then against ``package_dirs`` (``--package-dir NAME=DIR``) and the URDF's
+    ancestor folders named like the package. Missing collision meshes are an
+    error; missing visuals are reported (visuals are not simulated).
+
+Every failure is a :class:`~cortex_sdk.errors.URDFError`; an ambiguous choice
+is an :class:`~cortex_sdk.errors.AmbiguousURDFError` listing the candidates
+and the flag that picks one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import xml.etree.ElementTree as ET
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+from cortex_sdk.errors import AmbiguousURDFError, URDFError
+from cortex_sdk.robots.urdf import resolve_mesh, robots_dir
+
+MOVABLE = ("revolute", "prismatic")
+ARM_DOFS = (6, 7)
+HAND_NAME = re.compile(r"finger|gripper|jaw|hand", re.IGNORECASE)
+FLANGE_NAME = re.compile(r"^(.*_)?tool0$|flange", re.IGNORECASE)
+
+
+@dataclasses.dataclass(frozen=True)
+class Joint:
+    name: str
+    type: str
+    parent: str
+    child: str
+    lower: float | None
+    upper: float | None
+    velocity: float | None
+    effort: float | None
+
+
+@dataclasses.dataclass(frozen=True)
+class MeshRef:
+    """One ``<mesh>`` of the URDF: where it points and where it was found (None: missing)."""
+
+    link: str
+    kind: str
+    """``visual`` or ``collision``."""
+    filename: str
+    resolved: Path | None
+
+
+@dataclasses.dataclass(frozen=True)
+class ArmChain:
+    """One arm found in the URDF (names are the URDF's own)."""
+
+    base_link: str
+    tip_link: str
+    """Child link of the last arm joint."""
+    flange_link: str
+    joints: tuple[str, ...]
+    links: tuple[str, ...]
+    """Links moved by the arm joints (for clearance between two arms)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class URDFAnalysis:
+    """What :func:`analyze_urdf` found; see the module docstring."""
+
+    path: Path
+    robot_name: str
+    root_link: str
+    joints: Mapping[str, Joint]
+    arms: tuple[ArmChain, ...]
+    hand_joints: tuple[str, ...]
+    dropped_links: tuple[str, ...]
+    locked_joints: tuple[str, ...]
+    meshes: tuple[MeshRef, ...]
+    in_robot_data: bool
+    """True when the URDF ships in example-robot-data (the plugin references it there)."""
+
+    @property
+    def missing_meshes(self) -> tuple[MeshRef, ...]:
+        return tuple(m for m in self.meshes if m.resolved is None)
+
+    def report(self) -> list[str]:
+        """Human-readable lines: chains, hand, locked joints, mesh resolution."""
+        lines = [f"URDF {self.path} (robot {self.robot_name!r}, root link {self.root_link!r})"]
+        for i, arm in enumerate(self.arms):
+            lines.append(
+                f"arm {i}: {len(arm.joints)} joints {', '.join(arm.joints)}; base {arm.base_link}, flange {arm.flange_link}"
+            )
+        if self.hand_joints:
+            lines.append(f"URDF hand joints {', '.join(self.hand_joints)}: replaced by the Cortex parallel-jaw gripper")
+        if self.dropped_links:
+            lines.append(f"dropped links (and what hangs below them): {', '.join(self.dropped_links)}")
+        if self.locked_joints:
+            lines.append(f"locked at 0 (not part of an arm): {', '.join(self.locked_joints)}")
+        found = sum(m.resolved is not None for m in self.meshes)
+        lines.append(f"meshes: {found}/{len(self.meshes)} resolved")
+        for m in self.missing_meshes:
+            lines.append(f"  missing {m.kind} mesh of link {m.link}: {m.filename}")
+        return lines
+
+
+def _float(el: ET.Element | None, key: str) -> float | None:
+    if el is None or el.get(key) is None:
+        return None
+    try:
+        return float(el.get(key))
+    except ValueError:
+        raise URDFError(f"URDF attribute {key}={el.get(key)!r} is not a number; fix the file") from None
+
+
+def _parse(path: Path) -> ET.Element:
+    if not path.is_file():
+        raise URDFError(f"URDF {path} does not exist; check the --urdf path")
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as exc:
+        raise URDFError(f"URDF {path} is not well-formed XML ({exc}); fix the file") from None
+    if root.tag != "robot":
+        raise URDFError(f"URDF {path} has root element <{root.tag}>, expected <robot>")
+    return root
+
+
+def resolve_mesh_path(filename: str, urdf_path: Path, package_dirs: Mapping[str, Path] = {}) -> Path | None:
+    """Absolute path of a mesh reference, or None: the SDK's own resolution, then ``package_dirs``
+    (``package://NAME/rest`` -> ``package_dirs[NAME]/rest``), then an ancestor folder of the URDF named NAME."""
+    found = resolve_mesh(filename, urdf_path)
+    if found is not None or not filename.startswith("package://"):
+        return found
+    package, _, rest = filename[len("package://") :].partition("/")
+    roots = [Path(package_dirs[package])] if package in package_dirs else []
+    roots += [parent for parent in urdf_path.resolve().parents if parent.name == package]
+    for base in roots:
+        candidate = base / rest
+        resolved = resolve_mesh(str(candidate), urdf_path)
+        if resolved is not None:
+            return resolved
+    return None
+
+
+def analyze_urdf(
+    urdf: str | Path,
+    arms: int = 1,
+    base_frames: Sequence[str] = (),
+    ee_frames: Sequence[str] = (),
+    gripper: str | None = None,
+    package_dirs: Mapping[str, Path] = {},
+) -> URDFAnalysis:
+    """Find the arm chain(s), flange(s), the URDF's hand and the meshes of ``urdf``.
+
+    Args:
+        urdf: a path, absolute or relative to the working directory, or a path inside
+            ``example-robot-data/robots`` (``panda_description/urdf/panda.urdf``).
+        arms: how many arms to find in this URDF (1 or 2).
+        base_frames: ``--base-frame`` per arm (or one for all): the link the arm chain starts at.
+        ee_frames: ``--ee-frame`` per arm: the flange link the gripper is mounted on.
+        gripper: ``--gripper``: None detects the URDF's hand, ``"none"`` disables detection,
+            a joint name marks the first joint of the URDF's hand.
+        package_dirs: ``package://NAME`` -> folder, for meshes outside example-robot-data.
+    """
+    path = Path(urdf)
+    if not path.is_file() and not path.is_absolute() and (robots_dir() / path).is_file():
+        path = robots_dir() / path
+    path = path.resolve()
+    root_el = _parse(path)
+    if arms not in (1, 2):
+        raise URDFError(f"--arms {arms}: an embodiment has 1 or 2 arms")
+
+    links = [el.get("name") for el in root_el.findall("link")]
+    if not links:
+        raise URDFError(f"URDF {path} has no <link>; it describes no robot")
+    joints: dict[str, Joint] = {}
+    for el in root_el.findall("joint"):
+        parent, child = el.find("parent"), el.find("child")
+        if parent is None or child is None:
+            raise URDFError(f"URDF {path}: joint {el.get('name')!r} lacks <parent> or <child>; fix the file")
+        lim = el.find("limit")
+        joints[el.get("name")] = Joint(
+            el.get("name"), el.get("type", ""), parent.get("link"), child.get("link"),
+            _float(lim, "lower"), _float(lim, "upper"), _float(lim, "velocity"), _float(lim, "effort"),
+        )
+    link_set = set(links)
+    for j in joints.values():
+        for end in (j.parent, j.child):
+            if end not in link_set:
+                raise URDFError(f"URDF {path}: joint {j.name!r} refers to link {end!r}, which is not defined")
+    parent_joint = {j.child: j for j in joints.values()}
+    roots = [n for n in links if n not in parent_joint]
+    if len(roots) != 1:
+        raise URDFError(f"URDF {path} has {len(roots)} root links {roots}; a robot needs exactly one")
+    root = roots[0]
+    children: dict[str, list[Joint]] = {n: [] for n in links}
+    for j in joints.values():
+        children[j.parent].append(j)
+
+    def subtree(link: str) -> list[str]:
+        out, stack = [], [link]
+        while stack:
+            n = stack.pop()
+            out.append(n)
+            stack += [j.child for j in children[n]]
+        return out
+
+    def movable_below(link: str) -> list[Joint]:
+        return [j for n in subtree(link) for j in children[n] if j.type in MOVABLE]
+
+    def path_joints(link: str) -> list[Joint]:
+        out = []
+        while link in parent_joint:
+            out.append(parent_joint[link])
+            link = parent_joint[link].parent
+        return out[::-1]
+
+    # ---- the URDF's own hand
+    hand: set[str] = set()
+    hand_roots: list[str] = []
+    if gripper is not None and gripper != "none":
+        if gripper not in joints:
+            movable = [j.name for j in joints.values() if j.type in MOVABLE]
+            raise URDFError(f"--gripper {gripper!r} is not a joint of {path}; movable joints: {', '.join(movable)}")
+        hand_roots.append(joints[gripper].child)
+        hand |= {gripper} | {j.name for j in movable_below(joints[gripper].child)}
+    elif gripper is None:
+        for j in joints.values():
+            if j.type in MOVABLE and HAND_NAME.search(j.name):
+                hand.add(j.name)
+        # A link where two or more movable branches start below an arm-length chain is a hand.
+        for link in links:
+            branches = [j for j in children[link] if movable_below(j.child) or j.type in MOVABLE]
+            above = [j for j in path_joints(link) if j.type in MOVABLE and j.name not in hand]
+            if len(branches) >= 2 and len(above) >= ARM_DOFS[0]:
+                for j in branches:
+                    hand |= {x.name for x in movable_below(j.child)} | ({j.name} if j.type in MOVABLE else set())
+        # The hand root: the parent link of the topmost hand joints.
+        for name in sorted(hand):
+            j = joints[name]
+            if not any(x.name in hand for x in path_joints(j.parent)):
+                if j.parent not in hand_roots:
+                    hand_roots.append(j.parent)
+    continuous = [j.name for j in joints.values() if j.type == "continuous" and j.name not in hand]
+
+    # ---- arm tips and chains
+    def arm_joints_to(link: str) -> list[Joint]:
+        return [j for j in path_joints(link) if j.type in MOVABLE and j.name not in hand]
+
+    tips = [
+        j.child for j in joints.values()
+        if j.type in MOVABLE and j.name not in hand
+        and not any(x.name not in hand for x in movable_below(j.child))
+    ]
+    if not tips:
+        raise URDFError(
+            f"URDF {path} has no movable joint chain (no revolute or prismatic joint outside a hand)"
+            + (f"; continuous joints {continuous} need <limit lower upper> and type revolute" if continuous else "")
+        )
+
+    def ancestor_tip(link: str) -> str | None:
+        for n in [link] + [j.parent for j in path_joints(link)[::-1]]:
+            if n in parent_joint and parent_joint[n].type in MOVABLE and parent_joint[n].name not in hand:
+                return n
+        return None
+
+    def fixed_descendants(link: str) -> list[str]:
+        out, stack = [], [link]
+        dropped = {n for r in hand_roots for n in subtree(r)} if hand_roots else set()
+        while stack:
+            n = stack.pop()
+            if n in dropped:
+                continue
+            out.append(n)
+            stack += [j.child for j in children[n] if j.type == "fixed"]
+        return out
+
+    def choose_flange(tip: str) -> str:
+        cands = fixed_descendants(tip)
+        leaves = [n for n in cands if not any(j.child in cands for j in children[n])]
+        if len(leaves) == 1:
+            return leaves[0]
+        named = [n for n in cands if FLANGE_NAME.search(n)]
+        if len(named) == 1:
+            return named[0]
+        raise AmbiguousURDFError(
+            f"URDF {path}: the end-effector frame of the arm ending at {tip!r} is ambiguous; "
+            f"candidates: {', '.join(cands)}. Pick one with --ee-frame LINK",
+            tuple(cands),
+        )
+
+    ee = list(ee_frames)
+    if ee:
+        if len(ee) != arms:
+            raise URDFError(f"{len(ee)} --ee-frame given for --arms {arms}; give one per arm")
+        chosen_tips = []
+        for frame in ee:
+            if frame not in link_set:
+                raise URDFError(f"--ee-frame {frame!r} is not a link of {path}; links: {', '.join(links)}")
+            tip = ancestor_tip(frame)
+            if tip is None:
+                raise URDFError(f"--ee-frame {frame!r} is not moved by any joint of {path}; pick a link at the arm's end")
+            chosen_tips.append(tip)
+        # A flange chosen inside the hand keeps the hand: its joints are locked instead of dropped.
+        hand_roots = [r for r in hand_roots if not any(f in subtree(r) for f in ee)]
+    else:
+        # Short chains (a head, a pan-tilt camera) are not arms when enough arm-length chains exist.
+        long_tips = [t for t in tips if len(arm_joints_to(t)) >= min(ARM_DOFS)]
+        if len(long_tips) == arms:
+            tips = long_tips
+        if len(tips) != arms:
+            described = [f"{t} ({len(arm_joints_to(t))} joints, flange candidates: "
+                         f"{', '.join(fixed_descendants(t))})" for t in tips]
+            raise AmbiguousURDFError(
+                f"URDF {path} has {len(tips)} joint chains ending at links {', '.join(described)}; "
+                f"--arms {arms} needs {arms}. Pick the end-effector link of each arm with --ee-frame LINK"
+                + (" (give it twice for two arms)" if arms == 2 else ""),
+                tuple(tips),
+            )
+        chosen_tips = tips
+
+    bases = list(base_frames)
+    if bases and len(bases) == 1 and arms == 2:
+        bases = bases * 2
+    if bases and len(bases) != arms:
+        raise URDFError(f"{len(bases)} --base-frame given for --arms {arms}; give one per arm, or one for both")
+
+    chains: list[ArmChain] = []
+    for i, tip in enumerate(chosen_tips):
+        chain = arm_joints_to(tip)
+        if bases:
+            base = bases[i]
+            if base not in link_set:
+                raise URDFError(f"--base-frame {base!r} is not a link of {path}; links: {', '.join(links)}")
+            above = {j.parent for j in path_joints(tip)} | {tip}
+            if base not in above:
+                raise URDFError(f"--base-frame {base!r} is not above the arm ending at {tip!r}; "
+                                f"links on that chain: {', '.join(sorted(above))}")
+            skip = {j.name for j in path_joints(base)}
+            chain = [j for j in chain if j.name not in skip]
+        else:
+            if len(chain) > max(ARM_DOFS):
+                options = [chain[-n].parent for n in ARM_DOFS]
+                raise AmbiguousURDFError(
+                    f"URDF {path}: the chain to {tip!r} has {len(chain)} joints ({', '.join(j.name for j in chain)}); "
+                    f"an arm has 6 or 7. Pick where the arm starts with --base-frame LINK; candidates: "
+                    f"{', '.join(options)} (the joints above it are locked at 0)",
+                    tuple(options),
+                )
+            base = chain[0].parent if chain else root
+        if len(chain) not in ARM_DOFS:
+            raise URDFError(
+                f"URDF {path}: the arm ending at {tip!r} has {len(chain)} movable joints "
+                f"({', '.join(j.name for j in chain)}); Cortex supports serial arms with 6 or 7"
+                + (f". Its continuous joints {cont} do not count: make them revolute with limits"
+                   if (cont := [j.name for j in path_joints(tip) if j.type == "continuous"]) else "")
+            )
+        bad_type = [j.name for j in chain if j.type not in MOVABLE]
+        if bad_type:
+            raise URDFError(f"arm joints {bad_type} are not revolute or prismatic")
+        no_limits = [j.name for j in chain if j.lower is None or j.upper is None or not j.lower < j.upper]
+        if no_limits:
+            raise URDFError(
+                f"URDF {path}: arm joints {no_limits} have no position limits; add <limit lower=... upper=...> "
+                "to each (continuous joints: make them revolute with limits, e.g. +-6.28)"
+            )
+        flange = ee[i] if ee else choose_flange(tip)
+        moved = [n for j in chain for n in subtree(j.child)]
+        chains.append(ArmChain(base, tip, flange, tuple(j.name for j in chain), tuple(dict.fromkeys(moved))))
+
+    arm_names = {n for c in chains for n in c.joints}
+    if len(arm_names) != sum(len(c.joints) for c in chains):
+        raise URDFError(f"the two arms share joints; pick separate chains with --ee-frame")
+    dropped = {n for r in hand_roots for n in subtree(r)}
+    for c in chains:
+        if c.flange_link in dropped:
+            raise URDFError(f"flange {c.flange_link!r} lies inside the URDF's hand; choose a link above it with --ee-frame")
+    chains = [dataclasses.replace(c, links=tuple(n for n in c.links if n not in dropped)) for c in chains]
+    locked = tuple(
+        j.name for j in joints.values()
+        if j.type in MOVABLE + ("continuous",) and j.name not in arm_names and j.child not in dropped
+    )
+    bad_locked = [n for n in locked if joints[n].type == "continuous"]
+    if bad_locked:
+        raise URDFError(f"continuous joints {bad_locked} outside the arm cannot be locked by Pinocchio's model; "
+                        "make them fixed or revolute in the URDF")
+
+    meshes = []
+    for el in root_el.findall("link"):
+        for kind in ("visual", "collision"):
+            for g in el.findall(kind):
+                mesh = g.find("geometry/mesh")
+                if mesh is not None:
+                    name = mesh.get("filename", "")
+                    meshes.append(MeshRef(el.get("name"), kind, name, resolve_mesh_path(name, path, package_dirs)))
+    kept = [m for m in meshes if m.link not in dropped]
+    missing = [m for m in kept if m.resolved is None and m.kind == "collision"]
+    if missing:
+        listed = "; ".join(f"{m.link}: {m.filename}" for m in missing[:8])
+        raise URDFError(
+            f"URDF {path}: {len(missing)} collision mesh(es) not found ({listed}). Put them where the URDF "
+            "says, or map package:// names with --package-dir NAME=DIR"
+        )
+    try:
+        in_data = path.is_relative_to(robots_dir().resolve())
+    except URDFError:
+        in_data = False
+    return URDFAnalysis(
+        path=path, robot_name=root_el.get("name", path.stem), root_link=root, joints=joints,
+        arms=tuple(chains), hand_joints=tuple(sorted(hand)),
+        dropped_links=tuple(hand_roots), locked_joints=locked, meshes=tuple(kept), in_robot_data=in_data,
+    )
+
+
+__all__ = ["ArmChain", "Joint", "MeshRef", "URDFAnalysis", "analyze_urdf", "resolve_mesh_path"]

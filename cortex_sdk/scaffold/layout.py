@@ -1,0 +1,309 @@
+r"""Home pose and workspace box of a generic arm, derived from its kinematics.
+
+World convention (as for every embodiment): the table top is ``z = 0``, the
+robot works towards ``+x``; the gripper points down when its approach axis
+(TCP ``+z``) is world ``-z`` (:func:`cortex_sdk.sim.expert.top_down_rotation`).
+
+Home (:func:`derive_home`)
+    Target: the TCP pointing down, ``home_height`` above the table, at
+    ``x = b_x + f r`` in front of the arm's base ``b``, where ``r`` is the
+    horizontal reach (98th percentile of ``|p_xy - b_xy|`` over uniformly
+    sampled joint configurations) and ``f`` is tried in 0.45, 0.4, 0.5, 0.35,
+    0.55, with the gripper turned about the flange axis by each of
+    :data:`MOUNT_YAWS` (a robot integrator mounts the gripper so that the wrist
+    sits mid-range when the fingers close along world ``y``; the chosen turn
+    becomes ``ArmConfig.mount_rpy``). Each target is solved by damped least squares on the arm's joints
+    (Pinocchio, local frame):
+    :math:`\Delta q = J^\top (J J^\top + \mu I)^{-1} \log_6(T^{-1} T^*)`,
+    clamped into the position limits, from the mid-range configuration and
+    random seeds. Solutions at least 2 % of every joint range away from its
+    limits are ranked by manipulability :math:`\sqrt{\det J J^\top}`; of the
+    six best, home is the one from which the action mapper reaches the most
+    points of the initial workspace box (below).
+
+Workspace (:func:`derive_workspace`)
+    Start from the box ``x in hx +- 0.25``, ``y in hy +- 0.35``,
+    ``z in [0.015, home z + 0.15]`` (``h`` the home TCP), its near face kept
+    ``base_clearance`` beyond the robot's fixed base so the table under the
+    box does not touch it. Every corner (and the floor centre) must be
+    reached from home by the embodiment's own action mapper
+    (:meth:`~cortex_sdk.control.mapper.IKActionMapper.solve_pose`: the
+    velocity-, joint- and box-limited IK the robot runs) pointing down, at
+    yaws -80, 0 and +80 degrees on the floor; while any fails the box shrinks
+    by ``shrink`` about the home point. The result is the box the plugin
+    declares; pick_place needs ``|y| <= 0.25`` or more for its bins.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+
+import mujoco
+import numpy as np
+
+from cortex_sdk.errors import EmbodimentError
+from cortex_sdk.robots.embodiment import URDFEmbodiment
+from cortex_sdk.sim.expert import top_down_rotation
+
+MOUNT_YAWS = tuple(np.deg2rad(a) for a in (0, 45, -45, 90, -90, 135, -135, 180))
+"""Gripper mount yaws (about the flange axis) tried for the home pose."""
+PICK_PLACE_HALF_Y = 0.25
+"""Half width (m) of the workspace pick_place needs for its two bins and their items."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Derived home joint positions and workspace box, with what was measured on the way."""
+
+    home: dict[str, float]
+    workspace_lower: tuple[float, float, float]
+    workspace_upper: tuple[float, float, float]
+    reach: tuple[float, ...]
+    """Horizontal reach (m) of each arm's TCP."""
+    home_tcp: tuple[tuple[float, float, float], ...]
+    checked_points: int
+    shrink_steps: int
+    mount_yaws: tuple[float, ...] = ()
+    """Per arm, the gripper's turn (rad) about the flange axis that centres the wrist at home."""
+
+    @property
+    def supports_pick_place(self) -> bool:
+        half_y = (self.workspace_upper[1] - self.workspace_lower[1]) / 2
+        return half_y >= PICK_PLACE_HALF_Y - 1e-9
+
+
+def _clik(model, data, frame: int, target, q0, idx, lo, hi, iters: int = 300) -> tuple[np.ndarray, bool]:
+    import pinocchio as pin
+
+    q = q0.copy()
+    T = pin.SE3(target[:3, :3], target[:3, 3])
+    for _ in range(iters):
+        pin.framesForwardKinematics(model, data, q)
+        err = pin.log6(data.oMf[frame].actInv(T)).vector
+        if np.linalg.norm(err[:3]) < 1e-4 and np.linalg.norm(err[3:]) < 1e-3:
+            return q, True
+        J = pin.computeFrameJacobian(model, data, q, frame, pin.LOCAL)[:, idx]
+        dq = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), err)
+        step = min(1.0, 0.5 / (np.max(np.abs(dq)) + 1e-12))
+        q[idx] = np.clip(q[idx] + step * dq, lo, hi)
+    return q, False
+
+
+def horizontal_reach(emb: URDFEmbodiment, arm: int, samples: int = 3000, seed: int = 0) -> float:
+    """98th percentile of the TCP's horizontal distance from the arm's base over random configurations."""
+    import pinocchio as pin
+
+    model = emb.pinocchio_model()
+    data = model.createData()
+    spec = emb.arms[arm]
+    idx = [emb.joint_names.index(j) for j in spec.joints]
+    lim = emb.limits.joints
+    rng = np.random.default_rng(seed)
+    q = np.asarray(emb.home_configuration, dtype=float).copy()
+    tcp, base = model.getFrameId(spec.ee_frame), model.getFrameId(spec.base_frame)
+    dists = np.empty(samples)
+    for k in range(samples):
+        q[idx] = rng.uniform(lim.lower[idx], lim.upper[idx])
+        pin.framesForwardKinematics(model, data, q)
+        dists[k] = np.linalg.norm(data.oMf[tcp].translation[:2] - data.oMf[base].translation[:2])
+    return float(np.percentile(dists, 98))
+
+
+def derive_home(
+    emb: URDFEmbodiment, home_height: float = 0.30, y_offsets: tuple[float, ...] | None = None, seeds: int = 12,
+    choose=None, candidates_per_arm: int = 6,
+) -> tuple[np.ndarray, list[float], list[float]]:
+    """Joint positions putting every TCP ``home_height`` above the table, pointing down (module docstring).
+
+    ``y_offsets`` moves each arm's home sideways of its base (m). Solutions are ranked by
+    manipulability :math:`\sqrt{\det J J^\top}`; ``choose(q, arm) -> score`` (default: the
+    fraction of the initial workspace box the mapper reaches from ``q``) picks among the best
+    ``candidates_per_arm``. Returns home, each arm's reach and each arm's gripper mount yaw. Raises
+    :class:`EmbodimentError` when no target in front of an arm is reachable.
+    """
+    import pinocchio as pin
+
+    model = emb.pinocchio_model()
+    data = model.createData()
+    lim = emb.limits.joints
+    q = np.where((lim.lower <= 0) & (lim.upper >= 0), 0.0, (lim.lower + lim.upper) / 2)
+    rng = np.random.default_rng(0)
+    reaches, yaws = [], []
+    for a, spec in enumerate(emb.arms):
+        idx = np.array([emb.joint_names.index(j) for j in spec.joints])
+        lo, hi = lim.lower[idx], lim.upper[idx]
+        reach = horizontal_reach(emb, a)
+        reaches.append(reach)
+        pin.framesForwardKinematics(model, data, q)
+        base = data.oMf[model.getFrameId(spec.base_frame)].translation.copy()
+        frame = model.getFrameId(spec.ee_frame)
+        dy = 0.0 if y_offsets is None else y_offsets[a]
+        found: list[tuple[float, np.ndarray, float]] = []
+        for f in (0.45, 0.4, 0.5, 0.35, 0.55):
+            for yaw in MOUNT_YAWS:
+                target = np.eye(4)
+                target[:3, :3] = top_down_rotation(yaw)
+                target[:3, 3] = [base[0] + f * reach, base[1] + dy, home_height]
+                starts = [np.clip(q[idx], lo, hi), (lo + hi) / 2] + [rng.uniform(lo, hi) for _ in range(seeds)]
+                for start in starts:
+                    q0 = q.copy()
+                    q0[idx] = start
+                    sol, ok = _clik(model, data, frame, target, q0, idx, lo, hi)
+                    margin = float(np.min(np.minimum(sol[idx] - lo, hi - sol[idx]) / (hi - lo)))
+                    if ok and margin > 0.02:
+                        J = pin.computeFrameJacobian(model, data, sol, frame, pin.LOCAL)[:, idx]
+                        found.append((float(np.sqrt(max(np.linalg.det(J @ J.T), 0.0))), sol[idx].copy(), yaw))
+            if found:
+                break
+        if not found:
+            raise EmbodimentError(
+                f"arm {spec.name!r}: no configuration puts the gripper {home_height} m above the table in front of "
+                f"the base, pointing down (reach {reach:.2f} m); mount the robot differently (PartConfig.base_xyz) "
+                "or set its home by hand"
+            )
+        found.sort(key=lambda c: -c[0])
+        candidates = found[:candidates_per_arm]
+        if choose is not None and len(candidates) > 1:
+            scores = []
+            for _, cand, yaw in candidates:
+                trial = q.copy()
+                trial[idx] = cand
+                scores.append(choose(trial, a, yaw))
+            candidates = [candidates[int(np.argmax(scores))]]
+        q[idx] = candidates[0][1]
+        yaws.append(float(candidates[0][2]))
+    return q, reaches, yaws
+
+
+def _box_points(lo: np.ndarray, hi: np.ndarray) -> list[tuple[np.ndarray, float]]:
+    yaws = (-np.deg2rad(80), 0.0, np.deg2rad(80))
+    pts = []
+    for x in (lo[0], hi[0]):
+        for y in (lo[1], hi[1]):
+            pts += [(np.array([x, y, lo[2]]), yaw) for yaw in yaws]
+            pts.append((np.array([x, y, hi[2]]), 0.0))
+    centre = (lo + hi) / 2
+    pts += [(np.array([centre[0], centre[1], lo[2]]), yaw) for yaw in yaws]
+    return pts
+
+
+def fixed_base_radius(emb: URDFEmbodiment, q: np.ndarray, arm: int) -> float:
+    """Horizontal radius (m) around the arm's base of the robot geometry no arm joint moves."""
+    model = emb.kinematic_model()
+    data = mujoco.MjData(model)
+    data.qpos[:] = q
+    mujoco.mj_kinematics(model, data)
+    import pinocchio as pin
+
+    pm = emb.pinocchio_model()
+    pd = pm.createData()
+    pin.framesForwardKinematics(pm, pd, q)
+    base = pd.oMf[pm.getFrameId(emb.arms[arm].base_frame)].translation[:2]
+    fixed = [g for g in range(model.ngeom) if model.body_weldid[model.geom_bodyid[g]] == 0]
+    if not fixed:
+        return 0.0
+    return float(max(np.linalg.norm(data.geom_xpos[g][:2] - base) + model.geom_rbound[g] for g in fixed))
+
+
+def derive_workspace(
+    emb: URDFEmbodiment,
+    home: np.ndarray,
+    floor_z: float = 0.015,
+    half_x: float = 0.25,
+    half_y: float = 0.35,
+    above_home: float = 0.15,
+    base_clearance: float = 0.18,
+    shrink: float = 0.85,
+    max_steps: int = 10,
+) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """The largest box (module docstring) every arm reaches from ``home``: (lower, upper, points checked, shrinks)."""
+    mapper = emb.action_mapper()
+    tcps = emb.ee_poses(home)[:, :3, 3]
+    centre = np.array([tcps[:, 0].mean(), tcps[:, 1].mean()])
+    spread_y = float(np.ptp(tcps[:, 1])) / 2
+    near = max(
+        float(emb.ee_poses(home)[0, 0, 3]) - half_x,
+        max(float(_base_xy(emb, home, a)[0]) + fixed_base_radius(emb, home, a) + base_clearance - 0.15
+            for a in range(len(emb.arms))),
+    )
+    top = float(tcps[:, 2].max()) + above_home
+    checked = 0
+    for step in range(max_steps + 1):
+        s = shrink**step
+        lo = np.array([max(near, centre[0] - s * half_x), centre[1] - spread_y - s * half_y, floor_z])
+        hi = np.array([centre[0] + s * half_x, centre[1] + spread_y + s * half_y, floor_z + s * (top - floor_z)])
+        hi[2] = max(hi[2], float(tcps[:, 2].max()) + 0.02)
+        if lo[0] >= centre[0] - 0.05:
+            lo[0] = centre[0] - 0.05
+        ok = True
+        for point, yaw in _box_points(lo, hi):
+            for a in range(len(emb.arms)):
+                # Each arm must cover the points on its own side of the box (two arms share the middle).
+                if len(emb.arms) == 2 and (point[1] - centre[1]) * (tcps[a, 1] - centre[1]) < -1e-9:
+                    continue
+                targets = emb.ee_poses(home)
+                targets[a, :3, :3] = top_down_rotation(yaw)
+                targets[a, :3, 3] = point
+                _, reached = mapper.solve_pose(home, targets)
+                checked += 1
+                if not reached:
+                    ok = False
+                    break
+            if not ok:
+                break
+        if ok:
+            return lo, hi, checked, step
+    raise EmbodimentError(
+        f"embodiment {emb.name!r}: even a {2 * s * half_x:.2f} x {2 * s * half_y:.2f} m box in front of the arm is not "
+        "reachable with the gripper pointing down; mount the robot differently or set the workspace by hand"
+    )
+
+
+def _base_xy(emb: URDFEmbodiment, q: np.ndarray, arm: int) -> np.ndarray:
+    import pinocchio as pin
+
+    pm = emb.pinocchio_model()
+    pd = pm.createData()
+    pin.framesForwardKinematics(pm, pd, q)
+    return pd.oMf[pm.getFrameId(emb.arms[arm].base_frame)].translation[:2].copy()
+
+
+def derive_layout(make: Callable[[Sequence[float]], URDFEmbodiment], home_height: float = 0.30,
+                  y_offsets: tuple[float, ...] | None = None) -> Layout:
+    """Home, gripper mount yaws and workspace; ``make(mount_yaws)`` builds the embodiment with its
+    grippers turned by those yaws about the flange axis (its config's home and workspace are ignored:
+    give it a large box)."""
+    probe = make([0.0] * 2)
+    mapper = probe.action_mapper()
+
+    def reach_score(q: np.ndarray, arm: int, mount_yaw: float) -> float:
+        tcp = probe.ee_poses(q)[arm, :3, 3]
+        lo = np.array([tcp[0] - 0.25, tcp[1] - 0.35, 0.015])
+        hi = np.array([tcp[0] + 0.25, tcp[1] + 0.35, tcp[2] + 0.15])
+        hits = 0
+        points = _box_points(lo, hi)
+        for point, yaw in points:
+            targets = probe.ee_poses(q)
+            targets[arm, :3, :3] = top_down_rotation(mount_yaw + yaw)
+            targets[arm, :3, 3] = point
+            hits += mapper.solve_pose(q, targets)[1]
+        return hits / len(points)
+
+    q, reaches, yaws = derive_home(probe, home_height, y_offsets, choose=reach_score)
+    emb = make(yaws)
+    lo, hi, checked, steps = derive_workspace(emb, q)
+    tcp = emb.ee_poses(q)[:, :3, 3]
+    return Layout(
+        home={n: round(float(v), 5) for n, v in zip(emb.joint_names, q)},
+        workspace_lower=tuple(round(float(v), 3) for v in lo),
+        workspace_upper=tuple(round(float(v), 3) for v in hi),
+        reach=tuple(round(r, 3) for r in reaches),
+        home_tcp=tuple(tuple(round(float(v), 3) for v in p) for p in tcp),
+        checked_points=checked,
+        shrink_steps=steps,
+        mount_yaws=tuple(round(y, 6) for y in yaws),
+    )
+
+
+__all__ = ["Layout", "PICK_PLACE_HALF_Y", "derive_home", "derive_workspace", "derive_layout", "horizontal_reach"]
