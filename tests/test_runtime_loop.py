@@ -1,0 +1,160 @@
+"""The deploy loop in simulation: decisions logged, late and invalid chunks held on and counted."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from cortex_cli.main import main
+from cortex_sdk import registry
+from cortex_sdk.data.collect import camera_names, state_names
+from cortex_sdk.runtime import DeployConfig, LocalPolicy, SimBackend, chunk_problem, deploy, read_log, summarize
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    emb = registry.load_embodiment("single_ur")
+    task = registry.load_task("pick_place")
+    return emb, task
+
+
+def _policy(emb, task, seed=0):
+    return LocalPolicy.untrained("tiny", camera_names(emb), emb.name, len(emb.arms), len(state_names(emb)), task,
+                                 seed=seed, k=3)
+
+
+class Faulty:
+    """A real planner whose chosen decisions are corrupted (NaN) or delayed: fault injection, not a stand-in."""
+
+    def __init__(self, policy, nan_at=(), slow_at=(), delay_s=0.6):
+        self.policy, self.nan_at, self.slow_at, self.delay_s = policy, set(nan_at), set(slow_at), delay_s
+        self.calls = 0
+
+    def plan(self, packet):
+        index = self.calls
+        self.calls += 1
+        result = self.policy.plan(packet)
+        if index in self.nan_at:
+            result.chunk[3, 1] = np.nan
+        if index in self.slow_at:
+            time.sleep(self.delay_s)
+        return result
+
+    def health(self):
+        return self.policy.health()
+
+    def close(self):
+        pass
+
+
+def test_seeded_deploy_completes_and_logs_every_decision(setup, tmp_path):
+    emb, task = setup
+    backend = SimBackend(emb, task)
+    home = np.asarray(emb.home_configuration, dtype=float)
+    commands = []
+    log = tmp_path / "run.jsonl"
+    report = deploy(backend, _policy(emb, task), DeployConfig(seed=3, seconds=2.0), log_path=log,
+                    cameras=camera_names(emb), on_tick=lambda d: commands.append(d.backend.sim.joint_positions))
+    backend.close()
+    records = read_log(log)
+    decisions = [r for r in records if r["type"] == "decision"]
+    assert records[0]["type"] == "start" and records[-1]["type"] == "end" and records[-1]["ticks"] == 60
+    assert report["decisions"] == len(decisions) >= 5
+    loaded = [d for d in decisions if d["outcome"] == "loaded"]
+    assert loaded, "no chunk was executed"
+    for d in decisions:
+        assert len(d["scores"]) == 3 and len(d["candidates"]) == 3 and 0 <= d["chosen"] < 3
+        assert d["scores"][d["chosen"]] == max(d["scores"])
+        assert {"encoder", "world_model", "pro", "policy", "inference"} <= set(d["timings_ms"])
+        assert d["ready_tick"] > d["obs_tick"]
+    for d in loaded:
+        assert d["start_tick"] >= d["ready_tick"] and d["e2e_ms"] == pytest.approx(d["offset"] * 1000 / 30, abs=1e-3)
+    # Planning overlapped execution: every decision after the first was requested while a chunk was running.
+    # (A hold, e.g. a deadline miss on a loaded machine, leaves the robot at rest: its next request has no deadline.)
+    holds = sum(1 for r in records if r["type"] == "event" and r["kind"] == "hold")
+    assert sum(d["due_tick"] is not None for d in decisions[1:]) >= len(decisions) - 1 - holds
+    # The robot moved and never left its joint limits.
+    q = np.array(commands)
+    lim = emb.limits.joints
+    assert np.abs(q - home).max() > 1e-3
+    assert np.all(q >= lim.lower - 1e-6) and np.all(q <= lim.upper + 1e-6)
+    assert summarize(log)["decisions"] == report["decisions"]
+
+
+def test_nan_chunk_is_held_on_and_counted(setup, tmp_path):
+    emb, task = setup
+    backend = SimBackend(emb, task)
+    velocities = []
+    report = deploy(backend, Faulty(_policy(emb, task), nan_at=(2,)), DeployConfig(seconds=2.0),
+                    log_path=tmp_path / "nan.jsonl", cameras=camera_names(emb),
+                    on_tick=lambda d: velocities.append((d.tick, d.backend.sim.data.qvel[:6].copy(),
+                                                         d.backend.sim.joint_positions)))
+    backend.close()
+    records = read_log(tmp_path / "nan.jsonl")
+    bad = [r for r in records if r["type"] == "decision" and r["index"] == 2][0]
+    assert bad["outcome"] == "invalid" and "NaN" in bad["problem"]
+    holds = [r for r in records if r["type"] == "event" and r["kind"] == "hold"]
+    # One hold for the NaN chunk; any others are genuine deadline misses of this (shared, loaded) machine.
+    assert [h["why"] for h in holds].count("invalid") == 1 and report["outcomes"]["invalid"] == 1
+    assert report["holds"].get("late", 0) == report["deadline_misses"]
+    # No NaN ever reached the robot, and it kept executing valid chunks afterwards.
+    assert all(np.all(np.isfinite(q)) for _, _, q in velocities)
+    assert report["outcomes"]["loaded"] >= 3
+
+
+def test_late_chunk_holds_and_counts_a_deadline_miss(setup, tmp_path):
+    emb, task = setup
+    backend = SimBackend(emb, task)
+    speeds = {}
+    report = deploy(backend, Faulty(_policy(emb, task), slow_at=(2,), delay_s=0.8), DeployConfig(seconds=3.0),
+                    log_path=tmp_path / "late.jsonl", cameras=camera_names(emb),
+                    on_tick=lambda d: speeds.__setitem__(d.tick, float(np.abs(d.backend.sim.data.qvel[:6]).max())))
+    backend.close()
+    records = read_log(tmp_path / "late.jsonl")
+    late = [r for r in records if r["type"] == "decision" and r["index"] == 2][0]
+    assert late["late"] and late["ready_tick"] > late["due_tick"]
+    # 0.8 s of planning is 24 ticks of robot time, whatever the simulation's own speed.
+    assert late["ready_tick"] - late["obs_tick"] >= 24
+    hold = [r for r in records if r["type"] == "event" and r["kind"] == "hold"]
+    # Held when the chunk ran out, and again (still) when the late chunk turned out stale.
+    whys = {h["tick"]: h["why"] for h in hold}
+    assert whys[late["due_tick"]] == "late" and whys[late["ready_tick"]] == "stale"
+    assert report["deadline_misses"] == sum(d["late"] for d in records if d["type"] == "decision") >= 1
+    # The late chunk was stale on arrival (24 ticks > 12 actions): the robot held still, then replanned.
+    assert late["outcome"] == "stale"
+    assert speeds[late["ready_tick"]] < 0.02, "the robot was still moving at the end of the hold"
+    per_min = 60 * report["deadline_misses"] / report["robot_seconds"]
+    assert summarize(tmp_path / "late.jsonl")["deadline_misses_per_min"] == pytest.approx(per_min, rel=1e-3)
+
+
+def test_chunk_problem_names_what_is_wrong():
+    ok = np.zeros((4, 20))
+    ok[:, 3:9] = [1, 0, 0, 0, 1, 0]
+    assert chunk_problem(ok, 1, 0.4) is None
+    far = ok.copy()
+    far[2, 0] = 0.5
+    assert "0.500 m translation" in chunk_problem(far, 1, 0.4)
+    flat = ok.copy()
+    flat[1, 3:9] = 0
+    assert "degenerate" in chunk_problem(flat, 1, 0.4)
+    assert "shape" in chunk_problem(np.zeros((3, 5)), 1, 0.4)
+
+
+def test_cli_deploy_then_summary(tmp_path, capsys):
+    log = tmp_path / "cli.jsonl"
+    assert main(["deploy", "--embodiment", "single_ur", "--task", "pick_place", "--seconds", "1", "--k", "2",
+                 "--log", str(log), "--viewer", "--json"]) == 0
+    captured = capsys.readouterr()
+    assert "no display" in captured.err and "freshly initialised" in captured.err
+    assert main(["deploy", "summary", str(log), "--json"]) == 0
+    import json
+
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["k"] == 2 and summary["decisions"] >= 2 and summary["robot_seconds"] == pytest.approx(1.0, abs=0.05)
+    assert main(["deploy", "summary", str(tmp_path / "missing.jsonl")]) == 2
+    assert "does not exist" in capsys.readouterr().err
