@@ -16,9 +16,11 @@ from collections.abc import Sequence
 import cortex_sdk
 from cortex_sdk.errors import CortexError
 
-from cortex_cli import collect_cmd, data_cmd, deploy_cmd, model_cmd, plugins_cmd, serve_cmd, sim_cmd, train_cmd
+from cortex_cli import (
+    collect_cmd, data_cmd, deploy_cmd, model_cmd, plugins_cmd, scaffold_cmd, serve_cmd, sim_cmd, train_cmd,
+)
 
-VERBS = (plugins_cmd, sim_cmd, data_cmd, collect_cmd, model_cmd, train_cmd, deploy_cmd, serve_cmd)
+VERBS = (plugins_cmd, sim_cmd, data_cmd, collect_cmd, model_cmd, train_cmd, deploy_cmd, serve_cmd, scaffold_cmd)
 
 
 def build_parser() -> argparse.ArgumentParser:
