@@ -173,7 +173,7 @@ class LocalPolicy:
         known = set(self.model.config.cameras)
         for name, image in packet["images"].items():
             if name in known:
-                fields["observation.images." + name] = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None]
+                fields["observation.images." + name] = torch.from_numpy(np.array(image, dtype=np.uint8)).permute(2, 0, 1)[None]
         if packet["images"] and not any(k.startswith("observation.images.") for k in fields):
             raise ModelError(f"none of the packet's cameras {sorted(packet['images'])} is known to the model "
                              f"(it knows {sorted(known)}); deploy on the embodiment it was trained for")

@@ -197,7 +197,9 @@ class RemotePolicy:
         if self._ws is None:
             ws = _websockets()
             try:
-                self._ws = ws.sync.client.connect(self.url, max_size=MAX_MESSAGE_BYTES, open_timeout=self.timeout_s)
+                conn = ws.sync.client.connect(self.url, max_size=MAX_MESSAGE_BYTES, open_timeout=self.timeout_s)
+                # A long-lived connection: enter its context now, close() leaves it.
+                self._ws = conn.__enter__()
             except (OSError, TimeoutError, ws.exceptions.InvalidURI, ws.exceptions.InvalidHandshake) as exc:
                 raise ConfigError(f"cannot reach the policy server at {self.url} ({exc}); start `cortex serve` "
                                   "there or fix --remote") from None
