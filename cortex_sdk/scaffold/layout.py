@@ -114,7 +114,7 @@ def derive_home(
     emb: URDFEmbodiment, home_height: float = 0.30, y_offsets: tuple[float, ...] | None = None, seeds: int = 12,
     choose=None, candidates_per_arm: int = 6,
 ) -> tuple[np.ndarray, list[float], list[float]]:
-    """Joint positions putting every TCP ``home_height`` above the table, pointing down (module docstring).
+    r"""Joint positions putting every TCP ``home_height`` above the table, pointing down (module docstring).
 
     ``y_offsets`` moves each arm's home sideways of its base (m). Solutions are ranked by
     manipulability :math:`\sqrt{\det J J^\top}`; ``choose(q, arm) -> score`` (default: the
