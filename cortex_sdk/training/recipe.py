@@ -29,7 +29,8 @@ from cortex_sdk.training.stages import finetune, pretrain_encoder, pretrain_pro
 
 @dataclasses.dataclass
 class RecipeConfig(Config):
-    """Sizes of the recipe (defaults: the ``small`` preset in well under an hour on a 2-core CPU)."""
+    """Sizes of the recipe: the ``small`` preset, sized from the measured throughput of
+    ``benchmarks/training.py`` on a 2-core CPU (see docs/training.md for the estimate)."""
 
     task: str
     embodiment: str
@@ -37,12 +38,13 @@ class RecipeConfig(Config):
     preset: str = "small"
     episodes: int = 40
     failure_rate: float = 0.4
-    workers: int = 1
+    workers: int = 2
     camera_size: int = 96
-    time_limit_s: float | None = None
-    encoder_steps: int = 1500
-    pro_steps: int = 1000
-    finetune_steps: int = 1500
+    time_limit_s: float | None = 20.0
+    """Seconds per episode: caps failed episodes, which otherwise run to the task's limit (40 s for pick_place)."""
+    encoder_steps: int = 800
+    pro_steps: int = 600
+    finetune_steps: int = 1000
     batch_size: int = 32
     lr: float = 3e-4
     reactive: bool = True
