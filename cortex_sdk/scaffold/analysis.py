@@ -414,10 +414,6 @@ def analyze_urdf(
         j.name for j in joints.values()
         if j.type in MOVABLE + ("continuous",) and j.name not in arm_names and j.child not in dropped
     )
-    bad_locked = [n for n in locked if joints[n].type == "continuous"]
-    if bad_locked:
-        raise URDFError(f"continuous joints {bad_locked} outside the arm cannot be locked by Pinocchio's model; "
-                        "make them fixed or revolute in the URDF")
 
     meshes = []
     for el in root_el.findall("link"):
@@ -434,6 +430,8 @@ def analyze_urdf(
         raise URDFError(
             f"URDF {path}: {len(missing)} collision mesh(es) not found ({listed}). Put them where the URDF "
             "says, or map package:// names with --package-dir NAME=DIR"
+            + ("; MuJoCo cannot read COLLADA (.dae): put an .stl of the same name beside each"
+               if any(m.filename.lower().endswith(".dae") for m in missing) else "")
         )
     try:
         in_data = path.is_relative_to(robots_dir().resolve())

@@ -1,0 +1,133 @@
+"""URDF analysis for add-embodiment: ambiguous robots list their candidates and the flag; broken URDFs
+(malformed XML, missing meshes, no movable chain) fail with clear errors; mesh paths resolve."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+
+from cortex_cli.main import main
+from cortex_sdk.errors import AmbiguousURDFError, URDFError
+from cortex_sdk.robots.urdf import robots_dir
+from cortex_sdk.scaffold import analyze_urdf
+
+
+def _chain(prefix: str, parent: str, n: int = 6, mesh: str | None = None) -> str:
+    """``n`` revolute joints in a line under ``parent``; link geometry is a box (or ``mesh``)."""
+    geom = f'<mesh filename="{mesh}"/>' if mesh else '<box size="0.04 0.04 0.1"/>'
+    out, prev = [], parent
+    for i in range(1, n + 1):
+        link = f"{prefix}link{i}"
+        out.append(f'<link name="{link}"><collision><geometry>{geom}</geometry></collision></link>')
+        out.append(
+            f'<joint name="{prefix}joint{i}" type="revolute"><parent link="{prev}"/><child link="{link}"/>'
+            f'<origin xyz="0 0 0.1"/><axis xyz="0 {i % 2} {1 - i % 2}"/>'
+            '<limit lower="-3" upper="3" velocity="2" effort="50"/></joint>'
+        )
+        prev = link
+    out.append(f'<link name="{prefix}tool0"/><joint name="{prefix}tool0_joint" type="fixed">'
+               f'<parent link="{prev}"/><child link="{prefix}tool0"/></joint>')
+    return "".join(out)
+
+
+def _write(tmp_path, body: str, name: str = "robot.urdf"):
+    path = tmp_path / name
+    path.write_text(f'<robot name="test"><link name="base"/>{body}</robot>')
+    return path
+
+
+def test_two_arms_are_ambiguous_for_one_arm_and_the_error_lists_them(tmp_path, capsys):
+    path = _write(tmp_path, _chain("l_", "base") + _chain("r_", "base"))
+    with pytest.raises(AmbiguousURDFError, match="--ee-frame") as info:
+        analyze_urdf(path)
+    assert set(info.value.candidates) == {"l_link6", "r_link6"}
+    assert "l_tool0" in str(info.value) and "r_tool0" in str(info.value)
+    assert main(["add-embodiment", "twin", "--urdf", str(path), "--out", str(tmp_path)]) == 2
+    assert "--ee-frame" in capsys.readouterr().err and not (tmp_path / "twin").exists()
+    # The flag picks one; two arms take both.
+    picked = analyze_urdf(path, ee_frames=["r_tool0"])
+    assert picked.arms[0].joints == tuple(f"r_joint{i}" for i in range(1, 7))
+    assert picked.locked_joints == tuple(f"l_joint{i}" for i in range(1, 7))
+    both = analyze_urdf(path, arms=2)
+    assert {a.flange_link for a in both.arms} == {"l_tool0", "r_tool0"}
+
+
+def test_a_real_dual_arm_robot_lists_its_arms(tmp_path):
+    with pytest.raises(AmbiguousURDFError) as info:
+        analyze_urdf("baxter_description/urdf/baxter.urdf")
+    assert {"left_wrist", "right_wrist"} <= set(info.value.candidates)
+
+
+def test_a_chain_longer_than_an_arm_asks_for_the_base_frame(tmp_path):
+    # TIAGo: a torso lift joint above its 7-joint arm.
+    with pytest.raises(AmbiguousURDFError, match="--base-frame") as info:
+        analyze_urdf("tiago_description/robots/tiago.urdf")
+    assert "torso_lift_link" in info.value.candidates
+    # Its wrist then carries several fixed frames (F/T sensor, tool links): the flange is asked for too.
+    with pytest.raises(AmbiguousURDFError, match="--ee-frame") as info:
+        analyze_urdf("tiago_description/robots/tiago.urdf", base_frames=["torso_lift_link"])
+    assert "arm_tool_link" in info.value.candidates
+    # With both chosen, what is left is real: TIAGo's collision meshes are COLLADA only, which MuJoCo cannot read.
+    with pytest.raises(URDFError, match=r"collision mesh.*arm_1_collision\.dae.*\.stl of the same name"):
+        analyze_urdf("tiago_description/robots/tiago.urdf", base_frames=["torso_lift_link"], ee_frames=["arm_tool_link"])
+
+
+def test_the_urdf_hand_is_found_and_can_be_kept():
+    a = analyze_urdf("panda_description/urdf/panda.urdf")
+    assert a.arms[0].flange_link == "panda_link8" and a.dropped_links == ("panda_hand",)
+    assert a.hand_joints == ("panda_finger_joint1", "panda_finger_joint2")
+    kept = analyze_urdf("panda_description/urdf/panda.urdf", gripper="none", ee_frames=["panda_hand_tcp"])
+    assert kept.dropped_links == () and set(kept.locked_joints) == {"panda_finger_joint1", "panda_finger_joint2"}
+
+
+def test_ur5_flange_is_tool0():
+    a = analyze_urdf("ur_description/urdf/ur5_robot.urdf")
+    assert a.arms[0].flange_link == "tool0" and len(a.arms[0].joints) == 6 and a.in_robot_data
+
+
+def test_malformed_xml_is_a_clear_error(tmp_path, capsys):
+    path = tmp_path / "broken.urdf"
+    path.write_text('<robot name="x"><link name="base"></robot>')
+    with pytest.raises(URDFError, match="not well-formed XML"):
+        analyze_urdf(path)
+    assert main(["add-embodiment", "broken", "--urdf", str(path), "--out", str(tmp_path)]) == 2
+    assert "not well-formed XML" in capsys.readouterr().err
+
+
+def test_missing_urdf_file_names_the_flag(tmp_path):
+    with pytest.raises(URDFError, match="--urdf"):
+        analyze_urdf(tmp_path / "nope.urdf")
+
+
+def test_missing_collision_mesh_is_named_with_the_fix(tmp_path):
+    path = _write(tmp_path, _chain("", "base", mesh="package://my_arm/meshes/link.stl"))
+    with pytest.raises(URDFError, match="collision mesh.*not found.*--package-dir") as info:
+        analyze_urdf(path)
+    assert "package://my_arm/meshes/link.stl" in str(info.value)
+    # Mapping the package to a folder that has the mesh resolves it.
+    meshes = tmp_path / "my_arm_pkg" / "meshes"
+    meshes.mkdir(parents=True)
+    shutil.copy(robots_dir() / "ur_description/meshes/ur5/collision/wrist3.stl", meshes / "link.stl")
+    a = analyze_urdf(path, package_dirs={"my_arm": tmp_path / "my_arm_pkg"})
+    assert not a.missing_meshes and all(m.resolved == meshes / "link.stl" for m in a.meshes)
+
+
+def test_no_movable_chain_is_a_clear_error(tmp_path):
+    path = _write(tmp_path, '<link name="a"/><joint name="j" type="fixed"><parent link="base"/><child link="a"/></joint>')
+    with pytest.raises(URDFError, match="no movable joint chain"):
+        analyze_urdf(path)
+
+
+def test_wrong_joint_count_and_missing_limits_are_clear_errors(tmp_path):
+    with pytest.raises(URDFError, match="5 movable joints.*6 or 7"):
+        analyze_urdf(_write(tmp_path, _chain("", "base", n=5)))
+    text = _chain("", "base").replace('<limit lower="-3" upper="3"', '<limit', 1)
+    with pytest.raises(URDFError, match="no position limits.*<limit lower"):
+        analyze_urdf(_write(tmp_path, text, "nolimits.urdf"))
+
+
+def test_undefined_link_is_a_clear_error(tmp_path):
+    path = _write(tmp_path, '<joint name="j" type="revolute"><parent link="base"/><child link="ghost"/></joint>')
+    with pytest.raises(URDFError, match="'ghost', which is not defined"):
+        analyze_urdf(path)
