@@ -46,6 +46,8 @@ def rates(sim: Simulation, seconds: float = 2.0) -> dict[str, float]:
     control = ticks / (time.perf_counter() - t)
     frames = 0
     t = time.perf_counter()
+    for cam in sim.cameras:  # the first frame per camera allocates its renderer
+        sim.render(cam)
     for _ in range(20):
         for cam in sim.cameras:
             sim.render(cam)
@@ -78,6 +80,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=20)
     parser.add_argument("--tasks", default=None, help="comma-separated task names (default: all installed)")
+    parser.add_argument("--embodiments", default=None, help="comma-separated embodiment names (default: all a task lists)")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "sim.json")
     args = parser.parse_args()
     tasks = [r.plugin for r in registry.discover("task") if r.ok]
@@ -91,8 +94,10 @@ def main() -> None:
         out["scenes"].update(previous.get("scenes", {}))
         out["expert_success"].update(previous.get("expert_success", {}))
     for task in tasks:
-        out["expert_success"][task.name] = {}
+        out["expert_success"].setdefault(task.name, {})
         for name in task.embodiments:
+            if args.embodiments and name not in args.embodiments.split(","):
+                continue
             try:
                 emb = registry.load_embodiment(name)
             except Exception as exc:  # an embodiment that is not installed

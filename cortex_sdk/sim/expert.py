@@ -264,3 +264,52 @@ def object_yaw(scene, name: str) -> float:
     R = scene.data.body(name).xmat.reshape(3, 3)
     yaw = float(np.arctan2(R[1, 0], R[0, 0]))
     return (yaw + np.pi / 2) % np.pi - np.pi / 2
+
+
+class ReplanningExpert(WaypointExpert):
+    """A :class:`WaypointExpert` that starts its plan afresh after every intervention.
+
+    An intervention (re-homing, an item returned) invalidates the goals
+    planned before it; the new plan is computed from the scene as it is now.
+    ``scene`` is the simulation (anything with an ``interventions`` list).
+    """
+
+    def __init__(self, plan: Callable[[], Plan], scene, **kwargs):
+        super().__init__(plan, **kwargs)
+        self.scene = scene
+        self._interventions_seen = len(scene.interventions)
+
+    def __call__(self, obs: Observation) -> np.ndarray:
+        count = len(self.scene.interventions)
+        if count != self._interventions_seen:
+            self._interventions_seen = count
+            self._plan, self.goal, self.finished = None, None, False
+        return super().__call__(obs)
+
+
+def closing_direction(yaw: float) -> np.ndarray:
+    """World xy direction the fingers close along for :func:`top_down_rotation` ``(yaw)``."""
+    return np.array([-np.sin(yaw), np.cos(yaw)])
+
+
+def finger_clearance(
+    center_xy: np.ndarray, yaw: float, half_span: float, obstacles: np.ndarray, walls=None
+) -> float:
+    """Free space (m) around the two open fingers of a top-down grasp.
+
+    The fingers stand at ``center_xy +- half_span * closing_direction(yaw)``;
+    ``obstacles`` is ``(n, 3)`` of ``(x, y, radius)`` (neighbouring items),
+    ``walls`` an optional :class:`~cortex_sdk.sim.objects.Bin` whose inner
+    walls bound the fingers. Larger is safer; negative means a finger would
+    land on something.
+    """
+    d = closing_direction(yaw)
+    best = np.inf
+    for sign in (1.0, -1.0):
+        finger = np.asarray(center_xy, dtype=float) + sign * half_span * d
+        if len(obstacles):
+            gaps = np.linalg.norm(obstacles[:, :2] - finger, axis=1) - obstacles[:, 2]
+            best = min(best, float(gaps.min()))
+        if walls is not None:
+            best = min(best, float(np.min(walls.inner_half - np.abs(finger - walls.center[:2]))))
+    return best

@@ -185,3 +185,100 @@ def add_compartment_box(
                              inner_half=np.array([hx, hy]), wall_height=wall_height))
         y += t + 2 * hy
     return CompartmentBox(name=name, compartments=tuple(cells))
+
+
+@dataclasses.dataclass(frozen=True)
+class LiddedBox:
+    """A box whose lid turns on a hinge along the top of its back wall (local +x side).
+
+    Box frame: origin at the centre of the floor's underside, local x from the
+    front wall (the lid's free edge, -x) to the back wall (the hinge, +x),
+    local y along the hinge. The lid's joint angle ``theta`` is 0 when closed
+    and grows as the free edge rises: a lid point ``p`` turns to
+    ``h + R_y(theta) (p - h)`` about the hinge line through ``h``. The box is
+    static; :func:`set_static_pose` moves it between trials.
+    """
+
+    name: str
+    lid: str
+    """Lid body name; its hinge joint is ``<lid>_hinge``."""
+    inner_half: np.ndarray
+    """Inner half extents (x, y) of the floor."""
+    wall_height: float
+    thickness: float
+    lid_length: float
+    """Hinge to free edge (m)."""
+    open_limit: float
+    """Upper end of the hinge range (rad): where an opened lid comes to rest."""
+
+    @property
+    def hinge_joint(self) -> str:
+        return f"{self.lid}_hinge"
+
+    @property
+    def hinge_local(self) -> np.ndarray:
+        """The hinge line's point on the box's local x-z plane (box frame)."""
+        return np.array([self.inner_half[0] + self.thickness, 0.0, self.thickness + self.wall_height])
+
+    @property
+    def floor_z(self) -> float:
+        """Height of the floor's top surface above the box origin."""
+        return self.thickness
+
+
+def add_lidded_box(
+    spec: mujoco.MjSpec,
+    name: str,
+    inner_half: tuple[float, float],
+    wall_height: float,
+    thickness: float = 0.01,
+    overhang: float = 0.015,
+    lid_mass: float = 0.2,
+    open_limit: float = 1.9,
+    handle: tuple[float, float, float] | None = (0.006, 0.025, 0.015),
+    handle_inset: float = 0.035,
+    rgba: tuple[float, float, float, float] = (0.85, 0.8, 0.7, 1.0),
+) -> LiddedBox:
+    """A static box with a hinged lid (a shoebox), placed at the world origin until posed.
+
+    The lid plate overhangs the front wall by ``overhang``; ``handle`` (half
+    sizes) is an upright tab on the lid top ``handle_inset`` from the free
+    edge, the place to pinch it. The hinge joint has range
+    ``[0, open_limit]``: past vertical the lid falls open onto that stop.
+    """
+    hx, hy = inner_half
+    t = thickness
+    box = mujoco.mjtGeom.mjGEOM_BOX
+    body = spec.worldbody.add_body(name=name, pos=[0, 0, 0])
+    body.add_geom(name=f"{name}_floor", type=box, size=[hx + t, hy + t, t / 2], pos=[0, 0, t / 2], rgba=rgba)
+    h = wall_height / 2
+    for side, (px, py, sx, sy) in {
+        "front": (-hx - t / 2, 0, t / 2, hy + t), "back": (hx + t / 2, 0, t / 2, hy + t),
+        "left": (0, hy + t / 2, hx, t / 2), "right": (0, -hy - t / 2, hx, t / 2),
+    }.items():
+        body.add_geom(name=f"{name}_wall_{side}", type=box, size=[sx, sy, h], pos=[px, py, t + h], rgba=rgba)
+    length = 2 * (hx + t) + overhang
+    lid_name = f"{name}_lid"
+    lid = body.add_body(name=lid_name, pos=[hx + t, 0, t + wall_height])
+    lid.add_joint(name=f"{lid_name}_hinge", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 1, 0],
+                  range=[0.0, open_limit], limited=mujoco.mjtLimited.mjLIMITED_TRUE, damping=0.05, armature=0.002)
+    plate_t = 0.006
+    lid.add_geom(name=f"{lid_name}_plate", type=box, size=[length / 2, hy + t + 0.005, plate_t / 2],
+                 pos=[-length / 2, 0, plate_t / 2], mass=lid_mass, rgba=rgba)
+    if handle is not None:
+        lid.add_geom(name=f"{lid_name}_handle", type=box, size=list(handle),
+                     pos=[-length + handle_inset, 0, plate_t + handle[2]], mass=0.01, rgba=[0.5, 0.4, 0.3, 1],
+                     friction=[1.2, 0.02, 0.002])
+    return LiddedBox(name=name, lid=lid_name, inner_half=np.array([hx, hy]), wall_height=wall_height,
+                     thickness=t, lid_length=length, open_limit=open_limit)
+
+
+def set_static_pose(model: mujoco.MjModel, body: str, pos: np.ndarray, quat_wxyz: np.ndarray) -> None:
+    """Move a joint-less body (and what it carries) to a new pose relative to its parent.
+
+    For seeded layouts of static fixtures; call ``mj_forward`` (or
+    ``mj_kinematics``) afterwards.
+    """
+    b = model.body(body)
+    b.pos[:] = pos
+    b.quat[:] = quat_wxyz

@@ -110,10 +110,11 @@ def add_room(spec: mujoco.MjSpec, embodiment: Embodiment, config: SimConfig) -> 
     world.add_light(name="fill", pos=[layout.center[0] + 1.5, layout.center[1], 1.5],
                     dir=[-1, 0, -1], diffuse=[0.3, 0.3, 0.3])
 
-    # Fixed scene camera: in front of the table, above it, looking at its centre.
+    # Fixed scene camera: across the table from the robot (which works towards +x), above it,
+    # looking back at the table centre, so grasps face the camera.
     target = np.array([*layout.center, TABLE_TOP_Z])
     reach = float(max(layout.half_size))
-    eye = target + np.array([0.0, -1.0, 0.9]) * (1.2 * reach + 0.6)
+    eye = target + np.array([1.0, 0.0, 1.1]) * (0.9 * reach + 0.45)
     cam = world.add_camera(name=SCENE_CAMERA, pos=eye.tolist(), fovy=55.0)
     cam.alt.type = mujoco.mjtOrientation.mjORIENTATION_XYAXES
     cam.alt.xyaxes = _look_at_xyaxes(eye, target)

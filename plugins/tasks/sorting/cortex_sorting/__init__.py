@@ -28,6 +28,7 @@ from cortex_sdk.sim.expert import (
     pick_place_moves,
     pick_place_perturbation,
     grasp_height,
+    finger_clearance,
     pregrasp_command,
 )
 from cortex_sdk.sim.objects import ItemSpec, add_bin, add_item, set_free_pose
@@ -55,8 +56,14 @@ CATEGORIES = (
 )
 MAX_OBJECTS = 15
 MIN_OBJECTS = 10
-TOTE_HALF = (0.16, 0.13)
+TOTE_HALF = (0.2, 0.16)
+ROW_PITCH = 0.12
+"""Grid pitch along x (the fingers close along x, so this gap takes the open fingers)."""
+COL_PITCH = 0.07
+YAW_JITTER = 0.45
+"""Radians around the grasp-friendly yaw (narrow side facing the fingers)."""
 BIN_HALF = (0.1, 0.1)
+FINGER_HALF_THICKNESS = 0.008
 CLEARANCE_Z = 0.2
 
 
@@ -109,10 +116,11 @@ class Sorting(Task):
         for i in range(MAX_OBJECTS):
             set_free_pose(scene.model, scene.data, self.slots[i], self._storage(i), [1, 0, 0, 0])
         for slot, cell in zip(active, cells):
-            gx, gy = cell % 5, cell // 5
-            x = self.tote.center[0] + (gy - 1) * 0.085 + rng.uniform(-0.008, 0.008)
-            y = self.tote.center[1] + (gx - 2) * 0.062 + rng.uniform(-0.006, 0.006)
-            yaw = rng.uniform(-np.pi / 2, np.pi / 2)
+            col, row = cell % 5, cell // 5
+            x = self.tote.center[0] + (row - 1) * ROW_PITCH + rng.uniform(-0.01, 0.01)
+            y = self.tote.center[1] + (col - 2) * COL_PITCH + rng.uniform(-0.004, 0.004)
+            # Items come roughly aligned in the tote, narrow side along x, as from an upstream conveyor.
+            yaw = rng.choice([-1.0, 1.0]) * np.pi / 2 + rng.uniform(-YAW_JITTER, YAW_JITTER)
             item = self._spec(slot)
             quat = matrix_to_quat(axis_angle_to_matrix([0, 0, 1], yaw))
             set_free_pose(scene.model, scene.data, self.slots[slot], [x, y, z0 + item.half_height + 0.002], quat)
@@ -173,6 +181,56 @@ class Sorting(Task):
 
     # ------------------------------------------------------------------ expert
 
+    def _footprint(self, scene, slot: int) -> float:
+        c = self.category(slot)
+        return float(np.hypot(c.size[0], c.size[1])) if c.shape == "box" else c.size[0]
+
+    def _support_z(self, scene, slot: int) -> float:
+        """Floor height of the container the object is in (tote or a bin), else the table."""
+        p = self._pos(scene, slot)
+        for container in (self.tote, *self.bins.values()):
+            if container.contains(p, margin=-0.02):
+                return float(container.center[2])
+        return float(self.table.top_z)
+
+    def _grasp(self, scene, slot: int) -> tuple[int, float, float, float]:
+        """(slot, yaw, grasp width, finger clearance) of the best top-down grasp of an object."""
+        c = self.category(slot)
+        p = self._pos(scene, slot)
+        R = scene.data.body(self.slots[slot]).xmat.reshape(3, 3)
+        upright = abs(R[2, 2]) > 0.9
+        if c.shape == "cylinder" and not upright:
+            axis = R[:2, 2]
+            options = [(float(np.arctan2(axis[1], axis[0])), 2 * c.size[0])]  # across the lying body
+        elif c.shape == "cylinder":
+            options = [(y, 2 * c.size[0]) for y in np.linspace(-np.pi / 2, np.pi / 2, 6, endpoint=False)]
+        else:
+            yaw = object_yaw(scene, self.slots[slot])
+            options = [(yaw, 2 * c.size[1]), (yaw + np.pi / 2, 2 * c.size[0])]
+        others = [s for s in scene.task_state["active"] if s != slot]
+        obstacles = np.array([[*self._pos(scene, s)[:2], self._footprint(scene, s)] for s in others]).reshape(-1, 3)
+        near = obstacles[np.linalg.norm(obstacles[:, :2] - p[:2], axis=1) < 0.25]
+        walls = self.tote if self.tote.contains(p, margin=-0.02) else None
+        scored = [(yaw, w, finger_clearance(p[:2], yaw, w / 2 + FINGER_HALF_THICKNESS + 0.012, near, walls))
+                  for yaw, w in options]
+        yaw, width, clearance = max(scored, key=lambda t: t[2])
+        return slot, yaw, width, clearance
+
+    def _place(self, scene, target_bin, item: ItemSpec, tip: float, rng) -> np.ndarray:
+        """TCP release point: the emptiest spot of the bin, 1.5 cm above whatever lies there."""
+        inside = [s for s in scene.task_state["active"] if target_bin.contains(self._pos(scene, s))]
+        spots = [target_bin.random_xy(rng, margin=0.045) for _ in range(12)]
+        pos = [self._pos(scene, s) for s in inside]
+
+        def room(xy):
+            return min((np.linalg.norm(q[:2] - xy) for q in pos), default=1.0)
+
+        xy = max(spots, key=room)
+        floor = float(target_bin.center[2])
+        pile = [q[2] + self._spec(s).half_height for s, q in zip(inside, pos) if np.linalg.norm(q[:2] - xy) < 0.07]
+        bottom = max([floor, *pile]) + 0.015
+        return np.array([*xy, max(bottom + item.half_height, floor + tip + 0.004)])
+
     def expert(self, scene, rng, failure=None):
         n_arms = len(scene.embodiment.arms)
         if failure is not None and failure not in self.failure_modes:
@@ -184,26 +242,27 @@ class Sorting(Task):
                 remaining = self.remaining(scene)
                 if not remaining:
                     return
-                # The object nearest the tote's centre line first: its neighbours stay clear of the fingers.
-                ee = scene.ee_poses()[:, :3, 3]
-                slot = min(remaining, key=lambda s: abs(self._pos(scene, s)[1] - self.tote.center[1]))
+                candidates = [self._grasp(scene, s) for s in remaining]
+                # The object with the most room around its fingers first.
+                slot, yaw, width, clearance = max(candidates, key=lambda c: c[3])
                 cat = self.category(slot)
                 target_bin = self.bins[cat.trash]
+                ee = scene.ee_poses()[:, :3, 3]
                 arm = int(np.argmin(np.linalg.norm(ee[:, :2] - target_bin.center[:2], axis=1)))
+                gripper = scene.embodiment.arms[arm].gripper
+                tip = gripper.tip_depth if gripper else 0.0
                 p = self._pos(scene, slot)
                 item = self._spec(slot)
-                gripper = scene.embodiment.arms[arm].gripper
+                support = self._support_z(scene, slot)
                 grasp = p.copy()
-                grasp[2] = grasp_height(max(p[2], self.tote.center[2] + item.half_height), self.tote.center[2],
-                                        gripper.tip_depth if gripper else 0.0)
-                place = np.array([*target_bin.random_xy(rng, margin=0.045),
-                                  target_bin.center[2] + 2 * item.half_height + 0.02])
+                grasp[2] = grasp_height(p[2], support, tip)
                 perturb = None
                 if failure is not None and not injected["done"]:
                     injected["done"] = True
                     perturb = pick_place_perturbation(failure, rng, self.bins[not cat.trash].center + [0, 0, 0.08])
-                pre = pregrasp_command(item.grasp_width, gripper.stroke) if gripper else 0.0
-                yield from pick_place_moves(arm, n_arms, grasp, object_yaw(scene, self.slots[slot]), place,
+                pre = pregrasp_command(width, gripper.stroke) if gripper else 0.0
+                place = self._place(scene, target_bin, item, tip, rng)
+                yield from pick_place_moves(arm, n_arms, grasp, yaw, place,
                                             CLEARANCE_Z + self.table.top_z, perturb, pregrasp=pre)
 
-        return WaypointExpert(plan, n_arms=n_arms, control_dt=scene.config.control_dt)
+        return WaypointExpert(plan, n_arms=n_arms, control_dt=scene.config.control_dt, max_moves_s=4.0)
