@@ -1,31 +1,119 @@
-"""`make demo`: the most complete real job the SDK can run today.
+"""`make demo`: plan-and-act deployment in simulation with a trained checkpoint, a video and a short report.
 
-Lists every installed plugin and runs the full validation of each
-(`cortex plugins list`, then `cortex plugins check NAME` per plugin). It
-grows into the simulated plan-and-act deployment as those parts land.
+1. The checkpoint: ``scripts/demo_checkpoint/pick_place_single_ur_tiny`` (tiny preset, 4.6 MB,
+   shipped), made by the project's own recipe (``--retrain`` reruns it, about 10 minutes on 2 cores)::
+
+       cortex train --task pick_place --embodiment single_ur --preset tiny --episodes 30 \
+           --encoder-steps 1200 --pro-steps 600 --finetune-steps 1500 --no-reactive --out runs/demo
+
+2. ``cortex deploy`` on pick_place / single_ur for three seeds: seed 0 paced in real time (30 Hz on
+   the wall clock) with a video, seeds 1 and 2 as fast as the simulation runs (deadlines still counted
+   in robot time, see docs/deploy.md).
+3. The same checkpoint behind ``cortex serve``'s server on loopback, driven for 5 s with ``--remote``.
+4. ``outputs/demo/report.md`` and ``report.json``: success, completion time, interventions, decision
+   latency, deadline misses per run, whatever the policy achieves.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
+import os
 import sys
+import time
+from pathlib import Path
 
-from cortex_cli.main import main
-from cortex_sdk import registry
+ROOT = Path(__file__).resolve().parent.parent
+CHECKPOINT = ROOT / "scripts" / "demo_checkpoint" / "pick_place_single_ur_tiny"
+OUT = ROOT / "outputs" / "demo"
+TASK, EMBODIMENT = "pick_place", "single_ur"
+RECIPE = dict(task=TASK, embodiment=EMBODIMENT, preset="tiny", episodes=30, encoder_steps=1200, pro_steps=600,
+              finetune_steps=1500, reactive=False)
 
 
-def run() -> int:
-    print("$ cortex plugins list")
-    main(["plugins", "list"])
-    failed = []
-    for record in registry.discover():
-        print(f"\n$ cortex plugins check {record.name}")
-        if main(["plugins", "check", record.name]) != 0:
-            failed.append(record.name)
-    if failed:
-        print(f"\nplugins failing their checks: {', '.join(failed)}")
-        return 1
+def _retrain() -> Path:
+    from cortex_sdk.training.recipe import RecipeConfig, run_recipe
+
+    out = ROOT / "runs" / "demo"
+    print(f"$ cortex train ... --out {out}  (the demo recipe; about 10 minutes on 2 cores)", flush=True)
+    run_recipe(RecipeConfig(out=str(out), progress=False, **RECIPE))
+    return out / "cortex"
+
+
+def _deploy(checkpoint: Path, seed: int, *extra: str) -> dict:
+    from cortex_cli.main import main
+    from cortex_sdk.runtime.log import summarize
+
+    log = OUT / f"deploy_seed{seed}{'_remote' if '--remote' in extra else ''}.jsonl"
+    argv = ["deploy", "--embodiment", EMBODIMENT, "--task", TASK, "--seed", str(seed), "--log", str(log), *extra]
+    if "--remote" not in extra:
+        argv += ["--checkpoint", str(checkpoint)]
+    print(f"\n$ cortex {' '.join(argv)}", flush=True)
+    code = main(argv)
+    if code != 0:
+        raise SystemExit(f"cortex deploy exited with {code}")
+    return {"seed": seed, "args": " ".join(extra), **summarize(log)}
+
+
+def _row(r: dict) -> str:
+    lat, e2e = r["latency_ms"], r["e2e_ms"]
+    return (f"| {r['seed']} | {r['pacing']}{' remote' if 'remote' in r['args'] else ''} | "
+            f"{'yes' if r.get('success') else 'no'} | {r.get('credit', 0):.2f} | {r.get('completion_time_s')} | "
+            f"{len(r['interventions'])} | {r['decisions']} | {lat['p50']} / {lat['max']} | {e2e['p50']} | "
+            f"{r['deadline_misses']} ({r['deadline_misses_per_min']}/min) |")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--retrain", action="store_true", help="retrain the checkpoint with the demo recipe first")
+    parser.add_argument("--seeds", type=int, default=3)
+    args = parser.parse_args()
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    start = time.perf_counter()
+    OUT.mkdir(parents=True, exist_ok=True)
+    checkpoint = _retrain() if args.retrain else CHECKPOINT
+    if not (checkpoint / "record.json").is_file():
+        raise SystemExit(f"no checkpoint at {checkpoint}; run `python scripts/demo.py --retrain`")
+    record = json.loads((checkpoint / "record.json").read_text())
+    print(f"checkpoint: {checkpoint.relative_to(ROOT) if checkpoint.is_relative_to(ROOT) else checkpoint} "
+          f"({record['kind']}, preset {record['model']['preset']}, step {record['state']['step']}, "
+          f"task {record.get('task')})")
+    runs = [_deploy(checkpoint, 0, "--real-time", "--video", str(OUT / "deploy_seed0.mp4"))]
+    runs += [_deploy(checkpoint, seed) for seed in range(1, args.seeds)]
+
+    import torch
+
+    from cortex_sdk import registry
+    from cortex_sdk.runtime.policy import LocalPolicy
+    from cortex_sdk.runtime.serve import PolicyServer
+
+    torch.set_num_threads(1)
+    policy = LocalPolicy.from_checkpoint(checkpoint, registry.load_task(TASK), seed=0)
+    with PolicyServer(policy, "127.0.0.1", 0) as server:
+        print(f"\n(policy server on {server.url}, as `cortex serve --checkpoint {checkpoint.name}` runs it)")
+        runs.append(_deploy(checkpoint, 0, "--remote", server.url, "--seconds", "5"))
+
+    successes = sum(bool(r.get("success")) for r in runs[: args.seeds])
+    lines = [
+        "# Cortex demo: plan-and-act deployment in simulation", "",
+        f"Checkpoint `{checkpoint.name}` ({record['model']['preset']} preset, {record['state']['step']} finetune "
+        f"steps) on {TASK} / {EMBODIMENT}, k = {runs[0]['k']}. Video of seed 0: `deploy_seed0.mp4`.", "",
+        "| seed | pacing | success | credit | completion time (s) | interventions | decisions | "
+        "decision latency p50 / max (ms) | obs -> first action p50 (ms) | deadline misses |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+        *[_row(r) for r in runs], "",
+        f"Success in {successes} of {args.seeds} trials. Completion time is the time to success, or the time "
+        "limit. Latencies are planner wall time (packet to chunk); obs -> first action is counted in robot "
+        "ticks (docs/deploy.md).",
+    ]
+    (OUT / "report.md").write_text("\n".join(lines) + "\n")
+    (OUT / "report.json").write_text(json.dumps({"checkpoint": str(checkpoint), "runs": runs,
+                                                  "wall_s": round(time.perf_counter() - start, 1)}, indent=2) + "\n")
+    print("\n" + "\n".join(lines))
+    print(f"\nreport: {OUT / 'report.md'}\nvideo:  {OUT / 'deploy_seed0.mp4'}\n"
+          f"demo wall time {time.perf_counter() - start:.0f} s")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(run())
+    sys.exit(main())
