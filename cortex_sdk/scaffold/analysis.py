@@ -324,6 +324,11 @@ def analyze_urdf(
         )
 
     ee = list(ee_frames)
+    # Two arms from a one-arm URDF: analyse the one arm; the plan mounts two copies of it.
+    long_chains = [t for t in tips if len(arm_joints_to(t)) >= min(ARM_DOFS)]
+    if arms == 2 and ((ee and len(set(ee)) == 1) or (not ee and len(long_chains) == 1)):
+        arms, ee = 1, ee[:1]
+        base_frames = list(dict.fromkeys(base_frames))
     if ee:
         if len(ee) != arms:
             raise URDFError(f"{len(ee)} --ee-frame given for --arms {arms}; give one per arm")

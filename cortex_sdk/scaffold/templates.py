@@ -121,20 +121,26 @@ def test_home_points_the_gripper_down_inside_the_workspace():
 
 
 def test_ik_reaches_the_workspace_floor_corners():
+    """Every arm reaches the floor corners on its side of the box (one arm: all four), pointing down."""
     emb = $cls()
     mapper = emb.action_mapper()
     box = emb.limits.workspace
     home = emb.home_configuration
-    for x in (box.lower[0] + 0.02, box.upper[0] - 0.02):
-        for y in (box.lower[1] + 0.02, box.upper[1] - 0.02):
-            targets = emb.ee_poses(home)
-            targets[0, :3, :3] = top_down_rotation(0.0)
-            targets[0, :3, 3] = (x, y, box.lower[2] + 0.02)
-            q, ok = mapper.solve_pose(home, targets)
-            assert ok
-            assert np.linalg.norm(emb.ee_poses(q)[0, :3, 3] - targets[0, :3, 3]) < 0.005
-            lim = emb.limits.joints
-            assert np.all(q >= lim.lower - 1e-9) and np.all(q <= lim.upper + 1e-9)
+    start = emb.ee_poses(home)
+    middle = start[:, 1, 3].mean()
+    lim = emb.limits.joints
+    for arm in range(len(emb.arms)):
+        for x in (box.lower[0] + 0.02, box.upper[0] - 0.02):
+            for y in (box.lower[1] + 0.02, box.upper[1] - 0.02):
+                if len(emb.arms) == 2 and (y - middle) * (start[arm, 1, 3] - middle) < 0:
+                    continue
+                targets = start.copy()
+                targets[arm, :3, :3] = top_down_rotation(0.0)
+                targets[arm, :3, 3] = (x, y, box.lower[2] + 0.02)
+                q, ok = mapper.solve_pose(home, targets)
+                assert ok
+                assert np.linalg.norm(emb.ee_poses(q)[arm, :3, 3] - targets[arm, :3, 3]) < 0.005
+                assert np.all(q >= lim.lower - 1e-9) and np.all(q <= lim.upper + 1e-9)
 ''')
 
 EMBODIMENT_README = Template('''\
