@@ -197,6 +197,10 @@ class Simulation:
     def ee_poses(self) -> np.ndarray:
         return self.mapper.ee_poses(self.joint_positions)
 
+    def home_ee_poses(self) -> np.ndarray:
+        """(n_arms, 4, 4) end-effector poses at the home configuration."""
+        return self.mapper.ee_poses(self.home)
+
     def gripper_widths(self) -> np.ndarray:
         widths = np.zeros(self.n_arms)
         for a, joints in enumerate(self.index.finger_joints):

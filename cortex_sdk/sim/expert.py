@@ -178,10 +178,12 @@ def pick_place_moves(
     clearance_z: float,
     perturbation: Perturbation | None = None,
     pregrasp: float = 0.0,
+    park: list[np.ndarray | None] | None = None,
 ) -> Generator[Move, Observation, None]:
     """Moves for one arm to pick at ``grasp_position`` (TCP point) and release at ``place_position``.
 
-    The other arms hold still. ``clearance_z`` is the travel height;
+    The other arms move to ``park`` (their entries; None holds still) during
+    the approach and stay there. ``clearance_z`` is the travel height;
     ``pregrasp`` is the gripper command while approaching (a partly closed
     hand clears neighbours and bin walls: see :func:`pregrasp_command`).
     Yields the eight stages: above item, descend, close, lift, above target,
@@ -191,8 +193,8 @@ def pick_place_moves(
     R = top_down_rotation(yaw)
     fast = p.speed_scale
 
-    def move(pos, grip, speed=0.3, dwell=0.0, tol=0.008, label=""):
-        positions = [None] * n_arms
+    def move(pos, grip, speed=0.3, dwell=0.0, tol=0.008, label="", idle=None):
+        positions = list(idle) if idle is not None else [None] * n_arms
         rotations = [None] * n_arms
         grips = [0.0] * n_arms
         positions[arm] = np.asarray(pos, dtype=float)
@@ -208,7 +210,10 @@ def pick_place_moves(
     target = np.asarray(p.place_override if p.place_override is not None else place_position, dtype=float)
     above_target = target.copy()
     above_target[2] = clearance_z
-    yield move(above, pregrasp, speed=0.4, label="approach")
+    idle = None
+    if park is not None:
+        idle = [None if j == arm else (None if park[j] is None else np.asarray(park[j], float)) for j in range(n_arms)]
+    yield move(above, pregrasp, speed=0.4, label="approach", idle=idle)
     yield move(grasp, pregrasp, speed=0.15, tol=0.005, label="descend")
     yield move(grasp, 1.0, speed=0.05, dwell=0.5, tol=0.02, label="close")
     yield move(above, 1.0, speed=0.25, tol=0.015, label="lift")
@@ -220,6 +225,20 @@ def pick_place_moves(
     yield move(target, 1.0, speed=0.15, tol=0.01, label="lower")
     yield move(target, 0.0, speed=0.05, dwell=0.4, tol=0.03, label="release")
     yield move(above_target, 0.0, speed=0.3, tol=0.02, label="retreat")
+
+
+def park_positions(ee_positions: np.ndarray, active: int, workspace, push: float = 0.15, lift: float = 0.05
+                   ) -> list[np.ndarray | None]:
+    """Where the idle arms wait: their current position pushed ``push`` away from the active arm
+    (along y) and ``lift`` up, inside the workspace box, so they leave the active arm's path clear."""
+    out: list[np.ndarray | None] = []
+    for j, p in enumerate(ee_positions):
+        if j == active:
+            out.append(None)
+            continue
+        side = np.sign(p[1] - ee_positions[active][1]) or 1.0
+        out.append(workspace.clip(p + np.array([0.0, side * push, lift])))
+    return out
 
 
 def grasp_height(center_z: float, support_z: float, tip_depth: float, clearance: float = 0.004) -> float:

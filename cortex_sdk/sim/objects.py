@@ -193,37 +193,53 @@ class LiddedBox:
 
     Box frame: origin at the centre of the floor's underside, local x from the
     front wall (the lid's free edge, -x) to the back wall (the hinge, +x),
-    local y along the hinge. The lid's joint angle ``theta`` is 0 when closed
-    and grows as the free edge rises: a lid point ``p`` turns to
-    ``h + R_y(theta) (p - h)`` about the hinge line through ``h``. The box is
-    static; :func:`set_static_pose` moves it between trials.
+    local y along the hinge. The lid is a free body held on the hinge line by
+    two ``connect`` equality constraints (so grippers handle it as an object,
+    not as a fixture); its angle ``theta`` is 0 when closed and grows as the
+    free edge rises: a lid point ``p`` turns to ``h + R_y(theta) (p - h)``
+    about the hinge line through ``h``. A stop bar behind the hinge catches
+    the lid once it falls open past vertical. The box itself is static;
+    :func:`set_static_pose` moves it between trials, then :meth:`set_lid`.
     """
 
     name: str
     lid: str
-    """Lid body name; its hinge joint is ``<lid>_hinge``."""
+    """Lid body name (a free body)."""
     inner_half: np.ndarray
     """Inner half extents (x, y) of the floor."""
     wall_height: float
     thickness: float
     lid_length: float
     """Hinge to free edge (m)."""
-    open_limit: float
-    """Upper end of the hinge range (rad): where an opened lid comes to rest."""
-
-    @property
-    def hinge_joint(self) -> str:
-        return f"{self.lid}_hinge"
+    handle_local: np.ndarray | None = None
+    """Foot of the handle on the closed lid's top, in the box frame (None: no handle)."""
 
     @property
     def hinge_local(self) -> np.ndarray:
-        """The hinge line's point on the box's local x-z plane (box frame)."""
+        """A point of the hinge line, in the box frame (the lid body's origin)."""
         return np.array([self.inner_half[0] + self.thickness, 0.0, self.thickness + self.wall_height])
 
     @property
     def floor_z(self) -> float:
         """Height of the floor's top surface above the box origin."""
         return self.thickness
+
+    def lid_angle(self, data: mujoco.MjData) -> float:
+        """theta (rad): the lid's turn about the hinge relative to the box, from the lid's x axis."""
+        R_box = data.body(self.name).xmat.reshape(3, 3)
+        x = R_box.T @ data.body(self.lid).xmat.reshape(3, 3)[:, 0]  # lid x in the box frame: (cos, ., -sin)
+        return float(np.arctan2(-x[2], x[0]))
+
+    def set_lid(self, model: mujoco.MjModel, data: mujoco.MjData, theta: float = 0.0) -> None:
+        """Put the lid on its hinge at angle ``theta`` (0 closed), at rest."""
+        box = data.body(self.name)
+        R_box = box.xmat.reshape(3, 3)
+        c, s = np.cos(theta), np.sin(theta)
+        R_y = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+        R = R_box @ R_y
+        w = np.sqrt(max(1e-12, 1 + np.trace(R))) / 2
+        quat = np.array([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)])
+        set_free_pose(model, data, self.lid, box.xpos + R_box @ self.hinge_local, quat)
 
 
 def add_lidded_box(
@@ -234,17 +250,18 @@ def add_lidded_box(
     thickness: float = 0.01,
     overhang: float = 0.015,
     lid_mass: float = 0.2,
-    open_limit: float = 1.9,
-    handle: tuple[float, float, float] | None = (0.006, 0.025, 0.015),
+    handle: tuple[float, float, float] | None = (0.02, 0.006, 0.015),
     handle_inset: float = 0.035,
+    handle_y: float = 0.0,
     rgba: tuple[float, float, float, float] = (0.85, 0.8, 0.7, 1.0),
 ) -> LiddedBox:
-    """A static box with a hinged lid (a shoebox), placed at the world origin until posed.
+    """A static box with a hinged lid (a shoebox), built at the world origin until posed.
 
     The lid plate overhangs the front wall by ``overhang``; ``handle`` (half
-    sizes) is an upright tab on the lid top ``handle_inset`` from the free
-    edge, the place to pinch it. The hinge joint has range
-    ``[0, open_limit]``: past vertical the lid falls open onto that stop.
+    sizes) is an upright tab on the lid top, ``handle_inset`` from the free
+    edge and ``handle_y`` along it: the place to pinch it. The hinge is two ``connect`` constraints at
+    the ends of the hinge line; past vertical the lid falls open onto a stop
+    bar behind the back wall (at about 110 degrees).
     """
     hx, hy = inner_half
     t = thickness
@@ -257,20 +274,33 @@ def add_lidded_box(
         "left": (0, hy + t / 2, hx, t / 2), "right": (0, -hy - t / 2, hx, t / 2),
     }.items():
         body.add_geom(name=f"{name}_wall_{side}", type=box, size=[sx, sy, h], pos=[px, py, t + h], rgba=rgba)
+    hinge = np.array([hx + t, 0.0, t + wall_height])
+    # Stop bar: the open lid's outer face meets it 9 cm up from the hinge, at about 110 degrees.
+    body.add_geom(name=f"{name}_stop", type=box, size=[0.006, hy * 0.6, 0.006],
+                  pos=(hinge + [0.006 + 0.09 * np.cos(np.deg2rad(70)) + 0.006, 0, 0.09 * np.sin(np.deg2rad(70))]).tolist(),
+                  rgba=[0.4, 0.35, 0.3, 1])
+    for side, sy in (("left", 1.0), ("right", -1.0)):  # posts carrying the stop bar
+        body.add_geom(name=f"{name}_stop_post_{side}", type=box, size=[0.006, 0.006, 0.05],
+                      pos=(hinge + [0.018 + 0.09 * np.cos(np.deg2rad(70)), sy * hy * 0.6, 0.04]).tolist(),
+                      rgba=[0.4, 0.35, 0.3, 1])
     length = 2 * (hx + t) + overhang
     lid_name = f"{name}_lid"
-    lid = body.add_body(name=lid_name, pos=[hx + t, 0, t + wall_height])
-    lid.add_joint(name=f"{lid_name}_hinge", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 1, 0],
-                  range=[0.0, open_limit], limited=mujoco.mjtLimited.mjLIMITED_TRUE, damping=0.05, armature=0.002)
+    lid = spec.worldbody.add_body(name=lid_name, pos=hinge.tolist())
+    lid.add_freejoint(name=f"{lid_name}_free")
     plate_t = 0.006
     lid.add_geom(name=f"{lid_name}_plate", type=box, size=[length / 2, hy + t + 0.005, plate_t / 2],
                  pos=[-length / 2, 0, plate_t / 2], mass=lid_mass, rgba=rgba)
     if handle is not None:
         lid.add_geom(name=f"{lid_name}_handle", type=box, size=list(handle),
-                     pos=[-length + handle_inset, 0, plate_t + handle[2]], mass=0.01, rgba=[0.5, 0.4, 0.3, 1],
-                     friction=[1.2, 0.02, 0.002])
+                     pos=[-length + handle_inset, handle_y, plate_t + handle[2]], mass=0.01, rgba=[0.5, 0.4, 0.3, 1],
+                     friction=[1.2, 0.02, 0.002], condim=4)
+    for side, sy in (("left", 1.0), ("right", -1.0)):
+        spec.add_equality(name=f"{lid_name}_hinge_{side}", type=mujoco.mjtEq.mjEQ_CONNECT,
+                          objtype=mujoco.mjtObj.mjOBJ_BODY, name1=lid_name, name2=name,
+                          data=[0, sy * (hy + t), 0] + [0] * 9, solref=[0.005, 1.0])
     return LiddedBox(name=name, lid=lid_name, inner_half=np.array([hx, hy]), wall_height=wall_height,
-                     thickness=t, lid_length=length, open_limit=open_limit)
+                     thickness=t, lid_length=length,
+                     handle_local=np.array([hx + t - length + handle_inset, handle_y, t + wall_height + plate_t]))
 
 
 def set_static_pose(model: mujoco.MjModel, body: str, pos: np.ndarray, quat_wxyz: np.ndarray) -> None:

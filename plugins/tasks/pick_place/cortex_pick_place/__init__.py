@@ -26,6 +26,7 @@ from cortex_sdk.sim.expert import (
     PICK_PLACE_FAILURES,
     WaypointExpert,
     object_yaw,
+    park_positions,
     pick_place_moves,
     pick_place_perturbation,
     grasp_height,
@@ -64,7 +65,9 @@ class PickPlace(Task):
 
     def build_scene(self, spec, table, embodiment):
         cy = table.center[1]
-        dy = min(0.2, table.half_size[1] - BIN_HALF[1] - 0.03)
+        # Bins 0.4 m apart, closer for a short-reach robot (the carrying arm must reach both).
+        ws = embodiment.limits.workspace
+        dy = max(BIN_HALF[1] + 0.015, min(0.2, table.half_size[1] - BIN_HALF[1] - 0.03, 0.45 * (ws.upper[0] - ws.lower[0])))
         self.source = add_bin(spec, "source_bin", (table.center[0], cy + dy), table.top_z, BIN_HALF, BIN_WALL,
                               rgba=(0.3, 0.45, 0.65, 1))
         self.target = add_bin(spec, "target_bin", (table.center[0], cy - dy), table.top_z, BIN_HALF, BIN_WALL,
@@ -157,7 +160,9 @@ class PickPlace(Task):
                                         gripper.tip_depth if gripper else 0.0)
                 pre = pregrasp_command(ITEM.grasp_width, gripper.stroke) if gripper else 0.0
                 yield from pick_place_moves(arm, n_arms, grasp, yaw, place, CLEARANCE_Z + self.table.top_z,
-                                            perturb, pregrasp=pre)
+                                            perturb, pregrasp=pre,
+                                            park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
+                                                                scene.embodiment.limits.workspace))
                 if self.target.contains(self._item(scene), margin=0.005):
                     return
 

@@ -25,6 +25,7 @@ from cortex_sdk.sim.expert import (
     PICK_PLACE_FAILURES,
     WaypointExpert,
     object_yaw,
+    park_positions,
     pick_place_moves,
     pick_place_perturbation,
     grasp_height,
@@ -263,6 +264,8 @@ class Sorting(Task):
                 pre = pregrasp_command(width, gripper.stroke) if gripper else 0.0
                 place = self._place(scene, target_bin, item, tip, rng)
                 yield from pick_place_moves(arm, n_arms, grasp, yaw, place,
-                                            CLEARANCE_Z + self.table.top_z, perturb, pregrasp=pre)
+                                            CLEARANCE_Z + self.table.top_z, perturb, pregrasp=pre,
+                                            park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
+                                                                scene.embodiment.limits.workspace))
 
         return WaypointExpert(plan, n_arms=n_arms, control_dt=scene.config.control_dt, max_moves_s=4.0)
