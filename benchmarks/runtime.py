@@ -10,7 +10,7 @@ overran their 33 ms period. Timing is the point, not the policy: a fresh
 model's motions are random small steps (no success expected). Writes
 benchmarks/results/runtime.json.
 
-    MUJOCO_GL=egl .venv/bin/python benchmarks/runtime.py [--seconds 20] [--threads 1]
+    MUJOCO_GL=egl .venv/bin/python benchmarks/runtime.py [--seconds 60] [--threads 1]
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ KS = (1, 2, 8)
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=20.0, help="robot seconds per k")
+    parser.add_argument("--seconds", type=float, default=60.0, help="robot seconds per k")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads of the planner")
     parser.add_argument("--preset", default="small")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "runtime.json")

@@ -285,6 +285,7 @@ class Deployment:
             viewer = open_viewer(backend)
         success, outcome = False, None
         pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="cortex-planner")
+        next_tick = time.perf_counter()
         try:
             while self.tick < ticks_total:
                 self._resolve()
@@ -327,11 +328,14 @@ class Deployment:
                     if cfg.stop_on_success:
                         break
                 if cfg.real_time:
-                    lag = wall0 + self.tick * self.dt - time.perf_counter()
+                    # A robot cannot run ticks faster to catch up: an overrun tick shifts the schedule.
+                    next_tick += self.dt
+                    lag = next_tick - time.perf_counter()
                     if lag > 0:
                         time.sleep(lag)
-                    elif lag < -self.dt:
+                    else:
                         self.overruns += 1
+                        next_tick = time.perf_counter()
         finally:
             if self.pending is not None:
                 self.pending.future.cancel()
