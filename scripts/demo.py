@@ -1,7 +1,7 @@
 """`make demo`: plan-and-act deployment in simulation with a trained checkpoint, a video and a short report.
 
-1. The checkpoint: ``scripts/demo_checkpoint/pick_place_single_ur_tiny`` (tiny preset, 4.6 MB,
-   shipped), made by the project's own recipe (``--retrain`` reruns it, about 10 minutes on 2 cores)::
+1. The checkpoint: ``scripts/demo_checkpoint/pick_place_single_ur_tiny`` (tiny preset, 4.1 MB,
+   shipped), made by the project's own recipe (``--retrain`` reruns it, about 12 minutes on 2 cores)::
 
        cortex train --task pick_place --embodiment single_ur --preset tiny --episodes 30 \
            --encoder-steps 1200 --pro-steps 600 --finetune-steps 1500 --no-reactive --out runs/demo
@@ -35,7 +35,7 @@ def _retrain() -> Path:
     from cortex_sdk.training.recipe import RecipeConfig, run_recipe
 
     out = ROOT / "runs" / "demo"
-    print(f"$ cortex train ... --out {out}  (the demo recipe; about 10 minutes on 2 cores)", flush=True)
+    print(f"$ cortex train ... --out {out}  (the demo recipe; about 12 minutes on 2 cores)", flush=True)
     run_recipe(RecipeConfig(out=str(out), progress=False, **RECIPE))
     return out / "cortex"
 

@@ -94,3 +94,30 @@ def test_unreachable_server_is_a_clear_error():
         RemotePolicy("http://127.0.0.1:1")
     with pytest.raises(ConfigError, match="cannot reach the policy server"):
         RemotePolicy("ws://127.0.0.1:1", timeout_s=1).health()
+
+
+def test_cortex_serve_command_serves_the_shipped_checkpoint(world):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    _, _, _, packet = world
+    checkpoint = Path(__file__).resolve().parent.parent / "scripts" / "demo_checkpoint" / "pick_place_single_ur_tiny"
+    proc = subprocess.Popen([sys.executable, "-m", "cortex_cli.main", "serve", "--checkpoint", str(checkpoint),
+                             "--port", "0"], stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stderr.readline()
+        assert "serving" in line, line
+        url = line.split(" on ")[-1].split(";")[0].strip()
+        assert url.startswith("ws://127.0.0.1:")
+        client = RemotePolicy(url, timeout_s=30)
+        health = client.health()
+        assert health["checkpoint"] == str(checkpoint) and health["task"] == "pick_place" and health["k"] == 2
+        result = client.plan(packet)
+        assert result.chunk.shape == (12, 20) and np.all(np.isfinite(result.chunk)) and len(result.scores) == 2
+        # The trained policy's relative actions are small (centimetres), unlike an untrained model's.
+        assert np.abs(result.chunk[:, :3]).max() < 0.2
+        client.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
