@@ -36,7 +36,7 @@ import mujoco
 import numpy as np
 
 from cortex_sdk.contract import Outcome, Subtask, Task, Thresholds
-from cortex_sdk.sim.expert import Move, WaypointExpert, pick_place_moves, pick_place_perturbation, top_down_rotation
+from cortex_sdk.sim.expert import Move, ReplanningExpert, pick_place_moves, pick_place_perturbation
 from cortex_sdk.sim.objects import add_compartment_box, set_free_pose, yaw_quat
 
 FAILURES = ("dropped_screw", "wrong_compartment", "grasp_offset", "rushed_approach")
@@ -288,7 +288,7 @@ class Screws(Task):
                 positions[arm], rotations[arm] = home[arm][:3, 3], home[arm][:3, :3]
                 yield Move(positions, rotations, [0.0] * n_arms, speed=0.4, tolerance=0.03, label="home")
 
-        return WaypointExpert(plan, n_arms=n_arms, control_dt=scene.config.control_dt)
+        return ReplanningExpert(plan, scene, n_arms=n_arms, control_dt=scene.config.control_dt)
 
     def _perturbation(self, failure: str, rng, slot: int, place: np.ndarray):
         if failure == "dropped_screw":
