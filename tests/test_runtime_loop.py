@@ -158,3 +158,29 @@ def test_cli_deploy_then_summary(tmp_path, capsys):
     assert summary["k"] == 2 and summary["decisions"] >= 2 and summary["robot_seconds"] == pytest.approx(1.0, abs=0.05)
     assert main(["deploy", "summary", str(tmp_path / "missing.jsonl")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+class Broken:
+    """A planner that cannot plan (e.g. a server that went away)."""
+
+    def plan(self, packet):
+        raise RuntimeError("planner lost")
+
+    def health(self):
+        return {"ok": True, "k": None, "checkpoint": None}
+
+    def close(self):
+        pass
+
+
+def test_failing_planner_holds_then_stops_with_the_reason(setup, tmp_path):
+    from cortex_sdk.errors import CortexError
+
+    emb, task = setup
+    backend = SimBackend(emb, task)
+    with pytest.raises(CortexError, match="3 decisions in a row failed.*planner lost"):
+        deploy(backend, Broken(), DeployConfig(seconds=2.0), log_path=tmp_path / "broken.jsonl")
+    backend.close()
+    records = read_log(tmp_path / "broken.jsonl")
+    assert [r["outcome"] for r in records if r["type"] == "decision"] == ["error"] * 3
+    assert [r["why"] for r in records if r["type"] == "event"] == ["error"] * 3

@@ -181,6 +181,7 @@ class Deployment:
         self.chunk_end: int | None = None
         self.pending: _Pending | None = None
         self.errors_in_row = 0
+        self.last_problem: str | None = None
         self.overruns = 0
 
     # ------------------------------------------------------------------ decisions
@@ -245,6 +246,7 @@ class Deployment:
             record.update(outcome=kind, problem=problem)
             self.log.write(record)
             self.errors_in_row = self.errors_in_row + 1 if result is None else 0
+            self.last_problem = problem
             self._hold(kind, problem)
             return
         self.errors_in_row = 0
@@ -293,7 +295,7 @@ class Deployment:
                         and self.tick >= self.pending.ready_tick:
                     self._arrive()
                 if self.errors_in_row >= cfg.max_planner_errors:
-                    raise CortexError(f"{self.errors_in_row} decisions in a row failed (last: see the log); "
+                    raise CortexError(f"{self.errors_in_row} decisions in a row failed (last: {self.last_problem}); "
                                       "check the planner or server and rerun")
                 if self.chunk_end is not None and self.tick >= self.chunk_end:
                     self.chunk_end = None
