@@ -5,7 +5,7 @@ robot works towards ``+x``; the gripper points down when its approach axis
 (TCP ``+z``) is world ``-z`` (:func:`cortex_sdk.sim.expert.top_down_rotation`).
 
 Home (:func:`derive_home`)
-    Target: the TCP pointing down, ``home_height`` above the table, at
+    Target: the TCP pointing down, ``home_height`` (else 5 or 10 cm lower) above the table, at
     ``x = b_x + f r`` in front of the arm's base ``b``, where ``r`` is the
     horizontal reach (98th percentile of ``|p_xy - b_xy|`` over uniformly
     sampled joint configurations) and ``f`` is tried in 0.45, 0.4, 0.5, 0.35,
@@ -18,20 +18,23 @@ Home (:func:`derive_home`)
     clamped into the position limits, from the mid-range configuration and
     random seeds. Solutions at least 2 % of every joint range away from its
     limits are ranked by manipulability :math:`\sqrt{\det J J^\top}`; of the
-    six best, home is the one from which the action mapper reaches the most
+    eight best distinct postures, home is the one from which the action mapper reaches the most
     points of the initial workspace box (below).
 
 Workspace (:func:`derive_workspace`)
-    Start from the box ``x in hx +- 0.25``, ``y in hy +- 0.35``,
-    ``z in [0.015, home z + 0.15]`` (``h`` the home TCP), its near face kept
-    ``base_clearance`` beyond the robot's fixed base so the table under the
-    box does not touch it. Every corner (and the floor centre) must be
-    reached from home by the embodiment's own action mapper
+    A box from the table (``z = 0.015``) up to at most 15 cm above home,
+    grown face by face in 5 cm steps (else 2.5 cm) from a 10 cm square under the home TCP,
+    up to 0.5 m deep in ``x`` and 0.35 m either side in ``y``, its near face
+    kept ``base_clearance`` beyond the robot's fixed base so the table under
+    the box does not touch it. A push is kept when every corner of the new
+    face (and its floor midpoint) is reached from home by the embodiment's
+    own action mapper
     (:meth:`~cortex_sdk.control.mapper.IKActionMapper.solve_pose`: the
     velocity-, joint- and box-limited IK the robot runs) pointing down, at
-    yaws -80, 0 and +80 degrees on the floor; while any fails the box shrinks
-    by ``shrink`` about the home point. The result is the box the plugin
-    declares; pick_place needs ``|y| <= 0.25`` or more for its bins.
+    yaws -80, 0 and +80 degrees on the floor. The result is the box the
+    plugin declares (two arms: symmetric about the middle between their
+    home TCPs, each arm checked on its own side); pick_place needs
+    ``|y| <= 0.25`` or more for its bins.
 """
 
 from __future__ import annotations
@@ -63,7 +66,7 @@ class Layout:
     """Horizontal reach (m) of each arm's TCP."""
     home_tcp: tuple[tuple[float, float, float], ...]
     checked_points: int
-    shrink_steps: int
+    growth_steps: int
     mount_yaws: tuple[float, ...] = ()
     """Per arm, the gripper's turn (rad) about the flange axis that centres the wrist at home."""
 
@@ -112,7 +115,7 @@ def horizontal_reach(emb: URDFEmbodiment, arm: int, samples: int = 3000, seed: i
 
 def derive_home(
     emb: URDFEmbodiment, home_height: float = 0.30, y_offsets: tuple[float, ...] | None = None, seeds: int = 12,
-    choose=None, candidates_per_arm: int = 6,
+    choose=None, candidates_per_arm: int = 8,
 ) -> tuple[np.ndarray, list[float], list[float]]:
     r"""Joint positions putting every TCP ``home_height`` above the table, pointing down (module docstring).
 
@@ -129,6 +132,8 @@ def derive_home(
     lim = emb.limits.joints
     q = np.where((lim.lower <= 0) & (lim.upper >= 0), 0.0, (lim.lower + lim.upper) / 2)
     rng = np.random.default_rng(0)
+    revolute = np.array([not model.joints[i].shortname().startswith(("JointModelP", "JointModelPrismatic"))
+                         for i in range(1, model.njoints)])
     reaches, yaws = [], []
     for a, spec in enumerate(emb.arms):
         idx = np.array([emb.joint_names.index(j) for j in spec.joints])
@@ -140,16 +145,23 @@ def derive_home(
         frame = model.getFrameId(spec.ee_frame)
         dy = 0.0 if y_offsets is None else y_offsets[a]
         found: list[tuple[float, np.ndarray, float]] = []
-        for f in (0.45, 0.4, 0.5, 0.35, 0.55):
+        tries = [(h, f) for h in (home_height, home_height - 0.05, home_height - 0.1)
+                 for f in (0.45, 0.4, 0.5, 0.35, 0.55)]
+        for height, f in tries:
             for yaw in MOUNT_YAWS:
                 target = np.eye(4)
                 target[:3, :3] = top_down_rotation(yaw)
-                target[:3, 3] = [base[0] + f * reach, base[1] + dy, home_height]
+                target[:3, 3] = [base[0] + f * reach, base[1] + dy, height]
                 starts = [np.clip(q[idx], lo, hi), (lo + hi) / 2] + [rng.uniform(lo, hi) for _ in range(seeds)]
                 for start in starts:
                     q0 = q.copy()
                     q0[idx] = start
                     sol, ok = _clik(model, data, frame, target, q0, idx, lo, hi)
+                    # Revolute joints that turn more than a full circle: take the angle nearest zero, so
+                    # home is not a wrapped copy sitting a turn away from the middle of the range.
+                    wrapped = (sol[idx] + np.pi) % (2 * np.pi) - np.pi
+                    keep = revolute[idx] & (wrapped >= lo) & (wrapped <= hi)
+                    sol[idx] = np.where(keep, wrapped, sol[idx])
                     margin = float(np.min(np.minimum(sol[idx] - lo, hi - sol[idx]) / (hi - lo)))
                     if ok and margin > 0.02:
                         J = pin.computeFrameJacobian(model, data, sol, frame, pin.LOCAL)[:, idx]
@@ -158,12 +170,18 @@ def derive_home(
                 break
         if not found:
             raise EmbodimentError(
-                f"arm {spec.name!r}: no configuration puts the gripper {home_height} m above the table in front of "
+                f"arm {spec.name!r}: no configuration puts the gripper {home_height - 0.1:.2f} to {home_height:.2f} m "
+                "above the table in front of "
                 f"the base, pointing down (reach {reach:.2f} m); mount the robot differently (PartConfig.base_xyz) "
                 "or set its home by hand"
             )
         found.sort(key=lambda c: -c[0])
-        candidates = found[:candidates_per_arm]
+        candidates: list[tuple[float, np.ndarray, float]] = []
+        for cand in found:  # distinct postures only (IK from many seeds lands on the same ones)
+            if all(np.max(np.abs(cand[1] - c[1])) > 0.3 or cand[2] != c[2] for c in candidates):
+                candidates.append(cand)
+            if len(candidates) == candidates_per_arm:
+                break
         if choose is not None and len(candidates) > 1:
             scores = []
             for _, cand, yaw in candidates:
@@ -189,75 +207,111 @@ def _box_points(lo: np.ndarray, hi: np.ndarray) -> list[tuple[np.ndarray, float]
 
 
 def fixed_base_radius(emb: URDFEmbodiment, q: np.ndarray, arm: int) -> float:
-    """Horizontal radius (m) around the arm's base of the robot geometry no arm joint moves."""
+    """Horizontal radius (m) around the arm's base of the robot geometry no arm joint moves
+    (with two arms, of the fixed geometry nearer this arm's base than the other's)."""
     model = emb.kinematic_model()
     data = mujoco.MjData(model)
     data.qpos[:] = q
     mujoco.mj_kinematics(model, data)
-    import pinocchio as pin
-
-    pm = emb.pinocchio_model()
-    pd = pm.createData()
-    pin.framesForwardKinematics(pm, pd, q)
-    base = pd.oMf[pm.getFrameId(emb.arms[arm].base_frame)].translation[:2]
-    fixed = [g for g in range(model.ngeom) if model.body_weldid[model.geom_bodyid[g]] == 0]
-    if not fixed:
-        return 0.0
-    return float(max(np.linalg.norm(data.geom_xpos[g][:2] - base) + model.geom_rbound[g] for g in fixed))
+    bases = np.array([_base_xy(emb, q, a) for a in range(len(emb.arms))])
+    radius = 0.0
+    for g in range(model.ngeom):
+        if model.body_weldid[model.geom_bodyid[g]] != 0:
+            continue
+        d = np.linalg.norm(bases - data.geom_xpos[g][:2], axis=1)
+        if int(np.argmin(d)) == arm:
+            radius = max(radius, float(d[arm] + model.geom_rbound[g]))
+    return radius
 
 
 def derive_workspace(
     emb: URDFEmbodiment,
     home: np.ndarray,
     floor_z: float = 0.015,
-    half_x: float = 0.25,
-    half_y: float = 0.35,
+    max_x: float = 0.5,
+    max_half_y: float = 0.35,
     above_home: float = 0.15,
     base_clearance: float = 0.18,
-    shrink: float = 0.85,
-    max_steps: int = 10,
+    step: float = 0.05,
 ) -> tuple[np.ndarray, np.ndarray, int, int]:
-    """The largest box (module docstring) every arm reaches from ``home``: (lower, upper, points checked, shrinks)."""
+    """The box (module docstring) every arm reaches from ``home``: (lower, upper, IK checks, growth steps).
+
+    Grown face by face from a 10 cm square around the home TCPs: each round pushes every face
+    (near and far in x, both sides in y, the top) out by ``step`` and keeps the push when the
+    mapper reaches the new face's corners and floor midpoint, pointing down, at every yaw.
+    """
     mapper = emb.action_mapper()
-    tcps = emb.ee_poses(home)[:, :3, 3]
-    centre = np.array([tcps[:, 0].mean(), tcps[:, 1].mean()])
-    spread_y = float(np.ptp(tcps[:, 1])) / 2
-    near = max(
-        float(emb.ee_poses(home)[0, 0, 3]) - half_x,
-        max(float(_base_xy(emb, home, a)[0]) + fixed_base_radius(emb, home, a) + base_clearance - 0.15
-            for a in range(len(emb.arms))),
-    )
-    top = float(tcps[:, 2].max()) + above_home
+    start = emb.ee_poses(home)
+    tcps = start[:, :3, 3]
+    near = max(float(_base_xy(emb, home, a)[0]) + fixed_base_radius(emb, home, a) + base_clearance - 0.15
+               for a in range(len(emb.arms)))
+    middle = float(tcps[:, 1].mean())
     checked = 0
-    for step in range(max_steps + 1):
-        s = shrink**step
-        lo = np.array([max(near, centre[0] - s * half_x), centre[1] - spread_y - s * half_y, floor_z])
-        hi = np.array([centre[0] + s * half_x, centre[1] + spread_y + s * half_y, floor_z + s * (top - floor_z)])
-        hi[2] = max(hi[2], float(tcps[:, 2].max()) + 0.02)
-        if lo[0] >= centre[0] - 0.05:
-            lo[0] = centre[0] - 0.05
-        ok = True
-        for point, yaw in _box_points(lo, hi):
-            for a in range(len(emb.arms)):
-                # Each arm must cover the points on its own side of the box (two arms share the middle).
-                if len(emb.arms) == 2 and (point[1] - centre[1]) * (tcps[a, 1] - centre[1]) < -1e-9:
-                    continue
-                targets = emb.ee_poses(home)
-                targets[a, :3, :3] = top_down_rotation(yaw)
-                targets[a, :3, 3] = point
-                _, reached = mapper.solve_pose(home, targets)
-                checked += 1
-                if not reached:
-                    ok = False
-                    break
-            if not ok:
-                break
-        if ok:
-            return lo, hi, checked, step
-    raise EmbodimentError(
-        f"embodiment {emb.name!r}: even a {2 * s * half_x:.2f} x {2 * s * half_y:.2f} m box in front of the arm is not "
-        "reachable with the gripper pointing down; mount the robot differently or set the workspace by hand"
-    )
+
+    def reached(point: np.ndarray, yaw: float) -> bool:
+        nonlocal checked
+        for a in range(len(emb.arms)):
+            # With two arms each covers its own side of the box (they share the middle).
+            if len(emb.arms) == 2 and (point[1] - middle) * (tcps[a, 1] - middle) < -1e-9:
+                continue
+            targets = start.copy()
+            targets[a, :3, :3] = top_down_rotation(yaw)
+            targets[a, :3, 3] = point
+            checked += 1
+            if not mapper.solve_pose(home, targets)[1]:
+                return False
+        return True
+
+    def face_ok(lo: np.ndarray, hi: np.ndarray, axis: int, side: int) -> bool:
+        fixed = (lo, hi)[side][axis]
+        others = [i for i in range(3) if i != axis]
+        pts = []
+        for u in (lo[others[0]], hi[others[0]]):
+            for v in (lo[others[1]], hi[others[1]]):
+                p = np.empty(3)
+                p[axis], p[others[0]], p[others[1]] = fixed, u, v
+                pts.append(p)
+        mid = (lo + hi) / 2
+        mid[axis], mid[2] = fixed, lo[2] if axis != 2 else fixed
+        pts.append(mid)
+        yaws = (-np.deg2rad(80), 0.0, np.deg2rad(80))
+        return all(reached(p, yaw) for p in pts for yaw in (yaws if p[2] <= lo[2] + 1e-9 else (0.0,)))
+
+    lo = np.array([max(near, tcps[:, 0].min() - 0.05), tcps[:, 1].min() - 0.05, floor_z])
+    hi = np.array([max(tcps[:, 0].max() + 0.05, lo[0] + 0.1), tcps[:, 1].max() + 0.05, tcps[:, 2].max() + 0.02])
+    if not all(face_ok(lo, hi, axis, side) for axis in range(3) for side in (0, 1)):
+        raise EmbodimentError(
+            f"embodiment {emb.name!r}: even a 10 cm box under the home pose is not reachable with the gripper "
+            "pointing down; mount the robot differently or set the workspace by hand"
+        )
+    limits_lo = np.array([near, middle - max_half_y - np.ptp(tcps[:, 1]) / 2, floor_z])
+    limits_hi = np.array([np.inf, middle + max_half_y + np.ptp(tcps[:, 1]) / 2, tcps[:, 2].max() + above_home])
+    # Sideways first, then depth, then height: a wide table in front of the arm matters most (bins
+    # side by side), and a box grown deep first would put its near corners where the arm folds.
+    grown = 0
+    for group in (((1, 0), (1, 1)), ((0, 1), (0, 0)), ((2, 1),)):
+        open_faces = set(group)
+        while open_faces:
+            for axis, side in [f for f in group if f in open_faces]:
+                for push in (step, step / 2):  # a face that fails a full step may still take half of one
+                    trial_lo, trial_hi = lo.copy(), hi.copy()
+                    if side == 0:
+                        trial_lo[axis] = max(lo[axis] - push, limits_lo[axis])
+                    else:
+                        trial_hi[axis] = min(hi[axis] + push, limits_hi[axis])
+                    too_deep = axis == 0 and trial_hi[0] - trial_lo[0] > max_x + 1e-9
+                    unchanged = np.allclose(trial_lo, lo) and np.allclose(trial_hi, hi)
+                    if not too_deep and not unchanged and face_ok(trial_lo, trial_hi, axis, side):
+                        lo, hi = trial_lo, trial_hi
+                        grown += 1
+                        break
+                else:
+                    open_faces.discard((axis, side))
+    if len(emb.arms) == 2:
+        # Two arms share one table centred between them: keep the narrower side's reach on both.
+        half = min(middle - lo[1], hi[1] - middle)
+        lo[1], hi[1] = middle - half, middle + half
+    return lo, hi, checked, grown
 
 
 def _base_xy(emb: URDFEmbodiment, q: np.ndarray, arm: int) -> np.ndarray:
@@ -301,7 +355,7 @@ def derive_layout(make: Callable[[Sequence[float]], URDFEmbodiment], home_height
         reach=tuple(round(r, 3) for r in reaches),
         home_tcp=tuple(tuple(round(float(v), 3) for v in p) for p in tcp),
         checked_points=checked,
-        shrink_steps=steps,
+        growth_steps=steps,
         mount_yaws=tuple(round(y, 6) for y in yaws),
     )
 
