@@ -1,7 +1,9 @@
 """Entry point of the ``cortex`` command.
 
 Each verb lives in its own module exposing ``register(subparsers)``; the
-handler it sets returns an exit code. :class:`~cortex_sdk.errors.CortexError`
+handler it sets returns an exit code. Only the module of the verb being run
+is imported (verbs pull in torch or MuJoCo, which take seconds to load);
+``cortex --help`` imports them all. :class:`~cortex_sdk.errors.CortexError`
 becomes one ``error: ...`` line and exit code 2 (``--debug`` keeps the
 traceback); a failed check is exit code 1.
 """
@@ -9,6 +11,7 @@ traceback); a failed check is exit code 1.
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 import traceback
 from collections.abc import Sequence
@@ -16,14 +19,27 @@ from collections.abc import Sequence
 import cortex_sdk
 from cortex_sdk.errors import CortexError
 
-from cortex_cli import (
-    collect_cmd, data_cmd, deploy_cmd, model_cmd, plugins_cmd, scaffold_cmd, serve_cmd, sim_cmd, train_cmd,
-)
+VERB_MODULES = {
+    "plugins": "plugins_cmd",
+    "sim": "sim_cmd",
+    "data": "data_cmd",
+    "collect": "collect_cmd",
+    "model": "model_cmd",
+    "pretrain-encoder": "train_cmd",
+    "pretrain-pro": "train_cmd",
+    "finetune": "train_cmd",
+    "train": "train_cmd",
+    "deploy": "deploy_cmd",
+    "serve": "serve_cmd",
+    "add-embodiment": "scaffold_cmd",
+    "add-task": "scaffold_cmd",
+}
+"""Verb -> module in cortex_cli that registers it."""
 
-VERBS = (plugins_cmd, sim_cmd, data_cmd, collect_cmd, model_cmd, train_cmd, deploy_cmd, serve_cmd, scaffold_cmd)
 
-
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(verb: str | None = None, all_verbs: bool = True) -> argparse.ArgumentParser:
+    """The parser with every verb, only the module that registers ``verb``, or (``all_verbs=False``
+    and no verb) none: enough for ``--version``."""
     parser = argparse.ArgumentParser(
         prog="cortex",
         description="Cortex SDK: plan-and-act robot control with embodiment and task plugins.",
@@ -31,16 +47,31 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"cortex-sdk {cortex_sdk.__version__}")
     parser.add_argument("--debug", action="store_true", help="show full tracebacks on errors")
     sub = parser.add_subparsers(dest="verb", metavar="VERB")
-    for verb in VERBS:
-        verb.register(sub)
+    if verb in VERB_MODULES:
+        modules = [VERB_MODULES[verb]]
+    else:
+        modules = list(dict.fromkeys(VERB_MODULES.values())) if all_verbs or verb else []
+    for name in modules:
+        importlib.import_module(f"cortex_cli.{name}").register(sub)
     return parser
 
 
+def _verb(argv: Sequence[str]) -> str | None:
+    """The verb of a command line: its first word that is not a global option."""
+    for word in argv:
+        if not word.startswith("-"):
+            return word
+    return None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    verb = _verb(argv)
+    wants_help = "-h" in argv or "--help" in argv
+    parser = build_parser(verb, all_verbs=wants_help)
     args = parser.parse_args(argv)
     if not getattr(args, "handler", None):
-        parser.print_help()
+        build_parser().print_help()
         return 2
     try:
         return int(args.handler(args) or 0)
