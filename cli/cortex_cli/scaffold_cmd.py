@@ -58,6 +58,12 @@ def _package_dirs(items: list[str]) -> dict[str, Path]:
     return out
 
 
+def _pip_target(path: Path) -> str:
+    """A path pip reads as a folder, not a project name on an index."""
+    text = str(path)
+    return text if path.is_absolute() or text.startswith(".") else f"./{text}"
+
+
 def _report(generated, args, next_steps: list[str]) -> int:
     if args.json:
         print_json({"name": generated.name, "path": str(generated.path), "distribution": generated.distribution,
@@ -81,7 +87,7 @@ def _add_embodiment(args: argparse.Namespace) -> int:
         args.name, args.urdf, out=args.out, arms=args.arms, base_frames=args.base_frame, ee_frames=args.ee_frame,
         gripper=gripper, package_dirs=_package_dirs(args.package_dir),
     )
-    steps = [f"pip install {generated.path}", f"cortex plugins check {generated.name}"]
+    steps = [f"pip install {_pip_target(generated.path)}", f"cortex plugins check {generated.name}"]
     if any("does not opt in to pick_place" in n for n in generated.notes):
         steps.append(f"pytest {generated.path / 'tests'}")
     else:
@@ -95,6 +101,6 @@ def _add_task(args: argparse.Namespace) -> int:
     embodiments = tuple(args.embodiment) or ("single_ur",)
     generated = generate_task(args.name, out=args.out, embodiments=embodiments)
     return _report(generated, args, [
-        f"pip install {generated.path}", f"cortex plugins check {generated.name}",
+        f"pip install {_pip_target(generated.path)}", f"cortex plugins check {generated.name}",
         f"cortex sim run --task {generated.name} --embodiment {embodiments[0]} --expert --seed 0",
     ])

@@ -394,6 +394,15 @@ def test_expert_puts_the_box_on_the_pad():
         assert result.credit == 1.0 and not result.interventions
     finally:
         sim.close()
+
+
+def test_an_injected_failure_is_not_a_success():
+    sim = _sim()
+    try:
+        result = run_trial(sim, lambda s: s.task.expert(s, s.rng, "wrong_bin"), seed=0, time_limit_s=15.0)
+        assert not result.success and result.credit < 1.0
+    finally:
+        sim.close()
 ''')
 
 TASK_README = Template('''\
