@@ -89,3 +89,14 @@ def test_generating_into_an_existing_folder_is_refused(installed):
 def test_bad_task_name_is_refused(tmp_path, capsys):
     assert main(["add-task", "Box-Pad", "--out", str(tmp_path)]) == 2
     assert "not a lower-case identifier" in capsys.readouterr().err
+
+
+def test_the_generated_tests_pass(installed):
+    import os
+
+    out, target = installed
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(target), os.environ.get("PYTHONPATH", "")])}
+    run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(out / NAME / "tests")],
+                         capture_output=True, text=True, env=env, cwd=out / NAME)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "4 passed" in run.stdout

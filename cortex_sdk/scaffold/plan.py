@@ -46,6 +46,19 @@ def _probe_class(name: str) -> type[URDFEmbodiment]:
     return type("Probe", (URDFEmbodiment,), {"name": name})
 
 
+def _tip_y(name: str, parts, chains) -> float:
+    """y of the first chain's flange minus the second's, with every joint at the middle of its range."""
+    config = URDFEmbodimentConfig(
+        parts=parts, workspace_lower=(-5.0, -5.0, -5.0), workspace_upper=(5.0, 5.0, 5.0), min_arm_clearance=0.05,
+        arms=tuple(ArmConfig(name=f"a{i}", part=p, base_link=c.base_link, flange_link=c.flange_link, joints=c.joints)
+                   for i, (p, c) in enumerate(chains)),
+    )
+    probe = _probe_class(name)(config)
+    lim = probe.limits.joints
+    poses = probe.ee_poses((lim.lower + lim.upper) / 2)
+    return float(poses[0, 1, 3] - poses[1, 1, 3])
+
+
 def plan_embodiment(
     name: str, analysis: URDFAnalysis, urdf_path: Path | None = None, arms: int = 1, home_height: float = 0.30
 ) -> EmbodimentPlan:
@@ -69,6 +82,8 @@ def plan_embodiment(
     else:
         parts = (PartConfig(**part_kw),)
         chains = [(0, c) for c in analysis.arms]
+        if len(chains) == 2 and _tip_y(name, parts, chains) < 0:
+            chains = chains[::-1]  # "left" is the arm on +y
     arm_cfgs = tuple(
         ArmConfig(name=arm_names[i], part=part, base_link=c.base_link, flange_link=c.flange_link, joints=c.joints,
                   collision_links=tuple(link for link in c.links if link not in analysis.dropped_links))
