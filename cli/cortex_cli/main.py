@@ -31,6 +31,7 @@ VERB_MODULES = {
     "train": "train_cmd",
     "deploy": "deploy_cmd",
     "serve": "serve_cmd",
+    "eval": "eval_cmd",
     "add-embodiment": "scaffold_cmd",
     "add-task": "scaffold_cmd",
 }

@@ -1,0 +1,96 @@
+"""``cortex eval``: the paper's evaluation protocol (seeded trials, interventions, 95 % intervals, k sweep).
+
+``cortex eval --task T --embodiment E --checkpoint C --trials N [--k 1,2,4] [--baseline reactive|expert]
+[--workers W] --out DIR`` evaluates one method; ``cortex eval combine DIR... --out DIR`` merges several
+evaluations of one task (Cortex, reactive, expert) into one table and one set of plots.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from cortex_sdk.errors import ConfigError
+
+from cortex_cli.output import print_json
+
+
+def _ks(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--k {text!r}: give planning budgets as integers, e.g. 1,2,4,8") from None
+    if not values:
+        raise argparse.ArgumentTypeError("--k needs at least one planning budget, e.g. --k 2")
+    return values
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    parser = sub.add_parser(
+        "eval", help="evaluate a checkpoint, the reactive baseline or the scripted expert with the paper's protocol",
+        description="Seeded trials in simulation (seeds disjoint from training), success and credit as the task "
+                    "defines them, completion time, human interventions by cause, 95%% confidence intervals; "
+                    "writes OUT/results.json, OUT/table.md, success and ms-per-decision plots against k, and "
+                    "videos of failed trials. `cortex eval combine DIR... --out DIR` merges evaluations.")
+    parser.add_argument("action", nargs="?", choices=("combine",), help="combine: merge evaluation directories")
+    parser.add_argument("sources", nargs="*", metavar="DIR", help="evaluation directories for `combine`")
+    parser.add_argument("--task", help="task plugin, e.g. pick_place")
+    parser.add_argument("--embodiment", help="embodiment plugin, e.g. single_ur")
+    parser.add_argument("--checkpoint", type=Path, help="finetune checkpoint (RUN/cortex or RUN/reactive)")
+    parser.add_argument("--baseline", choices=("reactive", "expert"), default=None,
+                        help="reactive: the checkpoint is the reactive ablation; expert: the task's scripted expert")
+    parser.add_argument("--trials", type=int, default=16, help="seeded trials per k (default 16, as the paper)")
+    parser.add_argument("--k", type=_ks, default=None, help="planning budgets to sweep, e.g. 1,2,4,8,16,30 "
+                                                            "(default: the task's k)")
+    parser.add_argument("--workers", type=int, default=1, help="parallel trial processes")
+    parser.add_argument("--seed-start", type=int, default=None, help="first trial seed (default 100000)")
+    parser.add_argument("--time-limit", type=float, default=None, help="robot seconds per trial (default: the task's)")
+    parser.add_argument("--failure", default=None, help="expert only: inject this failure mode of the task")
+    parser.add_argument("--camera-size", type=int, default=96, help="rendered camera side in pixels")
+    parser.add_argument("--no-videos", action="store_true", help="do not keep videos of failed trials")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    parser.add_argument("--out", type=Path, help="output directory")
+    parser.add_argument("--quiet", action="store_true", help="no per-trial progress lines")
+    parser.add_argument("--json", action="store_true", help="print the results as JSON")
+    parser.set_defaults(handler=_handle)
+
+
+def _print_summary(results: dict) -> None:
+    from cortex_sdk.evaluation.report import TABLE_HEADERS, table_row
+
+    from cortex_cli.output import print_table
+
+    print(f"{results['task']} on {results['embodiment']}")
+    print_table(TABLE_HEADERS, [table_row(g) for g in results["groups"]])
+
+
+def _handle(args: argparse.Namespace) -> int:
+    from cortex_sdk.evaluation import DEFAULT_SEED_START, EvalConfig, combine, run_evaluation
+
+    if args.action == "combine":
+        if not args.sources:
+            raise ConfigError("`cortex eval combine` needs evaluation directories: cortex eval combine A B --out C")
+        results = combine(args.sources, out=args.out)
+    else:
+        if args.sources:
+            raise ConfigError(f"unexpected arguments {args.sources}; did you mean `cortex eval combine ...`?")
+        for flag in ("task", "embodiment", "out"):
+            if getattr(args, flag) is None:
+                raise ConfigError(f"cortex eval needs --{flag} (e.g. cortex eval --task pick_place "
+                                  "--embodiment single_ur --baseline expert --trials 16 --out runs/eval/pp_expert)")
+        config = EvalConfig(
+            task=args.task, embodiment=args.embodiment, out=str(args.out),
+            method=args.baseline or "cortex", checkpoint=None if args.checkpoint is None else str(args.checkpoint),
+            trials=args.trials, ks=args.k, workers=args.workers,
+            seed_start=DEFAULT_SEED_START if args.seed_start is None else args.seed_start,
+            time_limit_s=args.time_limit, camera_size=args.camera_size, videos=not args.no_videos,
+            failure=args.failure, threads=args.threads)
+        results = run_evaluation(config, progress=not args.quiet)
+    if args.json:
+        print_json(results)
+    else:
+        _print_summary(results)
+        if args.out is not None:
+            print(f"results: {args.out / 'results.json'}, table: {args.out / 'table.md'}", file=sys.stderr)
+    return 0

@@ -1,0 +1,401 @@
+r"""The paper's evaluation protocol in simulation: seeded trials, one method at a time.
+
+A **method** is what acts:
+
+* ``cortex``: a finetune checkpoint planning with ``k`` candidate futures per
+  decision, run through the deploy runtime exactly as ``cortex deploy`` runs
+  it (:class:`~cortex_sdk.runtime.policy.LocalPolicy` on a
+  :class:`~cortex_sdk.runtime.backends.SimBackend`, the 30 Hz loop with the
+  planner's latency charged in robot time), so the evaluation measures what
+  deployment does;
+* ``reactive``: the reactive ablation checkpoint (``cortex train``'s
+  ``reactive`` output) through the same runtime; it has no world model, so
+  ``k`` does not apply;
+* ``expert``: the task's scripted expert through
+  :func:`~cortex_sdk.sim.env.run_trial` (optionally with one of the task's
+  injected failure modes).
+
+Trial ``i`` resets the scene with seed ``seed_start + i`` for every method
+and every ``k`` (paired comparisons). Evaluation seeds must be disjoint from
+the seeds of the checkpoint's training episodes (:func:`training_seeds`):
+the collector resets episode ``i`` with ``collect.seed + i``, so a dataset of
+``E`` episodes used seeds ``[seed, seed + E)``; overlap is a
+:class:`~cortex_sdk.errors.ConfigError`.
+
+Human interventions are detected and remedied inside the simulation
+(collision, deadlock, unrecoverable state; :mod:`cortex_sdk.sim.interventions`)
+and counted here per trial under their cause. Success and fractional credit
+are the task plugin's :meth:`~cortex_sdk.contract.Task.outcome`.
+
+Trials run in ``workers`` spawned processes (``workers = 1`` runs them in
+this process); each worker builds its simulation and policy once and reuses
+them across its trials.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing
+import os
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from cortex_sdk.config import Config, require
+from cortex_sdk.errors import ConfigError
+
+METHODS = ("cortex", "reactive", "expert")
+DEFAULT_SEED_START = 100_000
+"""Far above any collection run's seeds (``cortex collect`` starts at 0 by default)."""
+
+
+@dataclasses.dataclass
+class EvalConfig(Config):
+    """One evaluation: a method on a task and embodiment, ``trials`` seeded trials per ``k``."""
+
+    task: str
+    embodiment: str
+    out: str
+    method: str = "cortex"
+    """``cortex`` (plan-and-act checkpoint), ``reactive`` (reactive checkpoint) or ``expert`` (scripted)."""
+    checkpoint: str | None = None
+    trials: int = 16
+    ks: tuple[int, ...] | None = None
+    """Planning budgets to sweep (``cortex`` only); None: the task's default k."""
+    workers: int = 1
+    seed_start: int = DEFAULT_SEED_START
+    time_limit_s: float | None = None
+    """Robot seconds per trial (None: the task's time limit)."""
+    camera_size: int = 96
+    videos: bool = True
+    """Keep a scene-camera MP4 of every failed trial (successful trials' videos are deleted)."""
+    failure: str | None = None
+    """``expert`` only: inject this failure mode of the task into the scripted expert."""
+    lead_ticks: int = 6
+    threads: int = 1
+    """Torch threads per worker."""
+
+    def __post_init__(self) -> None:
+        require(self.method in METHODS, f"eval.method = {self.method!r} must be one of {', '.join(METHODS)}")
+        require(self.trials >= 1, f"eval.trials = {self.trials} must be >= 1")
+        require(self.workers >= 1, f"eval.workers = {self.workers} must be >= 1")
+        require(self.seed_start >= 0, f"eval.seed_start = {self.seed_start} must be >= 0")
+        require(self.time_limit_s is None or self.time_limit_s > 0, "eval.time_limit_s must be > 0")
+        require(self.camera_size >= 16, f"eval.camera_size = {self.camera_size} must be >= 16 px")
+        require(self.threads >= 1, "eval.threads must be >= 1")
+        if self.ks is not None:
+            self.ks = tuple(int(k) for k in self.ks)
+            require(len(self.ks) > 0 and all(k >= 1 for k in self.ks),
+                    f"eval.ks = {self.ks} must be planning budgets >= 1, e.g. 1,2,4,8")
+            require(len(set(self.ks)) == len(self.ks), f"eval.ks = {self.ks} repeats a value")
+        if self.method == "expert":
+            require(self.checkpoint is None, "the expert baseline acts without a checkpoint; drop --checkpoint")
+            require(self.ks is None, "k is a planning budget; the scripted expert does not plan (drop --k)")
+        else:
+            require(self.checkpoint is not None,
+                    f"method {self.method!r} needs a finetune checkpoint (--checkpoint runs/<run>/{self.method})")
+            require(self.failure is None, "--failure injects a failure into the scripted expert only")
+        if self.method == "reactive":
+            require(self.ks is None, "the reactive baseline has no world model, so k does not apply (drop --k)")
+
+    @property
+    def seeds(self) -> list[int]:
+        return [self.seed_start + i for i in range(self.trials)]
+
+
+@dataclasses.dataclass
+class TrialRecord:
+    """One trial's result under the protocol (what ``results.json`` lists per trial)."""
+
+    method: str
+    k: int | None
+    seed: int
+    success: bool
+    credit: float
+    completion_time_s: float
+    """Robot seconds to success, or to the end of the trial without it."""
+    interventions: list[dict[str, Any]]
+    """Each: cause, time_s, detail, remedy."""
+    decisions: int
+    ms_per_decision: float | None
+    """Mean wall time of one decision (policy: packet -> chunk; expert: its controller call)."""
+    deadline_misses: int
+    detail: str
+    wall_time_s: float
+    video: str | None = None
+    log: str | None = None
+
+    @property
+    def interventions_by_cause(self) -> dict[str, int]:
+        return count_causes(self.interventions)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["intervention_count"] = len(self.interventions)
+        d["interventions_by_cause"] = self.interventions_by_cause
+        return d
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "TrialRecord":
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in names})
+
+
+def count_causes(interventions: list[dict[str, Any]]) -> dict[str, int]:
+    """Intervention count per cause, every cause of the protocol present (zeros included)."""
+    from cortex_sdk.contract import InterventionCause
+
+    counts = {c.value: 0 for c in InterventionCause}
+    for event in interventions:
+        cause = event["cause"]
+        counts[cause] = counts.get(cause, 0) + 1
+    return counts
+
+
+# --------------------------------------------------------------------------- seeds
+
+
+def training_seeds(checkpoint: str | Path) -> dict[str, Any]:
+    """The reset seeds of a checkpoint's training episodes: ``{"start", "stop", "source"}`` (stop exclusive).
+
+    The dataset records its episode count, not its seeds; the seeds follow from
+    the collection's first seed: ``RUN/recipe.json`` (``cortex train``) when it
+    sits beside the dataset, else ``cortex collect``'s default first seed, 0.
+    """
+    from cortex_sdk.training import Checkpoint
+
+    record = Checkpoint.open(checkpoint).record
+    dataset = record.get("dataset", {})
+    episodes = int(dataset.get("episodes") or 0)
+    root = Path(dataset["root"]) if dataset.get("root") else None
+    recipe = root.parent / "recipe.json" if root is not None else None
+    if recipe is not None and recipe.is_file():
+        cfg = json.loads(recipe.read_text()).get("config", {})
+        start = int(cfg.get("seed", 0))
+        return {"start": start, "stop": start + episodes, "source": str(recipe)}
+    return {"start": 0, "stop": episodes,
+            "source": "cortex collect's default first seed (0); no recipe.json beside the dataset"}
+
+
+def check_seeds_disjoint(config: EvalConfig) -> dict[str, Any] | None:
+    """Raise :class:`ConfigError` when an evaluation seed was a training seed of the checkpoint."""
+    if config.checkpoint is None:
+        return None
+    train = training_seeds(config.checkpoint)
+    lo, hi = config.seed_start, config.seed_start + config.trials
+    if lo < train["stop"] and train["start"] < hi:
+        raise ConfigError(
+            f"evaluation seeds [{lo}, {hi}) overlap the training episodes' seeds [{train['start']}, {train['stop']}) "
+            f"of {config.checkpoint} (from {train['source']}); pick --seed-start >= {train['stop']}, "
+            f"e.g. the default {DEFAULT_SEED_START}")
+    return train
+
+
+# --------------------------------------------------------------------------- one trial (in a worker)
+
+_WORKER: dict[str, Any] = {}
+"""Per-process cache: plugins, simulation/backend and policies, built once per worker."""
+
+
+def _cached(key: str, build: Callable[[], Any]) -> Any:
+    if key not in _WORKER:
+        _WORKER[key] = build()
+    return _WORKER[key]
+
+
+def _plugins(config: EvalConfig):
+    from cortex_sdk import registry
+
+    task = _cached("task", lambda: registry.load_task(config.task))
+    embodiment = _cached("embodiment", lambda: registry.load_embodiment(config.embodiment))
+    return task, embodiment
+
+
+def _video_path(config: EvalConfig, method: str, k: int | None, seed: int) -> Path:
+    tag = method if k is None else f"{method}_k{k}"
+    return Path(config.out) / "videos" / f"{tag}_seed{seed}.mp4"
+
+
+def _expert_trial(config: EvalConfig, seed: int) -> TrialRecord:
+    from cortex_sdk.sim.env import Simulation, run_trial
+    from cortex_sdk.sim.scene import SCENE_CAMERA, SimConfig
+
+    task, embodiment = _plugins(config)
+    sim = _cached("sim", lambda: Simulation(embodiment, task, SimConfig(render=False)))
+    calls: list[float] = []
+
+    def factory(s):
+        expert = task.expert(s, s.rng, config.failure)
+
+        def act(obs):
+            start = time.perf_counter()
+            chunk = expert(obs)
+            calls.append(time.perf_counter() - start)
+            return chunk
+
+        return act
+
+    writer = on_step = None
+    video = _video_path(config, "expert", None, seed) if config.videos else None
+    if video is not None:
+        from cortex_sdk.data.video import VideoEncoder
+
+        video.parent.mkdir(parents=True, exist_ok=True)
+        writer = VideoEncoder(video, fps=round(sim.config.control_hz), height=240, width=320)
+
+        def on_step(_obs, _record):
+            writer.add(sim.render(SCENE_CAMERA, 320, 240))
+
+    try:
+        result = run_trial(sim, factory, seed=seed, time_limit_s=config.time_limit_s, on_step=on_step)
+    finally:
+        if writer is not None:
+            writer.close()
+    if video is not None and result.success:
+        video.unlink(missing_ok=True)
+        video = None
+    return TrialRecord(
+        method="expert", k=None, seed=seed, success=bool(result.success), credit=float(result.credit),
+        completion_time_s=float(result.completion_time_s),
+        interventions=[i.to_dict() for i in result.interventions], decisions=result.decisions,
+        ms_per_decision=1e3 * sum(calls) / len(calls) if calls else None, deadline_misses=0,
+        detail=result.detail, wall_time_s=result.wall_time_s, video=None if video is None else str(video))
+
+
+def _policy_trial(config: EvalConfig, k: int | None, seed: int) -> TrialRecord:
+    import torch
+
+    from cortex_sdk.data.collect import camera_names
+    from cortex_sdk.runtime import DeployConfig, LocalPolicy, SimBackend, deploy
+
+    torch.set_num_threads(config.threads)
+    task, embodiment = _plugins(config)
+    backend = _cached("backend", lambda: SimBackend(embodiment, task, camera_size=config.camera_size))
+    policy = _cached(f"policy:{k}", lambda: LocalPolicy.from_checkpoint(config.checkpoint, task, seed=seed, k=k))
+    policy.generator.manual_seed(seed)  # each trial's decisions depend on its seed only, not on the worker's history
+    tag = config.method if k is None else f"{config.method}_k{k}"
+    log = Path(config.out) / "logs" / f"{tag}_seed{seed}.jsonl"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    video = _video_path(config, config.method, k, seed) if config.videos else None
+    if video is not None:
+        video.parent.mkdir(parents=True, exist_ok=True)
+    deploy_config = DeployConfig(seed=seed, seconds=config.time_limit_s, lead_ticks=config.lead_ticks,
+                                 video=None if video is None else str(video))
+    report = deploy(backend, policy, deploy_config, log_path=log, cameras=camera_names(embodiment),
+                    describe={"evaluation": config.method})
+    if video is not None and report.get("success"):
+        video.unlink(missing_ok=True)
+        video = None
+    latency = report["latency_ms"]["mean"]
+    return TrialRecord(
+        method=config.method, k=k, seed=seed, success=bool(report["success"]), credit=float(report["credit"]),
+        completion_time_s=float(report["completion_time_s"]),
+        interventions=[i.to_dict() for i in backend.sim.interventions], decisions=int(report["decisions"]),
+        ms_per_decision=None if latency is None else float(latency), deadline_misses=int(report["deadline_misses"]),
+        detail=str(report.get("detail", "")), wall_time_s=float(report.get("wall_s", 0.0)),
+        video=None if video is None else str(video), log=str(log))
+
+
+def _run_spec(spec: tuple[dict[str, Any], int | None, int]) -> dict[str, Any]:
+    """Worker entry point: ``(config dict, k, seed)`` -> trial record dict (plain data crosses processes)."""
+    config_dict, k, seed = spec
+    config = EvalConfig.from_dict(config_dict)
+    record = _expert_trial(config, seed) if config.method == "expert" else _policy_trial(config, k, seed)
+    return record.to_dict()
+
+
+def _worker_init(threads: int) -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+# --------------------------------------------------------------------------- the whole evaluation
+
+
+def resolve_ks(config: EvalConfig) -> list[int | None]:
+    """The planning budgets to run: the sweep, the task's default k (cortex), or None (no planning)."""
+    if config.method != "cortex":
+        return [None]
+    if config.ks is not None:
+        return list(config.ks)
+    from cortex_sdk import registry
+
+    return [int(registry.load_task(config.task).thresholds.k)]
+
+
+def check_method(config: EvalConfig) -> None:
+    """The plugins exist and fit, and a checkpoint is of the kind the method says (planning vs reactive)."""
+    from cortex_sdk import registry
+
+    task = registry.load_task(config.task)
+    embodiment = registry.load_embodiment(config.embodiment)
+    if embodiment.name not in task.embodiments:
+        raise ConfigError(f"task {task.name!r} does not support embodiment {embodiment.name!r}; it supports "
+                          f"{', '.join(task.embodiments)}")
+    if config.failure is not None and config.failure not in task.failure_modes:
+        raise ConfigError(f"task {task.name!r} has no failure mode {config.failure!r}; choose from "
+                          f"{', '.join(task.failure_modes)}")
+    if config.checkpoint is None:
+        return
+    from cortex_sdk.training import Checkpoint
+
+    record = Checkpoint.open(config.checkpoint).record
+    if record.get("kind") != "finetune":
+        raise ConfigError(f"{config.checkpoint} is a {record.get('kind')!r} checkpoint; evaluation needs a finetune "
+                          "checkpoint (RUN/cortex or RUN/reactive of `cortex train`)")
+    reactive = bool(record.get("model", {}).get("reactive", False))
+    if reactive and config.method == "cortex":
+        raise ConfigError(f"{config.checkpoint} is a reactive checkpoint; evaluate it with --baseline reactive")
+    if not reactive and config.method == "reactive":
+        raise ConfigError(f"{config.checkpoint} is a plan-and-act checkpoint, not the reactive baseline; "
+                          "drop --baseline reactive, or pass RUN/reactive")
+    trained_on = record.get("embodiments") or record.get("dataset", {}).get("embodiments") or []
+    if trained_on and embodiment.name not in trained_on:
+        raise ConfigError(f"{config.checkpoint} was trained on {', '.join(trained_on)}, not {embodiment.name!r}; "
+                          "evaluate it on the embodiment it was trained for")
+
+
+def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
+    """Run every (k, seed) trial, write ``OUT/results.json``, ``OUT/table.md`` and the plots; return the results."""
+    from cortex_sdk.evaluation.report import write_outputs
+
+    check_method(config)
+    train = check_seeds_disjoint(config)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ks = resolve_ks(config)
+    specs = [(config.to_dict(), k, seed) for k in ks for seed in config.seeds]
+    wall = time.perf_counter()
+    records: list[dict[str, Any]] = []
+
+    def done(record: dict[str, Any]) -> None:
+        records.append(record)
+        if progress:
+            k = "" if record["k"] is None else f" k={record['k']}"
+            print(f"[{len(records)}/{len(specs)}] {record['method']}{k} seed {record['seed']}: "
+                  f"{'success' if record['success'] else 'failure'}, credit {record['credit']:.2f}, "
+                  f"{record['completion_time_s']:.1f} s, {record['intervention_count']} interventions",
+                  file=sys.stderr, flush=True)
+
+    workers = min(config.workers, len(specs))
+    if workers == 1:
+        _worker_init(config.threads)
+        for spec in specs:
+            done(_run_spec(spec))
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        with ctx.Pool(workers, initializer=_worker_init, initargs=(config.threads,)) as pool:
+            for record in pool.imap_unordered(_run_spec, specs):
+                done(record)
+    order = {k: i for i, k in enumerate(ks)}
+    records.sort(key=lambda r: (order[r["k"]], r["seed"]))
+    meta = {"task": config.task, "embodiment": config.embodiment, "method": config.method,
+            "checkpoint": config.checkpoint, "seeds": [config.seed_start, config.seed_start + config.trials],
+            "training_seeds": train, "workers": workers, "wall_s": round(time.perf_counter() - wall, 2),
+            "config": config.to_dict()}
+    return write_outputs(meta, [TrialRecord.from_dict(r) for r in records], out)

@@ -1,0 +1,223 @@
+"""Aggregation, the Markdown results table and the plots of an evaluation.
+
+Every number shown comes from :func:`aggregate` once: ``results.json``
+stores the groups, :func:`markdown_table` formats them (the layout of the
+paper's result tables: model, success, completion time, human
+interventions, plus trials, credit, and milliseconds per decision), and the
+plots draw the same values (success against k, milliseconds per decision
+against k, the paper's planning-budget figure). A group is one method at one
+k.
+
+Columns:
+
+* **Success**: the fraction of trials the task's outcome calls a success,
+  Wilson 95 % interval.
+* **Credit**: mean fractional credit (the paper's "mean score" for
+  pick-and-place, per-operation success for sorting and screws), t interval.
+* **Avg. completion time**: mean robot seconds to success over the
+  successful trials (t interval); "-" when no trial succeeded.
+* **Human interventions**: the total over all trials, by cause.
+* **ms / decision**: mean wall milliseconds of one decision (t interval over
+  the trials' means).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from cortex_sdk.contract import InterventionCause
+from cortex_sdk.errors import ConfigError
+from cortex_sdk.evaluation.protocol import TrialRecord, count_causes
+from cortex_sdk.evaluation.stats import Estimate, mean_interval, wilson_interval
+
+METHOD_LABELS = {"cortex": "Cortex", "reactive": "Reactive baseline", "expert": "Scripted expert"}
+DIGITS = {"success": 2, "credit": 2, "completion_time_s": 1, "ms_per_decision": 1}
+"""Decimal places of each quantity in the table (JSON keeps 4)."""
+TABLE_HEADERS = ("Model", "Trials", "Success", "Credit", "Avg. Completion Time", "Human Interventions",
+                 "ms / decision")
+
+
+def group_label(method: str, k: int | None) -> str:
+    base = METHOD_LABELS.get(method, method)
+    return base if k is None else f"{base} (k={k})"
+
+
+def aggregate(trials: list[TrialRecord]) -> list[dict[str, Any]]:
+    """One summary per (method, k), in the order the groups first appear."""
+    keys: list[tuple[str, int | None]] = []
+    for t in trials:
+        if (t.method, t.k) not in keys:
+            keys.append((t.method, t.k))
+    groups = []
+    for method, k in keys:
+        ts = [t for t in trials if t.method == method and t.k == k]
+        wins = [t for t in ts if t.success]
+        ms = [t.ms_per_decision for t in ts if t.ms_per_decision is not None]
+        events = [e for t in ts for e in t.interventions]
+        groups.append({
+            "label": group_label(method, k), "method": method, "k": k, "trials": len(ts),
+            "seeds": [t.seed for t in ts],
+            "successes": len(wins),
+            "success": wilson_interval(len(wins), len(ts)).to_dict(),
+            "credit": mean_interval([t.credit for t in ts], bounds=(0.0, 1.0)).to_dict(),
+            "completion_time_s": mean_interval([t.completion_time_s for t in wins], bounds=(0.0, float("inf"))).to_dict(),
+            "completion_time_all_s": mean_interval([t.completion_time_s for t in ts]).to_dict(),
+            "interventions": len(events),
+            "interventions_by_cause": count_causes(events),
+            "interventions_per_trial": mean_interval([len(t.interventions) for t in ts]).to_dict(),
+            "trials_with_intervention": sum(1 for t in ts if t.interventions),
+            "ms_per_decision": mean_interval(ms, bounds=(0.0, float("inf"))).to_dict(),
+            "decisions": sum(t.decisions for t in ts),
+            "deadline_misses": sum(t.deadline_misses for t in ts),
+            "failed_videos": [t.video for t in ts if t.video],
+        })
+    return groups
+
+
+def _fmt(est: dict[str, Any], digits: int, unit: str = "") -> str:
+    if est["value"] is None:
+        return "-"
+    text = f"{est['value']:.{digits}f}{unit}"
+    if est["low"] is not None:
+        text += f" [{est['low']:.{digits}f}, {est['high']:.{digits}f}]"
+    return text
+
+
+def _causes(group: dict[str, Any]) -> str:
+    parts = [f"{c} {n}" for c, n in group["interventions_by_cause"].items() if n]
+    return f"{group['interventions']}" + (f" ({', '.join(parts)})" if parts else "")
+
+
+def table_row(group: dict[str, Any]) -> list[str]:
+    return [group["label"], str(group["trials"]),
+            _fmt(group["success"], DIGITS["success"]), _fmt(group["credit"], DIGITS["credit"]),
+            _fmt(group["completion_time_s"], DIGITS["completion_time_s"], " s"), _causes(group),
+            _fmt(group["ms_per_decision"], DIGITS["ms_per_decision"])]
+
+
+def markdown_table(groups: list[dict[str, Any]]) -> str:
+    """The groups as a Markdown table (module docstring), 95 % intervals in brackets."""
+    lines = ["| " + " | ".join(TABLE_HEADERS) + " |", "|" + "|".join(["---"] * len(TABLE_HEADERS)) + "|"]
+    lines += ["| " + " | ".join(table_row(g)) + " |" for g in groups]
+    return "\n".join(lines) + "\n"
+
+
+def _sweep(groups: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return sorted([g for g in groups if g["k"] is not None], key=lambda g: g["k"])
+
+
+def _errorbar(ax, xs, ests, label, **kw):
+    ys = [e["value"] for e in ests]
+    lo = [0.0 if e["low"] is None else e["value"] - e["low"] for e in ests]
+    hi = [0.0 if e["high"] is None else e["high"] - e["value"] for e in ests]
+    return ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, label=label, **kw)
+
+
+def plot_success_vs_k(groups: list[dict[str, Any]], task: str = ""):
+    """Success rate (Wilson 95 %) and mean credit against k; non-planning methods as horizontal lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    sweep = _sweep(groups)
+    if sweep:
+        xs = [g["k"] for g in sweep]
+        _errorbar(ax, xs, [g["success"] for g in sweep], "Cortex success")
+        ax.plot(xs, [g["credit"]["value"] for g in sweep], "s--", label="Cortex credit")
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(xs, [str(x) for x in xs])
+    for g in groups:
+        if g["k"] is None:
+            ax.axhline(g["success"]["value"], linestyle=":", color="gray" if g["method"] == "expert" else "red",
+                       label=f"{g['label']} success")
+    ax.set_xlabel("planning budget k (candidate futures per decision)")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_title(f"{task}: success against k" if task else "success against k")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def plot_ms_vs_k(groups: list[dict[str, Any]], task: str = ""):
+    """Milliseconds per decision (mean, t 95 %) against k."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    sweep = [g for g in _sweep(groups) if g["ms_per_decision"]["value"] is not None]
+    if sweep:
+        xs = [g["k"] for g in sweep]
+        _errorbar(ax, xs, [g["ms_per_decision"] for g in sweep], "Cortex")
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(xs, [str(x) for x in xs])
+    for g in groups:
+        if g["k"] is None and g["ms_per_decision"]["value"] is not None:
+            ax.axhline(g["ms_per_decision"]["value"], linestyle=":",
+                       color="gray" if g["method"] == "expert" else "red", label=g["label"])
+    ax.axhline(1e3 / 30, linestyle="--", color="black", alpha=0.4, label="one 30 Hz tick (33.3 ms)")
+    ax.set_xlabel("planning budget k (candidate futures per decision)")
+    ax.set_ylabel("ms per decision")
+    ax.set_title(f"{task}: time per decision against k" if task else "time per decision against k")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+PLOTS = {"success_vs_k.png": plot_success_vs_k, "ms_per_decision_vs_k.png": plot_ms_vs_k}
+
+
+def write_outputs(meta: dict[str, Any], trials: list[TrialRecord], out: str | Path) -> dict[str, Any]:
+    """``results.json`` (meta, per-trial records, groups), ``table.md`` and the plots under ``out``."""
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    groups = aggregate(trials)
+    results = {**meta, "causes": [c.value for c in InterventionCause], "groups": groups,
+               "trials": [t.to_dict() for t in trials],
+               "files": {"table": "table.md", "plots": list(PLOTS)}}
+    (out / "results.json").write_text(json.dumps(results, indent=2, default=str) + "\n")
+    (out / "table.md").write_text(markdown_table(groups))
+    for name, plot in PLOTS.items():
+        fig = plot(groups, meta.get("task", ""))
+        fig.savefig(out / name, dpi=110)
+        plt.close(fig)
+    return results
+
+
+def load_results(path: str | Path) -> dict[str, Any]:
+    """``results.json`` of an evaluation (its directory or the file)."""
+    path = Path(path)
+    file = path / "results.json" if path.is_dir() else path
+    if not file.is_file():
+        raise ConfigError(f"no evaluation results at {file}; run `cortex eval ... --out {path}` first")
+    return json.loads(file.read_text())
+
+
+def combine(paths: list[str | Path], out: str | Path | None = None) -> dict[str, Any]:
+    """Merge several evaluations of one task and embodiment (e.g. Cortex, reactive, expert) into one set of groups.
+
+    Regroups from the per-trial records, so the merged table and plots are
+    computed exactly as a single run's; writes them under ``out`` when given.
+    """
+    runs = [load_results(p) for p in paths]
+    if not runs:
+        raise ConfigError("combine needs at least one evaluation directory")
+    where = {(r["task"], r["embodiment"]) for r in runs}
+    if len(where) != 1:
+        raise ConfigError(f"cannot combine evaluations of different tasks/embodiments: {sorted(where)}")
+    trials = [TrialRecord.from_dict(t) for r in runs for t in r["trials"]]
+    task, embodiment = next(iter(where))
+    meta = {"task": task, "embodiment": embodiment, "method": "combined", "sources": [str(p) for p in paths]}
+    if out is not None:
+        return write_outputs(meta, trials, out)
+    return {**meta, "groups": aggregate(trials), "trials": [t.to_dict() for t in trials]}
