@@ -139,6 +139,17 @@ class TrialRecord:
         return d
 
     @classmethod
+    def from_trial_result(cls, result: Any, method: str, decision_s: list[float] | None = None,
+                          video: str | Path | None = None) -> "TrialRecord":
+        """The record of a :class:`~cortex_sdk.sim.env.TrialResult` of any controller (``decision_s``: its call times)."""
+        return cls(
+            method=method, k=None, seed=result.seed, success=bool(result.success), credit=float(result.credit),
+            completion_time_s=float(result.completion_time_s),
+            interventions=[i.to_dict() for i in result.interventions], decisions=result.decisions,
+            ms_per_decision=1e3 * sum(decision_s) / len(decision_s) if decision_s else None, deadline_misses=0,
+            detail=result.detail, wall_time_s=result.wall_time_s, video=None if video is None else str(video))
+
+    @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "TrialRecord":
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in data.items() if k in names})
@@ -257,12 +268,7 @@ def _expert_trial(config: EvalConfig, seed: int) -> TrialRecord:
     if video is not None and result.success:
         video.unlink(missing_ok=True)
         video = None
-    return TrialRecord(
-        method="expert", k=None, seed=seed, success=bool(result.success), credit=float(result.credit),
-        completion_time_s=float(result.completion_time_s),
-        interventions=[i.to_dict() for i in result.interventions], decisions=result.decisions,
-        ms_per_decision=1e3 * sum(calls) / len(calls) if calls else None, deadline_misses=0,
-        detail=result.detail, wall_time_s=result.wall_time_s, video=None if video is None else str(video))
+    return TrialRecord.from_trial_result(result, "expert", calls, video)
 
 
 def _policy_trial(config: EvalConfig, k: int | None, seed: int) -> TrialRecord:

@@ -1,0 +1,166 @@
+"""cortex eval end to end on real simulation: outputs agree, interventions counted by cause, seeds checked."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cortex_sdk import registry
+from cortex_sdk.contract import ACTION_DIM, ARM_ACTION_DIM
+from cortex_sdk.errors import ConfigError
+from cortex_sdk.evaluation import (
+    EvalConfig, TrialRecord, aggregate, combine, markdown_table, plot_ms_vs_k, plot_success_vs_k, run_evaluation,
+    table_row, training_seeds,
+)
+from cortex_sdk.sim.env import Simulation, run_trial
+from cortex_sdk.sim.scene import SimConfig
+
+DEMO = Path(__file__).resolve().parents[1] / "scripts" / "demo_checkpoint" / "pick_place_single_ur_tiny"
+
+
+def _cells(table: str) -> list[list[str]]:
+    rows = [line.strip("|").split("|") for line in table.strip().splitlines()[2:]]
+    return [[c.strip() for c in row] for row in rows]
+
+
+def _numbers(cell: str) -> list[float]:
+    return [float(x) for x in re.findall(r"-?\d+(?:\.\d+)?", cell)]
+
+
+def _check_agreement(results: dict, out: Path) -> None:
+    """results.json, table.md and the plots carry the same numbers."""
+    on_disk = json.loads((out / "results.json").read_text())
+    assert on_disk["groups"] == json.loads(json.dumps(results["groups"]))
+    # Groups are recomputed identically from the per-trial records.
+    regrouped = aggregate([TrialRecord.from_dict(t) for t in on_disk["trials"]])
+    assert json.loads(json.dumps(regrouped)) == on_disk["groups"]
+    table = (out / "table.md").read_text()
+    assert table == markdown_table(on_disk["groups"])
+    for group, cells in zip(on_disk["groups"], _cells(table)):
+        assert cells == table_row(group)
+        assert cells[0] == group["label"] and int(cells[1]) == group["trials"]
+        s = group["success"]
+        assert _numbers(cells[2]) == [round(s["value"], 2), round(s["low"], 2), round(s["high"], 2)]
+        assert _numbers(cells[3])[0] == round(group["credit"]["value"], 2)
+        assert _numbers(cells[5])[0] == group["interventions"] == sum(group["interventions_by_cause"].values())
+        if group["ms_per_decision"]["value"] is not None:
+            assert _numbers(cells[6])[0] == round(group["ms_per_decision"]["value"], 1)
+    for name in on_disk["files"]["plots"]:
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # The plotted points are the JSON's values.
+    sweep = sorted([g for g in on_disk["groups"] if g["k"] is not None], key=lambda g: g["k"])
+    fig = plot_success_vs_k(on_disk["groups"])
+    lines = fig.axes[0].get_lines()
+    if sweep:
+        assert list(lines[0].get_xdata()) == [g["k"] for g in sweep]
+        assert list(lines[0].get_ydata()) == [g["success"]["value"] for g in sweep]
+    flat = [g["success"]["value"] for g in on_disk["groups"] if g["k"] is None]
+    assert sorted(line.get_ydata()[0] for line in lines if len(set(line.get_ydata())) == 1 and
+                  len(line.get_xdata()) == 2 and line.get_linestyle() == ":") == sorted(flat)
+    fig = plot_ms_vs_k(on_disk["groups"])
+    if sweep:
+        assert list(fig.axes[0].get_lines()[0].get_ydata()) == [g["ms_per_decision"]["value"] for g in sweep]
+
+
+def test_expert_eval_two_trials_in_two_workers_writes_agreeing_outputs(tmp_path):
+    config = EvalConfig(task="pick_place", embodiment="single_ur", out=str(tmp_path), method="expert", trials=2,
+                        workers=2, time_limit_s=12.0)
+    results = run_evaluation(config, progress=False)
+    assert [t["seed"] for t in results["trials"]] == [100000, 100001]
+    assert results["workers"] == 2
+    (group,) = results["groups"]
+    assert group["trials"] == 2 and group["successes"] == sum(t["success"] for t in results["trials"])
+    assert group["credit"]["value"] == pytest.approx(np.mean([t["credit"] for t in results["trials"]]), abs=1e-4)
+    # The scripted expert solves pick_place within the limit: a real physics success, not a constant.
+    assert group["successes"] == 2 and all(0 < t["completion_time_s"] < 12.0 for t in results["trials"])
+    _check_agreement(results, tmp_path)
+    # Successful trials keep no video.
+    assert group["failed_videos"] == [] and not list((tmp_path / "videos").glob("*.mp4"))
+
+
+def test_policy_k_sweep_through_the_runtime_agrees_and_keeps_failed_videos(tmp_path):
+    config = EvalConfig(task="pick_place", embodiment="single_ur", out=str(tmp_path), checkpoint=str(DEMO),
+                        trials=1, ks=(1, 2), time_limit_s=2.0, workers=1)
+    results = run_evaluation(config, progress=False)
+    assert [g["k"] for g in results["groups"]] == [1, 2]
+    for group, trial in zip(results["groups"], results["trials"]):
+        assert trial["decisions"] >= 2 and trial["ms_per_decision"] > 0
+        log = [json.loads(line) for line in Path(trial["log"]).read_text().splitlines()]
+        assert log[0]["k"] == group["k"]  # the runtime planned with the k under evaluation
+        latencies = [r["latency_ms"] for r in log if r.get("type") == "decision"]
+        assert trial["ms_per_decision"] == pytest.approx(np.mean(latencies), abs=1e-3)
+        if not trial["success"]:
+            assert trial["video"] and Path(trial["video"]).stat().st_size > 0
+    _check_agreement(results, tmp_path)
+    # Merged with an expert evaluation, the regrouped table keeps every group.
+    expert = tmp_path / "expert"
+    run_evaluation(EvalConfig(task="pick_place", embodiment="single_ur", out=str(expert), method="expert", trials=1,
+                              time_limit_s=2.0, videos=False), progress=False)
+    merged = combine([tmp_path, expert], out=tmp_path / "combined")
+    assert [g["label"] for g in merged["groups"]] == ["Cortex (k=1)", "Cortex (k=2)", "Scripted expert"]
+    _check_agreement(merged, tmp_path / "combined")
+
+
+def _into_the_table(sim: Simulation):
+    """A controller that drives every arm straight down, gripper open: it must hit the table."""
+
+    def act(obs):
+        chunk = np.zeros((12, ACTION_DIM))
+        for a in range(sim.n_arms):
+            s = a * ARM_ACTION_DIM
+            chunk[:, s + 2] = -0.03 * np.arange(1, 13)
+            chunk[:, s + 3:s + 9] = (1, 0, 0, 0, 1, 0)
+        return chunk
+
+    return act
+
+
+def test_an_intervention_is_counted_under_its_cause():
+    task, embodiment = registry.load_task("pick_place"), registry.load_embodiment("single_ur")
+    sim = Simulation(embodiment, task, SimConfig(render=False))
+    try:
+        result = run_trial(sim, _into_the_table, seed=100000, time_limit_s=6.0)
+    finally:
+        sim.close()
+    record = TrialRecord.from_trial_result(result, "expert")
+    assert record.interventions, "driving into the table must trigger an intervention"
+    assert {e["cause"] for e in record.interventions} == {"collision"}
+    assert all("re-homed" in e["remedy"] for e in record.interventions)
+    clean = TrialRecord(method="expert", k=None, seed=1, success=True, credit=1.0, completion_time_s=5.0,
+                        interventions=[], decisions=3, ms_per_decision=1.0, deadline_misses=0, detail="", wall_time_s=1.0)
+    (group,) = aggregate([record, clean])
+    n = len(record.interventions)
+    assert group["interventions"] == n
+    assert group["interventions_by_cause"] == {"collision": n, "deadlock": 0, "unrecoverable": 0}
+    assert group["trials_with_intervention"] == 1
+    assert group["interventions_per_trial"]["value"] == pytest.approx(n / 2)
+    assert table_row(group)[5] == f"{n} (collision {n})"
+
+
+def test_eval_seeds_must_be_disjoint_from_training_seeds(tmp_path):
+    train = training_seeds(DEMO)
+    assert train["start"] == 0 and train["stop"] == 30  # the demo dataset: 30 episodes from seed 0
+    config = EvalConfig(task="pick_place", embodiment="single_ur", out=str(tmp_path), checkpoint=str(DEMO),
+                        trials=4, seed_start=28)
+    with pytest.raises(ConfigError, match=r"overlap the training episodes' seeds \[0, 30\).*--seed-start >= 30"):
+        run_evaluation(config, progress=False)
+
+
+def test_bad_configurations_name_the_fix(tmp_path):
+    with pytest.raises(ConfigError, match="without a checkpoint"):
+        EvalConfig(task="pick_place", embodiment="single_ur", out=str(tmp_path), method="expert", checkpoint="x")
+    with pytest.raises(ConfigError, match="k does not apply"):
+        EvalConfig(task="pick_place", embodiment="single_ur", out=str(tmp_path), method="reactive", checkpoint="x",
+                   ks=(2,))
+    with pytest.raises(ConfigError, match="repeats"):
+        EvalConfig(task="pick_place", embodiment="single_ur", out=str(tmp_path), checkpoint="x", ks=(2, 2))
+    with pytest.raises(ConfigError, match="plan-and-act checkpoint, not the reactive baseline"):
+        run_evaluation(EvalConfig(task="pick_place", embodiment="single_ur", out=str(tmp_path), method="reactive",
+                                  checkpoint=str(DEMO)), progress=False)
+    with pytest.raises(ConfigError, match="no failure mode"):
+        run_evaluation(EvalConfig(task="pick_place", embodiment="single_ur", out=str(tmp_path), method="expert",
+                                  failure="nope"), progress=False)
