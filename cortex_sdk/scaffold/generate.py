@@ -138,6 +138,8 @@ def generate_embodiment(
     (folder / "README.md").write_text(templates.EMBODIMENT_README.substitute(
         dist=dist, name=name, summary=summary, urdf_shown=urdf_shown, module=module, folder=name,
         report="\n".join(f"    {line}" for line in analysis.report()),
+        sim_line=(f"\n    MUJOCO_GL=egl cortex sim run --task pick_place --embodiment {name} --expert --seed 0"
+                  if plan.layout.supports_pick_place else ""),
     ))
     (folder / "tests").mkdir()
     (folder / "tests" / f"test_{name}.py").write_text(templates.EMBODIMENT_TEST.substitute(

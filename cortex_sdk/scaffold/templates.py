@@ -154,9 +154,10 @@ are in the docstring of `$module/__init__.py`.
 
     pip install ./$folder
     cortex plugins list
-    cortex plugins check $name
-    MUJOCO_GL=egl cortex sim run --task pick_place --embodiment $name --expert --seed 0
+    cortex plugins check $name$sim_line
     pytest $folder/tests
+
+What the generator found:
 
 $report
 ''')
