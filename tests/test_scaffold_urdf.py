@@ -77,6 +77,10 @@ def test_the_urdf_hand_is_found_and_can_be_kept():
     a = analyze_urdf("panda_description/urdf/panda.urdf")
     assert a.arms[0].flange_link == "panda_link8" and a.dropped_links == ("panda_hand",)
     assert a.hand_joints == ("panda_finger_joint1", "panda_finger_joint2")
+    named = analyze_urdf("panda_description/urdf/panda.urdf", gripper="panda_finger_joint1")
+    assert named.dropped_links == ("panda_hand",) and named.arms[0].flange_link == "panda_link8"
+    with pytest.raises(URDFError, match="--gripper 'nope' is not a joint.*panda_finger_joint1"):
+        analyze_urdf("panda_description/urdf/panda.urdf", gripper="nope")
     kept = analyze_urdf("panda_description/urdf/panda.urdf", gripper="none", ee_frames=["panda_hand_tcp"])
     assert kept.dropped_links == () and set(kept.locked_joints) == {"panda_finger_joint1", "panda_finger_joint2"}
 
@@ -131,3 +135,15 @@ def test_undefined_link_is_a_clear_error(tmp_path):
     path = _write(tmp_path, '<joint name="j" type="revolute"><parent link="base"/><child link="ghost"/></joint>')
     with pytest.raises(URDFError, match="'ghost', which is not defined"):
         analyze_urdf(path)
+
+
+def test_fingers_on_the_last_arm_link_are_dropped_alone(tmp_path):
+    fingers = "".join(
+        f'<link name="finger_{side}"><collision><geometry><box size="0.01 0.01 0.04"/></geometry></collision></link>'
+        f'<joint name="finger_{side}_joint" type="prismatic"><parent link="link6"/><child link="finger_{side}"/>'
+        '<axis xyz="0 1 0"/><limit lower="0" upper="0.04" velocity="0.1" effort="20"/></joint>'
+        for side in ("a", "b")
+    )
+    a = analyze_urdf(_write(tmp_path, _chain("", "base") + fingers))
+    assert set(a.dropped_links) == {"finger_a", "finger_b"} and a.arms[0].flange_link == "tool0"
+    assert a.arms[0].joints == tuple(f"joint{i}" for i in range(1, 7))

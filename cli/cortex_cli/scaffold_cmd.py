@@ -31,8 +31,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     emb.add_argument("--ee-frame", action="append", default=[], metavar="LINK",
                      help="flange link the gripper is mounted on; once per arm")
     emb.add_argument("--gripper", default=None, metavar="JOINT|none",
-                     help="first joint of the URDF's own hand (replaced by the Cortex gripper), or 'none' to keep "
-                     "every link; default: detect it")
+                     help="a joint of the URDF's own hand: the link it hangs from and everything below it are "
+                     "replaced by the Cortex gripper; 'none' keeps every link; default: detect the hand")
     emb.add_argument("--package-dir", action="append", default=[], metavar="NAME=DIR",
                      help="resolve package://NAME/... mesh paths under DIR")
     emb.add_argument("--out", type=Path, default=Path("."), help="folder to write <out>/<name>/ into (default: .)")

@@ -14,7 +14,10 @@ Hand (the URDF's own gripper)
     of a parallel hand). The hand root (the parent link of the topmost hand
     joints, or the child of ``--gripper JOINT``) is dropped with everything
     below it, and the Cortex parallel-jaw gripper is mounted on the flange
-    instead, so grasp physics is the same on every robot. ``--gripper none``
+    instead, so grasp physics is the same on every robot (fingers hung straight
+    on the last arm link are dropped alone). ``--gripper JOINT`` marks a hand
+    joint by hand: the hand is the link it hangs from and everything below it.
+    ``--gripper none``
     turns hand detection off (no link is dropped; joints outside the arm are
     locked at 0).
 
@@ -256,8 +259,9 @@ def analyze_urdf(
         if gripper not in joints:
             movable = [j.name for j in joints.values() if j.type in MOVABLE]
             raise URDFError(f"--gripper {gripper!r} is not a joint of {path}; movable joints: {', '.join(movable)}")
-        hand_roots.append(joints[gripper].child)
-        hand |= {gripper} | {j.name for j in movable_below(joints[gripper].child)}
+        # The hand is the link the joint hangs from (the palm) and everything below it.
+        palm = joints[gripper].parent
+        hand |= {gripper} | {j.name for j in movable_below(palm)}
     elif gripper is None:
         for j in joints.values():
             if j.type in MOVABLE and HAND_NAME.search(j.name):
@@ -269,12 +273,17 @@ def analyze_urdf(
             if len(branches) >= 2 and len(above) >= ARM_DOFS[0]:
                 for j in branches:
                     hand |= {x.name for x in movable_below(j.child)} | ({j.name} if j.type in MOVABLE else set())
-        # The hand root: the parent link of the topmost hand joints.
-        for name in sorted(hand):
-            j = joints[name]
-            if not any(x.name in hand for x in path_joints(j.parent)):
-                if j.parent not in hand_roots:
-                    hand_roots.append(j.parent)
+    # The hand root: the parent link of the topmost hand joints (the palm), unless that link is the
+    # wrist itself (fingers straight on the last arm link): then only the fingers are dropped.
+    for name in sorted(hand):
+        j = joints[name]
+        if any(x.name in hand for x in path_joints(j.parent)):
+            continue
+        carrier = parent_joint.get(j.parent)
+        wrist = carrier is not None and carrier.type in MOVABLE and carrier.name not in hand
+        root_link = j.child if wrist else j.parent
+        if root_link not in hand_roots:
+            hand_roots.append(root_link)
     continuous = [j.name for j in joints.values() if j.type == "continuous" and j.name not in hand]
 
     # ---- arm tips and chains
