@@ -164,3 +164,19 @@ def test_bad_configurations_name_the_fix(tmp_path):
     with pytest.raises(ConfigError, match="no failure mode"):
         run_evaluation(EvalConfig(task="pick_place", embodiment="single_ur", out=str(tmp_path), method="expert",
                                   failure="nope"), progress=False)
+
+
+def test_cli_eval_json_and_typed_errors(tmp_path, capsys):
+    from cortex_cli.main import main
+
+    out = tmp_path / "cli"
+    code = main(["eval", "--task", "pick_place", "--embodiment", "single_ur", "--baseline", "expert", "--trials", "1",
+                 "--time-limit", "2", "--no-videos", "--quiet", "--out", str(out), "--json"])
+    assert code == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["groups"] == json.loads((out / "results.json").read_text())["groups"]
+    assert main(["eval", "--task", "pick_place", "--embodiment", "single_ur", "--baseline", "expert", "--k", "2",
+                 "--out", str(out)]) == 2
+    assert "does not plan" in capsys.readouterr().err
+    assert main(["eval", "combine", str(out), "--out", str(tmp_path / "merged")]) == 0
+    assert (tmp_path / "merged" / "table.md").read_text() == (out / "table.md").read_text()
