@@ -179,13 +179,15 @@ def pick_place_moves(
     perturbation: Perturbation | None = None,
     pregrasp: float = 0.0,
     park: list[np.ndarray | None] | None = None,
+    grip: float = 1.0,
 ) -> Generator[Move, Observation, None]:
     """Moves for one arm to pick at ``grasp_position`` (TCP point) and release at ``place_position``.
 
     The other arms move to ``park`` (their entries; None holds still) during
     the approach and stay there. ``clearance_z`` is the travel height;
     ``pregrasp`` is the gripper command while approaching (a partly closed
-    hand clears neighbours and bin walls: see :func:`pregrasp_command`).
+    hand clears neighbours and bin walls: see :func:`pregrasp_command`);
+    ``grip`` is the command while holding (below 1 for a lighter squeeze).
     Yields the eight stages: above item, descend, close, lift, above target,
     descend, open, retreat.
     """
@@ -215,16 +217,17 @@ def pick_place_moves(
         idle = [None if j == arm else (None if park[j] is None else np.asarray(park[j], float)) for j in range(n_arms)]
     yield move(above, pregrasp, speed=0.4, label="approach", idle=idle)
     yield move(grasp, pregrasp, speed=0.15, tol=0.005, label="descend")
-    yield move(grasp, 1.0, speed=0.05, dwell=0.5, tol=0.02, label="close")
-    yield move(above, 1.0, speed=0.25, tol=0.015, label="lift")
+    yield move(grasp, grip, speed=0.05, dwell=0.5, tol=0.02, label="close")
+    yield move(above, grip, speed=0.25, tol=0.015, label="lift")
     if p.release_early:
         midway = (above + above_target) / 2
-        yield move(midway, 1.0, speed=0.3, tol=0.02, label="transport")
+        yield move(midway, grip, speed=0.3, tol=0.02, label="transport")
         yield move(midway, 0.0, speed=0.05, dwell=0.4, tol=0.03, label="release early")
-    yield move(above_target, 1.0, speed=0.3, tol=0.015, label="transport")
-    yield move(target, 1.0, speed=0.15, tol=0.01, label="lower")
-    yield move(target, 0.0, speed=0.05, dwell=0.4, tol=0.03, label="release")
-    yield move(above_target, 0.0, speed=0.3, tol=0.02, label="retreat")
+    yield move(above_target, grip, speed=0.3, tol=0.015, label="transport")
+    yield move(target, grip, speed=0.15, tol=0.01, label="lower")
+    # Release to the approach opening, not wide open: open fingers near a bin wall would press on it.
+    yield move(target, pregrasp, speed=0.05, dwell=0.4, tol=0.03, label="release")
+    yield move(above_target, pregrasp, speed=0.3, tol=0.02, label="retreat")
 
 
 def park_positions(ee_positions: np.ndarray, active: int, workspace, push: float = 0.15, lift: float = 0.05

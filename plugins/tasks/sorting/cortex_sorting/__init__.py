@@ -217,10 +217,12 @@ class Sorting(Task):
         yaw, width, clearance = max(scored, key=lambda t: t[2])
         return slot, yaw, width, clearance
 
-    def _place(self, scene, target_bin, item: ItemSpec, tip: float, rng) -> np.ndarray:
-        """TCP release point: the emptiest spot of the bin, 1.5 cm above whatever lies there."""
+    def _place(self, scene, target_bin, item: ItemSpec, width: float, tip: float, rng) -> np.ndarray:
+        """TCP release point: the emptiest spot of the bin, 1.5 cm above whatever lies there, far
+        enough from the walls for the fingers opening around an item ``width`` wide."""
         inside = [s for s in scene.task_state["active"] if target_bin.contains(self._pos(scene, s))]
-        spots = [target_bin.random_xy(rng, margin=0.045) for _ in range(12)]
+        margin = max(0.045, (width + 0.025) / 2 + FINGER_HALF_THICKNESS * 2 + 0.006)
+        spots = [target_bin.random_xy(rng, margin=margin) for _ in range(12)]
         pos = [self._pos(scene, s) for s in inside]
 
         def room(xy):
@@ -262,7 +264,7 @@ class Sorting(Task):
                     injected["done"] = True
                     perturb = pick_place_perturbation(failure, rng, self.bins[not cat.trash].center + [0, 0, 0.08])
                 pre = pregrasp_command(width, gripper.stroke) if gripper else 0.0
-                place = self._place(scene, target_bin, item, tip, rng)
+                place = self._place(scene, target_bin, item, width, tip, rng)
                 yield from pick_place_moves(arm, n_arms, grasp, yaw, place,
                                             CLEARANCE_Z + self.table.top_z, perturb, pregrasp=pre,
                                             park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
