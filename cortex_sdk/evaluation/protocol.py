@@ -323,6 +323,21 @@ def _worker_init(threads: int) -> None:
 # --------------------------------------------------------------------------- the whole evaluation
 
 
+def code_version() -> dict[str, Any] | None:
+    """The git commit of the SDK checkout and its uncommitted paths (None outside a git checkout)."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[2]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
+        status = subprocess.run(["git", "status", "--porcelain"], cwd=root, capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if commit.returncode != 0:
+        return None
+    return {"commit": commit.stdout.strip(), "uncommitted": [line[3:] for line in status.stdout.splitlines()]}
+
+
 def resolve_ks(config: EvalConfig) -> list[int | None]:
     """The planning budgets to run: the sweep, the task's default k (cortex), or None (no planning)."""
     if config.method != "cortex":
@@ -402,6 +417,6 @@ def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
     records.sort(key=lambda r: (order[r["k"]], r["seed"]))
     meta = {"task": config.task, "embodiment": config.embodiment, "method": config.method,
             "checkpoint": config.checkpoint, "seeds": [config.seed_start, config.seed_start + config.trials],
-            "training_seeds": train, "workers": workers, "wall_s": round(time.perf_counter() - wall, 2),
+            "training_seeds": train, "code": code_version(), "workers": workers, "wall_s": round(time.perf_counter() - wall, 2),
             "config": config.to_dict()}
     return write_outputs(meta, [TrialRecord.from_dict(r) for r in records], out)
