@@ -24,6 +24,7 @@ Columns:
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -62,13 +63,13 @@ def aggregate(trials: list[TrialRecord]) -> list[dict[str, Any]]:
             "successes": len(wins),
             "success": wilson_interval(len(wins), len(ts)).to_dict(),
             "credit": mean_interval([t.credit for t in ts], bounds=(0.0, 1.0)).to_dict(),
-            "completion_time_s": mean_interval([t.completion_time_s for t in wins], bounds=(0.0, float("inf"))).to_dict(),
-            "completion_time_all_s": mean_interval([t.completion_time_s for t in ts]).to_dict(),
+            "completion_time_s": mean_interval([t.completion_time_s for t in wins], bounds=(0.0, math.inf)).to_dict(),
+            "completion_time_all_s": mean_interval([t.completion_time_s for t in ts], bounds=(0.0, math.inf)).to_dict(),
             "interventions": len(events),
             "interventions_by_cause": count_causes(events),
-            "interventions_per_trial": mean_interval([len(t.interventions) for t in ts]).to_dict(),
+            "interventions_per_trial": mean_interval([len(t.interventions) for t in ts], bounds=(0.0, math.inf)).to_dict(),
             "trials_with_intervention": sum(1 for t in ts if t.interventions),
-            "ms_per_decision": mean_interval(ms, bounds=(0.0, float("inf"))).to_dict(),
+            "ms_per_decision": mean_interval(ms, bounds=(0.0, math.inf)).to_dict(),
             "decisions": sum(t.decisions for t in ts),
             "deadline_misses": sum(t.deadline_misses for t in ts),
             "failed_videos": [t.video for t in ts if t.video],
