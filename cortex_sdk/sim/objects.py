@@ -253,6 +253,7 @@ def add_lidded_box(
     handle: tuple[float, float, float] | None = (0.02, 0.006, 0.015),
     handle_inset: float = 0.035,
     handle_y: float = 0.0,
+    hinge_friction: float = 0.0,
     rgba: tuple[float, float, float, float] = (0.85, 0.8, 0.7, 1.0),
 ) -> LiddedBox:
     """A static box with a hinged lid (a shoebox), built at the world origin until posed.
@@ -261,7 +262,9 @@ def add_lidded_box(
     sizes) is an upright tab on the lid top, ``handle_inset`` from the free
     edge and ``handle_y`` along it: the place to pinch it. The hinge is two ``connect`` constraints at
     the ends of the hinge line; past vertical the lid falls open onto a stop
-    bar behind the back wall (at about 110 degrees).
+    bar behind the back wall (at about 110 degrees). ``hinge_friction`` (N m,
+    dry friction on the lid's motion) makes a stiff hinge: above the lid's
+    largest gravity torque, the lid stays at whatever angle it is left.
     """
     hx, hy = inner_half
     t = thickness
@@ -286,7 +289,11 @@ def add_lidded_box(
     length = 2 * (hx + t) + overhang
     lid_name = f"{name}_lid"
     lid = spec.worldbody.add_body(name=lid_name, pos=hinge.tolist())
-    lid.add_freejoint(name=f"{lid_name}_free")
+    free = lid.add_freejoint(name=f"{lid_name}_free")
+    free.frictionloss = hinge_friction
+    # Stiff, hard friction: the default soft friction lets a held lid creep shut (0.2 rad in 3 s).
+    free.solref_friction = [0.002, 1.0]
+    free.solimp_friction = [0.99, 0.999, 0.001, 0.5, 2.0]
     plate_t = 0.006
     lid.add_geom(name=f"{lid_name}_plate", type=box, size=[length / 2, hy + t + 0.005, plate_t / 2],
                  pos=[-length / 2, 0, plate_t / 2], mass=lid_mass, rgba=rgba)
