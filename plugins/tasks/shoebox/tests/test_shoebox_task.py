@@ -1,0 +1,149 @@
+"""Shoebox task: steps, progress and subtasks on constructed states; unrecoverable checks; the expert."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from cortex_sdk import registry
+from cortex_sdk.sim.env import Simulation, run_trial
+from cortex_sdk.sim.objects import set_free_pose, yaw_quat
+from cortex_sdk.sim.scene import SimConfig
+from cortex_shoebox import LID_OPEN, Shoebox
+
+
+@pytest.fixture(scope="module")
+def sim():
+    s = Simulation(registry.load_embodiment("dual_ur"), Shoebox(), SimConfig(render=False))
+    yield s
+    s.close()
+
+
+def settle(sim, seconds=0.5):
+    for _ in range(int(seconds / sim.model.opt.timestep)):
+        mujoco.mj_step(sim.model, sim.data)
+
+
+def open_lid(sim):
+    sim.task.box.set_lid(sim.model, sim.data, np.deg2rad(108))
+    mujoco.mj_forward(sim.model, sim.data)
+
+
+def paper_to_bin(sim):
+    b = sim.task.bins["left"]
+    sim.task._lay_paper(sim, np.array([*b.center[:2], b.center[2] + 0.07]), np.eye(3), np.deg2rad(52))
+    mujoco.mj_forward(sim.model, sim.data)
+
+
+def shoe_to_bin(sim, shoe, dx):
+    b = sim.task.bins["right"]
+    set_free_pose(sim.model, sim.data, shoe, [b.center[0] + dx, b.center[1], b.center[2] + 0.002], yaw_quat(np.pi / 2))
+    mujoco.mj_forward(sim.model, sim.data)
+
+
+def test_reset_closes_the_box_with_paper_over_both_shoes(sim):
+    sim.reset(4)
+    task = sim.task
+    # Shut: the paper's fold may prop the lid up by a degree or two.
+    assert abs(task.lid_angle(sim)) < 0.05 and not task.lid_open(sim)
+    assert task.paper_creased(sim)
+    crease, _ = task.paper_crease(sim)
+    for shoe in task.shoes:
+        p = sim.data.body(shoe).xpos
+        assert crease[2] > p[2] + 0.05  # the paper lies above the shoes
+    assert task.steps(sim) == [False] * 4 and task.outcome(sim).credit == 0.0
+    assert task.unrecoverable(sim) == []
+
+
+def test_seeded_randomisation_differs_between_seeds(sim):
+    sim.reset(1)
+    a = (sim.data.body("shoebox").xquat.copy(), sim.task.paper_crease(sim)[0], sim.data.body("shoe_a").xpos.copy())
+    sim.reset(2)
+    b = (sim.data.body("shoebox").xquat.copy(), sim.task.paper_crease(sim)[0], sim.data.body("shoe_a").xpos.copy())
+    assert all(not np.allclose(x, y) for x, y in zip(a, b))
+
+
+def test_steps_credit_progress_and_subtasks_follow_the_order(sim):
+    sim.reset(6)
+    task = sim.task
+    assert task.subtask_index(sim) == 0
+    p0 = task.progress(sim)
+    open_lid(sim)
+    assert task.lid_open(sim) and task.subtask_index(sim) == 1
+    assert task.outcome(sim).credit == 0.25 and 0.25 <= task.progress(sim) < 0.5 and task.progress(sim) > p0
+    paper_to_bin(sim)
+    settle(sim)
+    assert task.paper_out(sim) and task.subtask_index(sim) == 2
+    assert task.outcome(sim).credit == 0.5
+    shoe_to_bin(sim, "shoe_a", 0.05)
+    settle(sim)
+    assert task.subtask_index(sim) == 3 and task.outcome(sim).credit == 0.75
+    assert not task.outcome(sim).success
+    shoe_to_bin(sim, "shoe_b", -0.05)
+    settle(sim)
+    out = task.outcome(sim)
+    assert out.success and out.credit == 1.0 and task.progress(sim) == 1.0
+    assert out.detail == "all four steps done"
+
+
+def test_a_lid_short_of_vertical_is_not_open(sim):
+    sim.reset(6)
+    sim.task.box.set_lid(sim.model, sim.data, LID_OPEN - 0.2)
+    mujoco.mj_forward(sim.model, sim.data)
+    assert not sim.task.lid_open(sim)
+    assert sim.task.lid_angle(sim) == pytest.approx(LID_OPEN - 0.2, abs=1e-6)
+
+
+def test_shoe_off_the_table_is_unrecoverable_and_put_back(sim):
+    sim.reset(9)
+    set_free_pose(sim.model, sim.data, "shoe_b", [sim.table.center[0], 2.0, -0.5], [1, 0, 0, 0])
+    mujoco.mj_forward(sim.model, sim.data)
+    reasons = sim.task.unrecoverable(sim)
+    assert reasons == ["shoe_b fell out of reach"]
+    assert "shoe_b" in sim.task.recover(sim, reasons, sim.rng)
+    assert sim.task.unrecoverable(sim) == []
+    local = sim.task.box_frame(sim)[1].T @ (sim.data.body("shoe_b").xpos - sim.task.box_frame(sim)[0])
+    assert np.all(np.abs(local[:2]) < sim.task.box.inner_half)  # back inside the box
+
+
+def test_flattened_paper_is_unrecoverable_and_recreased(sim):
+    sim.reset(10)
+    task = sim.task
+    crease, _ = task.paper_crease(sim)
+    task._lay_paper(sim, np.array([crease[0], crease[1] - 0.5, sim.table.top_z + 0.01]), np.eye(3), 0.0)
+    sim.data.qpos[sim.model.jnt_qposadr[sim.model.joint("paper_crease").id]] = 0.0
+    mujoco.mj_forward(sim.model, sim.data)
+    reasons = task.unrecoverable(sim)
+    assert reasons == ["the packing paper lies flat with no crease to pinch"]
+    task.recover(sim, reasons, sim.rng)
+    assert task.paper_creased(sim) and task.unrecoverable(sim) == []
+
+
+def test_expert_unpacks_the_box(sim):
+    result = run_trial(sim, lambda s: s.task.expert(s, s.rng), seed=1002)
+    assert result.success and result.credit == 1.0, result.detail
+    assert result.completion_time_s < Shoebox.thresholds.time_limit_s
+
+
+def test_wrong_side_injection_leaves_the_lid_shut_first(sim):
+    sim.reset(1003)
+    expert = sim.task.expert(sim, sim.rng, failure="wrong_side")
+    obs = sim.observe()
+    angles, labels = [], []
+    # The first, wrong-side attempt: it ends when it has run through, or when pressing the
+    # hinge side of the lid is stopped as a collision.
+    while sim.time < 25.0 and "withdraw" not in labels and not sim.interventions:
+        sim.execute(expert(obs))
+        obs = sim.observe()
+        labels.append(expert.goal.label if expert.goal else "")
+        angles.append(sim.task.lid_angle(sim))
+    assert "lift lid to 9 deg" in labels
+    assert max(angles) < 0.1 and not sim.task.lid_open(sim)  # lifting at the hinge side opens nothing
+    assert sim.task.outcome(sim).credit == 0.0
+
+
+def test_unknown_failure_is_refused(sim):
+    sim.reset(0)
+    with pytest.raises(ValueError, match="unknown failure mode"):
+        sim.task.expert(sim, sim.rng, failure="lid_melted")
