@@ -6,21 +6,25 @@ a pinch tab near its free (front) edge; inside, two shoes side by side under
 a sheet of creased packing paper; an open bin on each side of the table.
 
 Steps, in order (each reshapes the scene for the next): ``open_lid`` (the lid
-turned past vertical so it stays open: pressing or lifting at the hinge side
-does nothing), ``remove_paper`` (the paper resting in the left bin),
-``shoe_1`` and ``shoe_2`` (each shoe resting in the right bin). Success only
-when all four are done; credit is the fraction done.
+past 95 degrees, where it falls open onto its stop; lifting or pressing at
+the hinge side does nothing), ``remove_paper`` (every segment of the paper in
+the left bin), ``shoe_1`` and ``shoe_2`` (each shoe resting in the right
+bin). Success only when all four are done; credit is the fraction done.
+
+The expert opens the lid with both arms: the right arm pinches the tab and
+lifts the lid along the hinge circle to 62 degrees (the hinge's dry friction
+then holds it), the left arm pushes its underside past vertical.
 
 The paper is an **articulated thin sheet**, not a MuJoCo flex: four 1.5 mm
 plates joined by three hinges with paper-like bending springs (a sharp crease
 in the middle whose rest angle holds a tent shape, two soft drapes that lie
 on the shoes). A parallel gripper picks it up the way a person does, pinching
-the crease (a rolled fold 16 mm thick, part of the sheet's free root body); the leaves
-fold together below it as the pads close. A flex sheet
-was not used: its grasp would rest on a pinch of a zero-thickness surface,
-and the contact telemetry (which object is held) is defined on bodies.
+the crease (a rolled fold 16 mm thick, part of the sheet's free root body);
+the leaves fold together below it as the pads close. A flex sheet was not
+tried: its grasp would rest on a pinch of a zero-thickness surface, and the
+contact telemetry (which object is held) is defined on bodies.
 
-Seeded randomisation: box yaw (+-0.25 rad) and position (+-2 cm), paper
+Seeded randomisation: box yaw (+-0.3 rad) and position (+-2 cm), paper
 crease angle, offset and yaw, shoe positions, yaws and order.
 
 Progress in [0, 1]: 0.25 per step done, plus a part of the current step:
