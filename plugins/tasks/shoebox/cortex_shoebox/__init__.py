@@ -322,7 +322,7 @@ class Shoebox(Task):
         return float(scene.data.joint("paper_crease").qpos[0]) > np.deg2rad(60)
 
     def lid_open(self, scene) -> bool:
-        return self.lid_angle(scene) > LID_OPEN
+        return bool(self.lid_angle(scene) > LID_OPEN)
 
     def paper_out(self, scene) -> bool:
         """Every segment of the sheet inside the left bin's walls (a folded sheet may stand up in it)."""
@@ -341,7 +341,7 @@ class Shoebox(Task):
     def steps(self, scene) -> list[bool]:
         """Done flags of the four steps, in order."""
         shoes = sorted(self.shoe_out(scene, s) for s in self.shoes)[::-1]
-        return [self.lid_open(scene), self.paper_out(scene), shoes[0], shoes[1]]
+        return [bool(self.lid_open(scene)), bool(self.paper_out(scene)), bool(shoes[0]), bool(shoes[1])]
 
     def progress(self, scene):
         done = self.steps(scene)
@@ -380,7 +380,7 @@ class Shoebox(Task):
         n = sum(done)
         detail = "all four steps done" if n == 4 else "done: " + (", ".join(
             nm for nm, d in zip(names, done) if d) or "nothing")
-        return Outcome(success=n == 4, credit=n / 4, detail=detail)
+        return Outcome(success=bool(n == 4), credit=float(n / 4), detail=detail)
 
     def _out_of_reach(self, p) -> bool:
         t = self.table

@@ -53,6 +53,7 @@ def test_reset_closes_the_box_with_paper_over_both_shoes(sim):
         p = sim.data.body(shoe).xpos
         assert crease[2] > p[2] + 0.05  # the paper lies above the shoes
     assert task.steps(sim) == [False] * 4 and task.outcome(sim).credit == 0.0
+    assert type(task.outcome(sim).success) is bool  # JSON-ready
     assert task.unrecoverable(sim) == []
 
 
