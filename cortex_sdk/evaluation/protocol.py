@@ -385,6 +385,7 @@ def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
     """Run every (k, seed) trial, write ``OUT/results.json``, ``OUT/table.md`` and the plots; return the results."""
     from cortex_sdk.evaluation.report import write_outputs
 
+    code = code_version()  # at the start: the code this process imported, not what the tree holds by the end
     check_method(config)
     train = check_seeds_disjoint(config)
     out = Path(config.out)
@@ -417,6 +418,6 @@ def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
     records.sort(key=lambda r: (order[r["k"]], r["seed"]))
     meta = {"task": config.task, "embodiment": config.embodiment, "method": config.method,
             "checkpoint": config.checkpoint, "seeds": [config.seed_start, config.seed_start + config.trials],
-            "training_seeds": train, "code": code_version(), "workers": workers, "wall_s": round(time.perf_counter() - wall, 2),
+            "training_seeds": train, "code": code, "workers": workers, "wall_s": round(time.perf_counter() - wall, 2),
             "config": config.to_dict()}
     return write_outputs(meta, [TrialRecord.from_dict(r) for r in records], out)
