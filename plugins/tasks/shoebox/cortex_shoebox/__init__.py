@@ -573,7 +573,8 @@ class Shoebox(Task):
         shoe = left[0]
         body = scene.data.body(shoe)
         R_shoe = body.xmat.reshape(3, 3)
-        yaw = float(np.arctan2(R_shoe[1, 0], R_shoe[0, 0]))
+        # The jaws are symmetric: fold the grasp yaw to [-pi/2, pi/2) so the wrist never turns half round.
+        yaw = (float(np.arctan2(R_shoe[1, 0], R_shoe[0, 0])) + np.pi / 2) % np.pi - np.pi / 2
         arm = n_arms - 1  # the right arm: shoes go to the right bin
         gripper = scene.embodiment.arms[arm].gripper
         grasp = body.xpos + R_shoe @ [SHOE.upper_x + 0.01, 0, 0]
