@@ -198,9 +198,10 @@ class SceneIndex:
         object_of_body = np.full(model.nbody, -1)
         for i, b in enumerate(free):
             object_of_body[b] = i
-        # A body welded to a free body (no joints of its own) is part of that object.
+        # A body carried by a free body (welded, or hinged like the plates of a paper sheet) is part
+        # of that object: squeezing it is handling, not pressing on the environment.
         for b in range(1, model.nbody):
-            if object_of_body[b] < 0 and model.body_jntnum[b] == 0:
+            if object_of_body[b] < 0:
                 object_of_body[b] = object_of_body[model.body_parentid[b]]
         gb = model.geom_bodyid
         arm_of_geom = arm_of_body[gb]
