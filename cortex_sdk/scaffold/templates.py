@@ -1,4 +1,4 @@
-"""Text templates of generated plugin packages (:class:`string.Template`, ``$name`` placeholders)."""
+"""Text templates of generated plugin packages (:class:`string.Template`, ``$name`` fields)."""
 
 from __future__ import annotations
 
