@@ -151,7 +151,8 @@ def test_actions_are_absolute_targets(collected):
     a, s = actions[ep["dataset_from_index"]:ep["dataset_to_index"]], state[ep["dataset_from_index"]:ep["dataset_to_index"]]
     ee = ee_poses_from_state(s, names)[:, 0, :3, 3]
     assert np.linalg.norm(a[-1, :3] - a[0, :3]) > 0.05
-    assert np.linalg.norm(ee[-1] - a[-13, :3]) < 0.05
+    # ... with the stream's lag: the last pose lies on the recent target path.
+    assert min(np.linalg.norm(ee[-1] - a[-k, :3]) for k in range(1, 31)) < 0.02
 
 
 def test_foreign_state_names_give_a_clear_error():
