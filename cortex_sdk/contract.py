@@ -396,6 +396,11 @@ class TableLayout:
     def random_xy(self, rng: np.random.Generator, margin: float = 0.05) -> np.ndarray:
         return np.asarray(self.center) + rng.uniform(-1, 1, 2) * (np.asarray(self.half_size) - margin)
 
+    def off_table(self, point: np.ndarray, drop: float = 0.03) -> bool:
+        """Whether ``point`` fell below the top (by more than ``drop``) or lies beyond the table's edge."""
+        p = np.asarray(point, dtype=float)
+        return bool(p[2] < self.top_z - drop or np.any(np.abs(p[:2] - np.asarray(self.center)) > self.half_size))
+
 
 class SceneHandle(Protocol):
     """What a task sees of the running simulation (see :mod:`cortex_sdk.sim`)."""

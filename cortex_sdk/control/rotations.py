@@ -119,6 +119,20 @@ def axis_angle_to_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * (K @ K)
 
 
+def matrix_to_axis_angle(R: np.ndarray) -> tuple[np.ndarray, float]:
+    """Unit axis and angle in [0, pi] of a rotation matrix (axis z for the identity)."""
+    q = matrix_to_quat(R)
+    s = float(np.linalg.norm(q[1:]))
+    if s < 1e-12:
+        return np.array([0.0, 0.0, 1.0]), 0.0
+    return q[1:] / s, 2.0 * float(np.arctan2(s, q[0]))
+
+
+def yaw_quat(yaw: float) -> np.ndarray:
+    """Quaternion (w, x, y, z) of a rotation by ``yaw`` about the world z axis."""
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
 def rpy_to_matrix(rpy: np.ndarray) -> np.ndarray:
     """URDF roll-pitch-yaw to a matrix: ``Rz(yaw) @ Ry(pitch) @ Rx(roll)``."""
     r, p, y = (float(v) for v in rpy)
@@ -196,6 +210,8 @@ def pose_matrix(position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
 
 __all__ = [
     "DEGENERATE_EPS",
+    "matrix_to_axis_angle",
+    "yaw_quat",
     "rot6d_to_matrix",
     "matrix_to_rot6d",
     "rot6d_degeneracy",

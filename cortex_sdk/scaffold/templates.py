@@ -312,7 +312,7 @@ class $cls(Task):
     def unrecoverable(self, scene):
         p = self._box(scene)
         t = self.table
-        off = p[2] < t.top_z - 0.03 or np.any(np.abs(p[:2] - t.center) > t.half_size)
+        off = t.off_table(p)
         return ["the box fell off the table"] if off else []
 
     def recover(self, scene, reasons, rng):

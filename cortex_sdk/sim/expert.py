@@ -22,7 +22,7 @@ import numpy as np
 from cortex_sdk.contract import ACTION_DIM, ARM_ACTION_DIM
 from cortex_sdk.control.rotations import (
     axis_angle_to_matrix,
-    matrix_to_quat,
+    matrix_to_axis_angle,
     matrix_to_rot6d,
     rotation_error,
 )
@@ -48,16 +48,6 @@ class Move:
 
 Plan = Generator[Move, Observation, None]
 
-
-def rotation_axis_angle(R: np.ndarray) -> tuple[np.ndarray, float]:
-    """Axis and angle of a rotation matrix (angle in [0, pi])."""
-    q = matrix_to_quat(R)
-    if q[0] < 0:
-        q = -q
-    s = float(np.linalg.norm(q[1:]))
-    if s < 1e-12:
-        return np.array([0.0, 0.0, 1.0]), 0.0
-    return q[1:] / s, 2.0 * float(np.arctan2(s, q[0]))
 
 
 class WaypointExpert:
@@ -134,7 +124,7 @@ class WaypointExpert:
             step = np.minimum(ticks[:, 0] * speed, dist)
             direction = delta / dist if dist > 1e-9 else np.zeros(3)
             out[:, base : base + 3] = step[:, None] * direction
-            axis, angle = rotation_axis_angle(target_R @ T0[:3, :3].T)
+            axis, angle = matrix_to_axis_angle(target_R @ T0[:3, :3].T)
             for i, t in enumerate(ticks[:, 0]):
                 R = axis_angle_to_matrix(axis, min(angle, t * ang_speed))
                 out[i, base + 3 : base + 9] = matrix_to_rot6d(R)

@@ -13,6 +13,7 @@ from typing import Literal
 import mujoco
 import numpy as np
 
+from cortex_sdk.control.rotations import yaw_quat  # noqa: F401  (re-exported for task plugins)
 from cortex_sdk.errors import SimulationError
 
 GEOM = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
@@ -120,11 +121,6 @@ def set_free_pose(model: mujoco.MjModel, data: mujoco.MjData, body: str, pos: np
     data.qpos[qadr : qadr + 3] = pos
     data.qpos[qadr + 3 : qadr + 7] = quat_wxyz
     data.qvel[vadr : vadr + 6] = 0.0
-
-
-def yaw_quat(yaw: float) -> np.ndarray:
-    """Quaternion (w, x, y, z) of a rotation by ``yaw`` about the world z axis."""
-    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
 
 
 @dataclasses.dataclass(frozen=True)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 from cortex_sdk.contract import Outcome, Subtask, Task, Thresholds
-from cortex_sdk.control.rotations import axis_angle_to_matrix, matrix_to_quat
+from cortex_sdk.control.rotations import yaw_quat
 from cortex_sdk.sim.expert import (
     PICK_PLACE_FAILURES,
     WaypointExpert,
@@ -78,7 +78,7 @@ class PickPlace(Task):
     def reset(self, scene, rng):
         xy = self.source.random_xy(rng, margin=0.045)
         yaw = rng.uniform(-np.pi / 2, np.pi / 2)
-        quat = matrix_to_quat(axis_angle_to_matrix([0, 0, 1], yaw))
+        quat = yaw_quat(yaw)
         set_free_pose(scene.model, scene.data, ITEM.name, [*xy, self.source.center[2] + ITEM.half_height + 0.002], quat)
         scene.task_state.update(best=0)
 
@@ -131,7 +131,7 @@ class PickPlace(Task):
     def unrecoverable(self, scene):
         p = self._item(scene)
         t = self.table
-        off = p[2] < t.top_z - 0.03 or np.any(np.abs(p[:2] - t.center) > t.half_size)
+        off = t.off_table(p)
         return ["the item fell off the table"] if off else []
 
     def recover(self, scene, reasons, rng):

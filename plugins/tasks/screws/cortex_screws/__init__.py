@@ -212,7 +212,7 @@ class Screws(Task):
             name = self.slots[s]
             p = self._center(scene, s)
             box = self.compartment(scene, s)
-            if p[2] < t.top_z - 0.03 or np.any(np.abs(p[:2] - t.center) > t.half_size) or not (
+            if t.off_table(p) or not (
                     np.all(p[:2] >= self.workspace.lower[:2]) and np.all(p[:2] <= self.workspace.upper[:2])):
                 out.append((s, f"{name} ({self.kind(s).name}) rolled out of reach"))
             elif box >= 0 and box != s % len(SCREW_TYPES) and not scene.held(name) and scene.at_rest(name):

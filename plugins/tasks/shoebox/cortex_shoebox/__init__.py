@@ -384,7 +384,7 @@ class Shoebox(Task):
 
     def _out_of_reach(self, p) -> bool:
         t = self.table
-        return bool(p[2] < t.top_z - 0.03 or np.any(np.abs(p[:2] - t.center) > t.half_size)
+        return bool(t.off_table(p)
                     or np.any(p[:2] < self.workspace.lower[:2] - 0.05)
                     or np.any(p[:2] > self.workspace.upper[:2] + 0.05))
 

@@ -20,7 +20,7 @@ import dataclasses
 import numpy as np
 
 from cortex_sdk.contract import Outcome, Subtask, Task, Thresholds
-from cortex_sdk.control.rotations import axis_angle_to_matrix, matrix_to_quat
+from cortex_sdk.control.rotations import yaw_quat
 from cortex_sdk.sim.expert import (
     PICK_PLACE_FAILURES,
     WaypointExpert,
@@ -123,7 +123,7 @@ class Sorting(Task):
             # Items come roughly aligned in the tote, narrow side along x, as from an upstream conveyor.
             yaw = rng.choice([-1.0, 1.0]) * np.pi / 2 + rng.uniform(-YAW_JITTER, YAW_JITTER)
             item = self._spec(slot)
-            quat = matrix_to_quat(axis_angle_to_matrix([0, 0, 1], yaw))
+            quat = yaw_quat(yaw)
             set_free_pose(scene.model, scene.data, self.slots[slot], [x, y, z0 + item.half_height + 0.002], quat)
         scene.task_state.update(active=active)
 
@@ -164,7 +164,7 @@ class Sorting(Task):
         out = []
         for s in scene.task_state["active"]:
             p = self._pos(scene, s)
-            if p[2] < t.top_z - 0.03 or np.any(np.abs(p[:2] - t.center) > t.half_size):
+            if t.off_table(p):
                 out.append(s)
         return out
 
