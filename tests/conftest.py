@@ -11,6 +11,14 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from hypothesis import settings  # noqa: E402
+
+# Property tests draw the same examples on every run, so a red run is reproducible and CI does not
+# depend on luck; explore new examples with `pytest --hypothesis-profile explore`.
+settings.register_profile("ci", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile("ci")
+
 from cortex_sdk import registry  # noqa: E402
 
 
