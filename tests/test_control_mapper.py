@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from cortex_dual_ur import DualUR
@@ -197,6 +197,7 @@ def _toward_each_other(rng, emb, H=12):
 
 @settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.integers(0, 2**31 - 1), st.lists(ADVERSARIAL, min_size=0, max_size=1))
+@example(seed=1040, noise=[])  # once streamed to 4.4 cm with waypoints at 7.5 cm (the stream's lag)
 def test_two_arms_keep_clearance_and_limits(seed, noise):
     emb = DUAL
     mapper = emb.action_mapper()
@@ -206,7 +207,7 @@ def test_two_arms_keep_clearance_and_limits(seed, noise):
     for traj, stream in _run_chunks(emb, mapper, chunks):
         clear_wp = min(mapper.ik.clearance(q, distmax=0.2) for q in traj.waypoints)
         clear_stream = min(mapper.ik.clearance(q, distmax=0.2) for q in stream.q[::10])
-        # The IK keeps d_min + clearance_buffer; the stream rounds corners and brakes into
-        # the buffer, and under adversarial chunks may end within 2 mm below d_min.
-        assert clear_wp >= d_min - 1e-3, clear_wp
-        assert clear_stream >= d_min - 2e-3, clear_stream
+        # The IK keeps d_min + clearance_buffer at the waypoints; the mapper's guard keeps the
+        # stream (which lags and rounds the path) above d_min + stream_clearance_margin.
+        assert clear_wp >= d_min, clear_wp
+        assert clear_stream >= d_min, clear_stream

@@ -45,10 +45,11 @@ Safety (every event is recorded with its reason in ``traj.events``):
   feasible motion.
 * ``solver``: the QP failed; the configuration is held.
 * ``clearance``: an IK step that would bring the arms closer than the
-  minimum clearance plus ``ik.clearance_buffer`` is shortened. The buffer
-  (3 cm) absorbs the stream's corner rounding and braking; under adversarial
-  chunks the streamed commands stay within 2 mm of the minimum clearance
-  (property test), not exactly above it.
+  minimum clearance plus ``ik.clearance_buffer`` is shortened; and if the
+  *stream* (which lags and rounds the IK's path) would still pass within
+  ``stream_clearance_margin`` of the minimum clearance, during the chunk or
+  while coming to rest after it, the chunk is cut short so that it stops
+  before (:meth:`IKActionMapper._guard_stream`).
 
 Joint waypoints never leave the position limits; the stream never exceeds
 the velocity, acceleration and jerk limits.
@@ -89,6 +90,13 @@ class MapperConfig(Config):
     orientation_tolerance_deg: float = 3.0
     resync_tolerance: float = 0.3
     """If the stream's command is this far (rad) from the measured q, the stream restarts at q."""
+    stream_clearance_margin: float = 0.005
+    """The clearance guard keeps every streamed command this far (m) above the minimum clearance."""
+    guard_reach: float = 1.5
+    """Upper bound (m) on the distance from any joint axis to any point of an arm; sets how
+    far apart the guard may space its distance checks (see :meth:`IKActionMapper._guard_stream`)."""
+    guard_rest_s: float = 0.5
+    """The guard follows the stream this long (s) past the chunk while it comes to rest."""
     ik: IKConfig = dataclasses.field(default_factory=IKConfig)
 
     def __post_init__(self) -> None:
@@ -101,6 +109,8 @@ class MapperConfig(Config):
         require(self.max_translation > 0, "mapper.max_translation must be > 0")
         require(self.position_tolerance > 0 and self.orientation_tolerance_deg > 0, "mapper tolerances must be > 0")
         require(self.resync_tolerance > 0, "mapper.resync_tolerance must be > 0")
+        require(self.stream_clearance_margin >= 0, "mapper.stream_clearance_margin must be >= 0")
+        require(self.guard_reach > 0 and self.guard_rest_s > 0, "mapper.guard_reach and guard_rest_s must be > 0")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -201,6 +211,7 @@ class IKActionMapper:
         self.joint_limits = joint_limits
         self.workspace = workspace
         self.stream_ = JointStream(joint_limits, self.config.stream_dt)
+        self._probe = JointStream(joint_limits, self.config.stream_dt)  # the clearance guard's copy
         self._synced = False
         self._last_clearance: tuple[np.ndarray, float] | None = None
         self._gripper = np.zeros(self.n_arms)
@@ -320,6 +331,10 @@ class IKActionMapper:
 
         self._waypoints = waypoints
         self._waypoint_velocity = waypoint_velocities(q0, waypoints, cfg.control_dt)
+        guard = self._guard_stream(q0)
+        if guard is not None:
+            events.append(guard)
+            waypoints = self._waypoints
         self._gripper_plan = grip
         self._gripper = grip[-1].copy()
         self._t = 0.0
@@ -420,6 +435,74 @@ class IKActionMapper:
             tick, None, "clearance",
             f"IK step would bring the arms closer than {keep:.3f} m; shortened to {alpha:.3g} of it",
         )
+
+    def _guard_stream(self, q0: np.ndarray) -> SafetyEvent | None:
+        r"""Make the *streamed* commands, not only the waypoints, keep the arms' clearance.
+
+        The stream lags and rounds the IK's joint path, so a path whose waypoints all
+        keep :math:`d_{min} + b` can still pass closer. The guard runs a copy of the
+        stream through the loaded chunk and on until it rests (the robot's motion if no
+        further chunk arrives) and measures the clearance :math:`c` along it. A point of
+        an arm moves at most :math:`R \lVert\dot q\rVert_1` (``guard_reach`` :math:`R`),
+        so after a check the next one is due only once
+        :math:`R \int \lVert\dot q\rVert_1 dt` reaches :math:`c - d_{floor}`: no
+        sample in between can pass below :math:`d_{floor} = d_{min} +` ``stream_clearance_margin``.
+        If the stream would cross the floor during tick :math:`k`, the chunk is cut so
+        that it comes to rest at waypoint :math:`k - 1` (at the stream's current
+        position for :math:`k = 0`) and checked again.
+        """
+        if self.ik.min_clearance is None or self.ik.collision_limit is None:
+            return None
+        floor = self.ik.min_clearance + self.config.stream_clearance_margin
+        H = self._waypoints.shape[0]
+        first = self._first_unsafe_tick(floor)
+        if first is None:
+            return None
+        bad_tick, cut = first, first + 1
+        while first is not None:
+            cut = min(first, cut - 1)  # strictly earlier each time: momentum from before may be the cause
+            wp = self._waypoints.copy()
+            wp[cut:] = wp[cut - 1] if cut > 0 else self.stream_.state.q
+            self._waypoints = wp
+            self._waypoint_velocity = waypoint_velocities(q0, wp, self.config.control_dt)
+            if cut == 0:
+                break
+            first = self._first_unsafe_tick(floor)
+        where = f"waypoint {cut - 1}" if cut > 0 else "the stream's current position"
+        return SafetyEvent(
+            bad_tick, None, "clearance",
+            f"the streamed motion would bring the arms closer than {floor:.3f} m during tick {bad_tick}; "
+            f"the chunk now comes to rest at {where} (of {H} ticks)",
+        )
+
+    def _first_unsafe_tick(self, floor: float) -> int | None:
+        """The first tick at which a copy of the stream, run through the loaded chunk and
+        then to rest, passes below ``floor`` (``None`` if it never does)."""
+        cfg = self.config
+        probe = self._probe
+        s = self.stream_.state
+        probe.reset(s.q, s.dq, s.ddq)
+        H = self._waypoints.shape[0]
+        n_plan = int(round(H * cfg.control_dt / cfg.stream_dt))
+        n_total = n_plan + int(round(cfg.guard_rest_s / cfg.stream_dt))
+        distmax = floor + 0.3
+        slack, travel, tick = 0.0, 0.0, -1
+        for i in range(n_total):
+            k = min(int(i * cfg.stream_dt / cfg.control_dt + 1e-9), H - 1)
+            if k != tick:
+                probe.set_target(self._waypoints[k], self._waypoint_velocity[k])
+                tick = k
+            st = probe.step()
+            travel += cfg.guard_reach * float(np.abs(st.dq).sum()) * cfg.stream_dt
+            at_rest = i >= n_plan and float(np.abs(st.dq).max()) < 1e-9
+            if travel >= slack or at_rest:
+                c = self.ik.clearance(st.q, distmax)
+                if c < floor:
+                    return tick
+                slack, travel = c - floor, 0.0
+            if at_rest:
+                break
+        return None
 
     def solve_pose(
         self, q: np.ndarray, targets: np.ndarray, max_ticks: int = 200

@@ -26,7 +26,7 @@ Guarantees (per degree of freedom, at every sample):
 
 The DoFs are phase-synchronised (time-synchronised where a phase profile is
 impossible) so the commanded path stays close to the IK's straight joint
-steps; a two-arm IK keeps a clearance buffer for what rounding remains.
+steps; the mapper checks the streamed path of a two-arm chunk against the arms' clearance.
 """
 
 from __future__ import annotations
