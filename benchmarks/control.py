@@ -5,9 +5,10 @@
 Writes ``benchmarks/results/control.json``. An IK tick is what
 ``IKActionMapper.map_chunk`` spends per action: target decoding, the
 ``ik_iterations`` QP solves (mink + daqp on the arms-only kinematic model),
-the clearance check for two arms and forward kinematics of the result,
-measured here as ``map_chunk`` time / chunk length over chunks that sweep
-the end effectors through the workspace. A stream update is one
+the clearance check for two arms, forward kinematics of the result and, for two
+arms, the clearance guard on the streamed path (reported on its own as
+``clearance_guard_us_median``), measured here as ``map_chunk`` time / chunk
+length over chunks that sweep the end effectors through the workspace. A stream update is one
 ``IKActionMapper.step()`` (one Ruckig update plus bookkeeping), the call made
 every 2 ms physics step. Single-threaded numpy/BLAS.
 """
@@ -53,14 +54,28 @@ def bench(name: str, ticks: int, seed: int = 0) -> dict:
     q = emb.home_configuration
     mapper.reset(q)
     tick_us: list[float] = []
+    guard_us: list[float] = []
     stream_us: list[float] = []
+    guard_s = [0.0]
+    guard = mapper._guard_stream
+
+    def timed_guard(q0):  # the clearance guard's share of map_chunk (two-arm embodiments)
+        t0 = time.perf_counter()
+        try:
+            return guard(q0)
+        finally:
+            guard_s[0] += time.perf_counter() - t0
+
+    mapper._guard_stream = timed_guard
     for i in range(ticks // H + 2):
         chunk = sweep_chunk(emb, mapper.ee_poses(q), rng)
+        guard_s[0] = 0.0
         t0 = time.perf_counter()
         mapper.map_chunk(q, chunk)
         dt = time.perf_counter() - t0
         if i >= 2:  # warm-up chunks excluded
             tick_us.append(dt / H * 1e6)
+            guard_us.append(guard_s[0] / H * 1e6)
         steps = int(round(H * mapper.config.control_dt / mapper.config.stream_dt))
         for _ in range(steps):
             t0 = time.perf_counter()
@@ -78,6 +93,7 @@ def bench(name: str, ticks: int, seed: int = 0) -> dict:
         "ik_iterations_per_tick": mapper.config.ik_iterations,
         "ik_us_median": round(float(np.median(t)), 1),
         "ik_us_p95": round(float(np.percentile(t, 95)), 1),
+        "clearance_guard_us_median": round(float(np.median(guard_us)), 1),
         "stream_us_median": round(float(np.median(s)), 2),
         "stream_us_p95": round(float(np.percentile(s, 95)), 2),
         "ik_ticks_measured": int(t.size * H),

@@ -155,6 +155,10 @@ class DifferentialIK:
         self.min_clearance = min_clearance
         """The hard minimum; the IK's own target is ``min_clearance + config.clearance_buffer``."""
         self._fromto = np.zeros(6)
+        self.joint_reach = self._joint_reach()
+        r"""Per joint, an upper bound :math:`r_j` (m) on how far a point of a collision-group geom
+        lies from the joint's axis, at any configuration: a point then moves at most
+        :math:`\sum_j r_j |\dot q_j|` (0 for joints that move no such geom)."""
 
     @property
     def tasks(self) -> list[mink.tasks.BaseTask]:
@@ -198,6 +202,49 @@ class DifferentialIK:
         out[:, :3, :3] = data.xmat[self._ee_ids].reshape(-1, 3, 3)
         out[:, :3, 3] = data.xpos[self._ee_ids]
         return out
+
+    def _joint_reach(self) -> np.ndarray:
+        r"""Chain bound on the lever arm of each joint over the collision geoms.
+
+        Along the body chain from joint :math:`j` to geom :math:`g`, consecutive joint anchors
+        are rigidly linked, so
+        :math:`|x_g - a_j| \le \sum_i |a_{i+1} - a_i| + |x_g - a_{last}| + \rho_g`
+        (:math:`\rho_g` the geom's bounding radius) holds at every configuration; slide joints
+        count 1 m per m. Evaluated once at the model's reference configuration.
+        """
+        model = self.model
+        reach = np.zeros(model.nv)
+        if self.collision_limit is None:
+            return reach
+        data = mujoco.MjData(model)
+        mujoco.mj_kinematics(model, data)
+        geoms = {g for pair in self.collision_limit.geom_id_pairs for g in pair}
+
+        def anchor(body: int) -> np.ndarray | None:
+            jnts = [j for j in range(model.njnt) if model.jnt_bodyid[j] == body]
+            return data.xanchor[jnts[0]].copy() if jnts else None
+
+        for j in range(model.njnt):
+            if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE:
+                reach[model.jnt_dofadr[j]] = 1.0
+                continue
+            top = model.jnt_bodyid[j]
+            for g in geoms:
+                chain, b = [], model.geom_bodyid[g]
+                while b not in (top, 0):
+                    chain.append(b)
+                    b = model.body_parentid[b]
+                if b != top:
+                    continue  # g does not move with joint j
+                length, point = 0.0, data.xanchor[j].copy()
+                for body in reversed(chain):
+                    a = anchor(body)
+                    if a is not None:
+                        length += float(np.linalg.norm(a - point))
+                        point = a
+                length += float(np.linalg.norm(data.geom_xpos[g] - point)) + float(model.geom_rbound[g])
+                reach[model.jnt_dofadr[j]] = max(reach[model.jnt_dofadr[j]], length)
+        return reach
 
     def clearance(self, q: np.ndarray, distmax: float = 1.0) -> float:
         """Smallest distance (m) between the collision groups at ``q``; ``inf`` without groups.

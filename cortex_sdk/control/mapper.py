@@ -92,9 +92,6 @@ class MapperConfig(Config):
     """If the stream's command is this far (rad) from the measured q, the stream restarts at q."""
     stream_clearance_margin: float = 0.005
     """The clearance guard keeps every streamed command this far (m) above the minimum clearance."""
-    guard_reach: float = 1.5
-    """Upper bound (m) on the distance from any joint axis to any point of an arm; sets how
-    far apart the guard may space its distance checks (see :meth:`IKActionMapper._guard_stream`)."""
     guard_rest_s: float = 0.5
     """The guard follows the stream this long (s) past the chunk while it comes to rest."""
     ik: IKConfig = dataclasses.field(default_factory=IKConfig)
@@ -110,7 +107,7 @@ class MapperConfig(Config):
         require(self.position_tolerance > 0 and self.orientation_tolerance_deg > 0, "mapper tolerances must be > 0")
         require(self.resync_tolerance > 0, "mapper.resync_tolerance must be > 0")
         require(self.stream_clearance_margin >= 0, "mapper.stream_clearance_margin must be >= 0")
-        require(self.guard_reach > 0 and self.guard_rest_s > 0, "mapper.guard_reach and guard_rest_s must be > 0")
+        require(self.guard_rest_s > 0, "mapper.guard_rest_s must be > 0")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -443,9 +440,9 @@ class IKActionMapper:
         keep :math:`d_{min} + b` can still pass closer. The guard runs a copy of the
         stream through the loaded chunk and on until it rests (the robot's motion if no
         further chunk arrives) and measures the clearance :math:`c` along it. A point of
-        an arm moves at most :math:`R \lVert\dot q\rVert_1` (``guard_reach`` :math:`R`),
+        an arm moves at most :math:`\sum_j r_j |\dot q_j|` (:attr:`DifferentialIK.joint_reach`),
         so after a check the next one is due only once
-        :math:`R \int \lVert\dot q\rVert_1 dt` reaches :math:`c - d_{floor}`: no
+        :math:`\int \sum_j r_j |\dot q_j| dt` reaches :math:`c - d_{floor}`: no
         sample in between can pass below :math:`d_{floor} = d_{min} +` ``stream_clearance_margin``.
         If the stream would cross the floor during tick :math:`k`, the chunk is cut so
         that it comes to rest at waypoint :math:`k - 1` (at the stream's current
@@ -477,31 +474,46 @@ class IKActionMapper:
 
     def _first_unsafe_tick(self, floor: float) -> int | None:
         """The first tick at which a copy of the stream, run through the loaded chunk and
-        then to rest, passes below ``floor`` (``None`` if it never does)."""
+        then to rest, passes below ``floor`` (``None`` if it never does).
+
+        Per tick, Ruckig's motion towards that tick's waypoint is computed once
+        (:meth:`JointStream.plan`) and sampled every 5 ms for the travel bound; the (costly)
+        distance query runs only when the bound says the arms may have closed the slack.
+        """
         cfg = self.config
         probe = self._probe
         s = self.stream_.state
         probe.reset(s.q, s.dq, s.ddq)
         H = self._waypoints.shape[0]
-        n_plan = int(round(H * cfg.control_dt / cfg.stream_dt))
-        n_total = n_plan + int(round(cfg.guard_rest_s / cfg.stream_dt))
-        distmax = floor + 0.3
-        slack, travel, tick = 0.0, 0.0, -1
-        for i in range(n_total):
-            k = min(int(i * cfg.stream_dt / cfg.control_dt + 1e-9), H - 1)
-            if k != tick:
-                probe.set_target(self._waypoints[k], self._waypoint_velocity[k])
-                tick = k
-            st = probe.step()
-            travel += cfg.guard_reach * float(np.abs(st.dq).sum()) * cfg.stream_dt
-            at_rest = i >= n_plan and float(np.abs(st.dq).max()) < 1e-9
-            if travel >= slack or at_rest:
-                c = self.ik.clearance(st.q, distmax)
-                if c < floor:
-                    return tick
-                slack, travel = c - floor, 0.0
-            if at_rest:
-                break
+        distmax = floor + 1.0
+        reach = self.ik.joint_reach
+        retarget = lambda k: int(np.ceil(k * cfg.control_dt / cfg.stream_dt - 1e-9))  # noqa: E731
+        slack, travel = 0.0, 0.0
+        for k in range(H):
+            probe.set_target(self._waypoints[k], self._waypoint_velocity[k])
+            last = k == H - 1
+            traj = probe.plan()
+            if traj is None:  # resting on its target (or refused: the live stream then holds)
+                if self.ik.clearance(probe.state.q, distmax) < floor:
+                    return k
+                slack, travel = self.ik.clearance(probe.state.q, distmax) - floor, 0.0
+                continue
+            # step() retargets on the stream_dt grid: tick k starts at sample ceil(k control_dt / stream_dt).
+            tick_span = (retarget(k + 1) - retarget(k)) * cfg.stream_dt
+            span = traj.duration if last else min(tick_span, traj.duration)
+            if last:
+                span = min(span, cfg.control_dt + cfg.guard_rest_s)
+            n = max(int(np.ceil(span / 0.005)), 1)  # |dq| is smooth (acceleration-limited): 5 ms samples
+            for t in np.linspace(span / n, span, n):
+                q, dq, _ = traj.at_time(float(t))
+                travel += float(reach @ np.abs(dq)) * (span / n)
+                if travel >= slack or (last and t == span):
+                    c = self.ik.clearance(np.asarray(q), distmax)
+                    if c < floor:
+                        return k
+                    slack, travel = c - floor, 0.0
+            if not last:
+                probe.advance_along(traj, float(span))
         return None
 
     def solve_pose(

@@ -94,6 +94,16 @@ class JointStream:
         self._state = StreamState(q.copy(), dq.copy(), ddq.copy())
         self.set_target(q)
 
+    def advance_along(self, traj: "ruckig.Trajectory", t: float) -> None:
+        """Move the commanded state to ``traj.at_time(t)`` of a :meth:`plan`, keeping the target
+        (how a preview follows its own plan without stepping every ``dt``)."""
+        q, dq, ddq = (np.asarray(x, dtype=float) for x in traj.at_time(t))
+        self._inp.current_position = q.tolist()
+        self._inp.current_velocity = dq.tolist()
+        self._inp.current_acceleration = ddq.tolist()
+        self._state = StreamState(q, dq, ddq)
+        self._at_rest_on_target = False
+
     @property
     def state(self) -> StreamState:
         return self._state
@@ -156,6 +166,29 @@ class JointStream:
             return attempt()
         finally:
             self._inp.synchronization = ruckig.Synchronization.Phase
+
+    def plan(self) -> "ruckig.Trajectory | None":
+        """Ruckig's whole motion from the current state to the current target, without moving.
+
+        ``traj.at_time(t)`` gives ``(q, dq, ddq)`` at ``t`` seconds from now, as :meth:`step`
+        would reach them (up to the ``dt`` grid), and ``traj.duration`` when it arrives;
+        ``None`` when the stream already rests on its target or Ruckig refuses the problem.
+        Checks of the commanded path (the mapper's clearance guard) sample it instead of stepping.
+        """
+        if self._at_rest_on_target:
+            return None
+        traj = ruckig.Trajectory(self.size)
+        for sync in (ruckig.Synchronization.Phase, ruckig.Synchronization.No):
+            self._inp.synchronization = sync
+            try:
+                result = self._otg.calculate(self._inp, traj)
+            except ruckig.RuckigError:
+                continue
+            finally:
+                self._inp.synchronization = ruckig.Synchronization.Phase
+            if result in (ruckig.Result.Working, ruckig.Result.Finished) and np.isfinite(traj.duration):
+                return traj
+        return None
 
     def step(self) -> StreamState:
         """Advance one period ``dt`` towards the target; returns the new commanded state."""
