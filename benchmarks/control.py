@@ -29,6 +29,7 @@ import numpy as np  # noqa: E402
 
 from cortex_sdk import registry  # noqa: E402
 from cortex_sdk.control.mapper import encode_action  # noqa: E402
+from cortex_sdk.control.rotations import identity_rot6d  # noqa: E402
 
 H = 12
 
@@ -101,9 +102,47 @@ def bench(name: str, ticks: int, seed: int = 0) -> dict:
     }
 
 
+def toward_each_other(emb, rng: np.random.Generator) -> np.ndarray:
+    """A chunk driving both arms hard at the middle and at each other, at random heights."""
+    chunk = np.zeros((H, 20))
+    chunk[:, 3:9] = chunk[:, 13:19] = identity_rot6d()  # orientation held
+    for k in range(H):
+        s = (k + 1) / H
+        chunk[k, 0:3] = [rng.uniform(-0.1, 0.3) * s, -rng.uniform(0.2, 0.6) * s, rng.uniform(-0.3, 0.1) * s]
+        chunk[k, 10:13] = [rng.uniform(-0.1, 0.3) * s, rng.uniform(0.2, 0.6) * s, rng.uniform(-0.3, 0.1) * s]
+    return chunk
+
+
+def stream_clearance(name: str, seeds: int, chunks: int = 4) -> dict:
+    """Closest approach of the two arms over every streamed command of seeded chunk
+    sequences that drive the arms at each other (the clearance guard's worst case)."""
+    emb = registry.load_embodiment(name)
+    worst, worst_seed = np.inf, None
+    for seed in range(seeds):
+        mapper = emb.action_mapper()
+        rng = np.random.default_rng(seed)
+        q = emb.home_configuration
+        mapper.reset(q)
+        for _ in range(chunks):
+            mapper.map_chunk(q, toward_each_other(emb, rng))
+            stream = mapper.stream()
+            c = min(mapper.ik.clearance(x, distmax=0.2) for x in stream.q)
+            if c < worst:
+                worst, worst_seed = c, seed
+            q = stream.q[-1]
+    return {
+        "min_arm_clearance_m": emb.limits.min_arm_clearance,
+        "stream_clearance_min_m": round(float(worst), 5),
+        "worst_seed": worst_seed,
+        "sequences": seeds,
+        "chunks_per_sequence": chunks,
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ticks", type=int, default=600, help="IK ticks per embodiment")
+    parser.add_argument("--clearance-seeds", type=int, default=100, help="chunk sequences for the dual_ur clearance check")
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "control.json"))
     args = parser.parse_args()
     load = round(os.getloadavg()[0], 2)  # the machine is shared; a busy one inflates every number
@@ -115,6 +154,7 @@ def main() -> None:
         "control_dt_s": 1 / 30,
         "stream_dt_s": 0.002,
         "embodiments": results,
+        "dual_ur_stream_clearance": stream_clearance("dual_ur", args.clearance_seeds),
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=2) + "\n")
