@@ -28,7 +28,9 @@ thread, while the robot keeps executing; control never waits on the model.
   the end of tick ``obs_tick + i``), so a chunk loaded at ``start_tick``
   executes from row ``d = start_tick - obs_tick``; its targets are made
   absolute at the observation's end-effector poses and relative again at the
-  poses at ``start_tick`` (:mod:`cortex_sdk.control.actions`). A chunk with
+  poses at ``start_tick`` (:mod:`cortex_sdk.control.actions`), and the backend
+  gets the whole chunk with ``skip = d`` (its IK continues the running plan,
+  or follows the skipped rows from rest: :meth:`SimBackend.command`). A chunk with
   ``d >= H`` is stale: the robot holds and replans.
 * **Invalid chunk**: wrong shape, NaN/inf, a degenerate rotation, or a
   translation beyond the mapper's ``max_translation``: it is not executed;
@@ -250,9 +252,9 @@ class Deployment:
             self._hold(kind, problem)
             return
         self.errors_in_row = 0
-        chunk = np.asarray(result.chunk, dtype=float)[offset:]
+        chunk = np.asarray(result.chunk, dtype=float)
         absolute = to_absolute(chunk, p.ee_poses)
-        traj = self.backend.command(to_relative(absolute, self.backend.ee_poses()))
+        traj = self.backend.command(to_relative(absolute, self.backend.ee_poses()), skip=offset)
         self.chunk_end = self.tick + traj.horizon
         record.update(outcome="loaded", start_tick=self.tick, offset=offset,
                       e2e_ms=round(offset * self.dt * 1e3, 3), safety=sorted(traj.kinds()))
