@@ -96,6 +96,9 @@ class DifferentialIK:
         collision_groups: pairs of geom groups (ids or names) that must keep ``min_clearance``.
         min_clearance: metres between the groups of each pair (the IK keeps
             ``min_clearance + config.clearance_buffer``).
+        body_groups: pairs of geom groups (an arm, the robot's own body) kept ``body_clearance``
+            apart by a velocity damper only (no hard check): a humanoid's arm and torso.
+        body_clearance: metres between the groups of each body pair.
     """
 
     def __init__(
@@ -107,6 +110,8 @@ class DifferentialIK:
         workspace: WorkspaceBox | None = None,
         collision_groups: Sequence[tuple[Sequence[int | str], Sequence[int | str]]] = (),
         min_clearance: float | None = None,
+        body_groups: Sequence[tuple[Sequence[int | str], Sequence[int | str]]] = (),
+        body_clearance: float | None = None,
         config: IKConfig | None = None,
     ) -> None:
         self.config = cfg = config or IKConfig()
@@ -152,6 +157,19 @@ class DifferentialIK:
                 collision_detection_distance=min_clearance + cfg.clearance_buffer + cfg.collision_detection_margin,
             )
             self.limits.append(self.collision_limit)
+        self.body_limit: mink.CollisionAvoidanceLimit | None = None
+        if body_groups:
+            if body_clearance is None:
+                raise EmbodimentError("body collision groups need a body_clearance")
+            # A velocity damper only (no guard): it keeps an arm off the robot's own body.
+            self.body_limit = mink.CollisionAvoidanceLimit(
+                model,
+                geom_pairs=[(list(a), list(b)) for a, b in body_groups],
+                gain=cfg.collision_gain,
+                minimum_distance_from_collisions=body_clearance,
+                collision_detection_distance=body_clearance + cfg.collision_detection_margin,
+            )
+            self.limits.append(self.body_limit)
         self.min_clearance = min_clearance
         """The hard minimum; the IK's own target is ``min_clearance + config.clearance_buffer``."""
         self._fromto = np.zeros(6)

@@ -96,6 +96,9 @@ class ArmConfig(Config):
     """Gripper mount relative to the flange; the mount's +z is the approach direction."""
     collision_links: tuple[str, ...] = ()
     """Links whose collision geometry keeps ``min_arm_clearance`` from the other arm (the gripper always counts)."""
+    body_clearance_links: tuple[str, ...] = ()
+    """Links of this arm that the IK keeps ``body_clearance`` from the embodiment's ``body_links``
+    (e.g. a humanoid's upper arm and the torso; the gripper counts when any are given)."""
 
     def __post_init__(self) -> None:
         check_name(self.name, "arm")
@@ -129,6 +132,10 @@ class URDFEmbodimentConfig(Config):
     home: dict[str, float] = dataclasses.field(default_factory=dict)
     """Home joint positions by assembled joint name; joints not named start at 0."""
     min_arm_clearance: float | None = None
+    body_links: tuple[str, ...] = ()
+    """Assembled names of links outside the arms (a torso) that the arms' ``body_clearance_links`` avoid."""
+    body_clearance: float = 0.015
+    """Metres the IK keeps between ``body_links`` and each arm's ``body_clearance_links``."""
     max_velocity: float | None = None
     """Cap (rad/s) on every URDF velocity limit."""
     velocity: dict[str, float] = dataclasses.field(default_factory=dict)
@@ -160,6 +167,11 @@ class URDFEmbodimentConfig(Config):
                 self.min_arm_clearance is not None and self.min_arm_clearance > 0,
                 "a two-arm embodiment needs min_arm_clearance > 0 (m)",
             )
+        require(self.body_clearance > 0, "body_clearance must be > 0 (m)")
+        require(
+            not self.body_links or any(a.body_clearance_links for a in self.arms),
+            "body_links need at least one arm with body_clearance_links",
+        )
         require(self.acceleration > 0 and self.jerk > 0, "acceleration and jerk limits must be > 0")
         require(self.max_velocity is None or self.max_velocity > 0, "max_velocity must be > 0")
 
@@ -330,6 +342,30 @@ class URDFEmbodiment(Embodiment):
             groups.append(ids)
         return [(groups[0], groups[1])]
 
+    def body_collision_groups(self) -> list[tuple[list[int], list[int]]]:
+        """Geom-id groups of the kinematic model that keep ``body_clearance``: each arm's
+        ``body_clearance_links`` (and gripper) against the ``body_links``."""
+        cfg = self.config
+        if not cfg.body_links:
+            return []
+        model = self._kinematic_model
+        names = {model.body(i).name for i in range(model.nbody)}
+        missing = [n for n in cfg.body_links if n not in names]
+        if missing:
+            raise EmbodimentError(f"body_links {missing} are not links of the assembled robot; known: {sorted(names)}")
+        body = [g for g in range(model.ngeom) if model.body(model.geom_bodyid[g]).name in cfg.body_links]
+        groups = []
+        for arm in cfg.arms:
+            if not arm.body_clearance_links:
+                continue
+            links = {self._prefix(arm) + link for link in arm.body_clearance_links}
+            ids = [
+                g for g in range(model.ngeom)
+                if model.body(model.geom_bodyid[g]).name in links or model.geom(g).name == f"{arm.name}_gripper_proxy"
+            ]
+            groups.append((ids, body))
+        return groups
+
     def mujoco_spec(self) -> mujoco.MjSpec:
         """Fresh MjSpec: robot + grippers, position servos with gravity compensation, cameras, sensors.
 
@@ -371,6 +407,8 @@ class URDFEmbodiment(Embodiment):
             workspace=lim.workspace,
             collision_groups=self.collision_groups(),
             min_clearance=lim.min_arm_clearance,
+            body_groups=self.body_collision_groups(),
+            body_clearance=self.config.body_clearance,
             config=mapper_config.ik,
         )
         return IKActionMapper(ik, [a.name for a in self.arms], lim.joints, lim.workspace, mapper_config)

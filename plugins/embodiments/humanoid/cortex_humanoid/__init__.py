@@ -8,6 +8,7 @@
   is mounted on each wrist (one command per arm, like the UR embodiments), tilted
   45 degrees down from the forearm so top-down grasps sit mid-range of the wrist.
   (The ``with_hand`` URDF's 7-DoF Dex3 hands are not used.)
+* The IK keeps each arm (upper arm to gripper) 1.5 cm off the torso.
 * Velocities: the URDF lists motor no-load speeds (20-37 rad/s); the arm is
   limited to 3 rad/s for tabletop work.
 """
@@ -51,6 +52,9 @@ class Humanoid(URDFEmbodiment):
                 name=side, base_link="torso_link", flange_link=f"{side}_wrist_yaw_link", joints=arm_joints(side),
                 mount_xyz=(0.05, 0.0, 0.0), mount_rpy=(0.0, 2.37, 0.0),
                 collision_links=tuple(f"{side}_{l}_link" for l in ("elbow", "wrist_roll", "wrist_pitch", "wrist_yaw")),
+                body_clearance_links=tuple(
+                    f"{side}_{l}_link" for l in ("shoulder_yaw", "elbow", "wrist_roll", "wrist_pitch", "wrist_yaw")
+                ),
             )
             for side in ("left", "right")
         )
@@ -66,6 +70,9 @@ class Humanoid(URDFEmbodiment):
             workspace_lower=(0.05, -0.35, 0.015),
             workspace_upper=(0.30, 0.35, 0.25),
             min_arm_clearance=0.04,
+            # The upper arm hangs 3 cm beside the torso at home; without this it pressed the torso.
+            body_links=("torso_link",),
+            body_clearance=0.015,
             max_velocity=3.0,
         )
 

@@ -42,3 +42,30 @@ def test_reaching_forward_uses_the_waist():
     assert abs(q[2] - q0[2]) > 0.02  # waist pitch took part
     traj = mapper.map_chunk(q0, np.stack([encode_action(start, goal, [1.0, 1.0])] * 12))
     assert np.all(np.isfinite(traj.waypoints)) and traj.gripper[-1].tolist() == [1.0, 1.0]
+
+
+def _torso_gap(emb, q):
+    """Closest distance (m) between the left arm's body-clearance geoms and the torso at q."""
+    model = emb.kinematic_model()
+    data = mujoco.MjData(model)
+    data.qpos[:] = q
+    mujoco.mj_kinematics(model, data)
+    (arm, body), _ = emb.body_collision_groups()
+    fromto = np.zeros(6)
+    return min(mujoco.mj_geomDistance(model, data, a, b, 0.5, fromto) for a in arm for b in body)
+
+
+def test_ik_keeps_the_arm_off_the_torso():
+    import dataclasses
+
+    goals = [(0.05, -0.05, 0.02), (0.05, 0.0, 0.2), (0.1, -0.2, 0.05)]  # left hand across or in front of the body
+    for body_links, check in ((("torso_link",), lambda gap: gap >= 0.01), ((), lambda gap: gap < 0.0)):
+        emb = Humanoid(dataclasses.replace(Humanoid.default_config(), body_links=body_links))
+        mapper = emb.action_mapper()
+        q0 = emb.home_configuration
+        for xyz in goals:
+            goal = emb.ee_poses(q0)
+            goal[0, :3, 3] = xyz
+            q, _ = mapper.solve_pose(q0, goal)
+            gap = _torso_gap(Humanoid(), q)
+            assert check(gap), (body_links, xyz, gap)  # without the limit the upper arm enters the torso
