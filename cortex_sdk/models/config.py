@@ -96,6 +96,14 @@ class ModelConfig(Config):
     action_flow_t_min: float = 0.001
     action_steps: int = 10
     """Default Euler steps for action sampling."""
+    action_parameterization: str = "data"
+    """What the action head's network outputs. ``"data"``: an estimate ``x_hat`` of the clean chunk,
+    trained with ``||x_hat - x||^2``; the flow velocity is ``(x_hat - x_t) / max(1 - t, action_min_gap)``.
+    ``"velocity"``: the velocity itself (checkpoints written before this field). A velocity network must
+    carry the noise ``x_t`` (H_act x ACTION_DIM values) through its ``policy_dim``-wide trunk to output
+    ``x - eps``; at the tiny preset (64 wide, 240 values) it cannot, and its samples ignore the observation."""
+    action_min_gap: float = 0.05
+    """Floor on ``1 - t`` when a data estimate is turned into a velocity (``action_parameterization = "data"``)."""
     reactive: bool = False
     """Reactive ablation: no world model, no PRO; the policy sees s_t and z_t only."""
 
@@ -127,7 +135,17 @@ class ModelConfig(Config):
         require(self.pro_dim % self.pro_heads == 0, f"model.pro_dim = {self.pro_dim} must be divisible by model.pro_heads = {self.pro_heads}")
         for field in ("wm_flow_alpha", "wm_flow_beta", "action_flow_alpha", "action_flow_beta"):
             require(getattr(self, field) > 0, f"model.{field} = {getattr(self, field)} must be > 0")
+        require(self.action_parameterization in ("data", "velocity"),
+                f"model.action_parameterization = {self.action_parameterization!r} must be 'data' or 'velocity'")
+        require(0.0 < self.action_min_gap < 1.0, f"model.action_min_gap = {self.action_min_gap} must lie in (0, 1)")
         require(0.0 <= self.action_flow_t_min < 1.0, f"model.action_flow_t_min = {self.action_flow_t_min} must lie in [0, 1)")
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "ModelConfig":
+        """As :meth:`Config.from_dict`; a record without ``action_parameterization`` predates it: ``"velocity"``."""
+        if isinstance(data, dict) and "action_parameterization" not in data:
+            data = {**data, "action_parameterization": "velocity"}
+        return super().from_dict(data)
 
     @property
     def embodiment_names(self) -> tuple[str, ...]:

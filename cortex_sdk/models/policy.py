@@ -17,6 +17,13 @@ Flow matching over the chunk ``x`` ``(H_act, C)``, ``C = ACTION_DIM``::
     x_nu = nu x + (1 - nu) eps,  u = x - eps
     L_FM = || m * (v(x_nu, nu, c_t, e) - u) ||^2 / |m|       (m: the embodiment's action mask)
 
+With ``ModelConfig.action_parameterization = "data"`` (the default) the network
+outputs an estimate ``x_hat`` of the clean chunk instead, trained with
+``|| m * (x_hat - x) ||^2 / |m|``, and sampling integrates
+``v = (x_hat - x_nu) / max(1 - nu, gap)`` (the same straight-line flow,
+``u = (x - x_nu) / (1 - nu)``): a velocity network would have to carry the
+noise through its narrow trunk to output ``x - eps``.
+
 Velocity network: a shared residual normed-MLP trunk over
 ``[W_x vec(x_nu) + W_t emb(nu) + W_c c_t]``, then the embodiment's adapter, a
 small per-embodiment residual MLP over the concatenated ``[trunk features;
@@ -174,8 +181,18 @@ class FlowPolicy(nn.Module):
         if flow_time is None:
             flow_time = self.flow_time.sample(b, generator=generator, device=x.device)
         x_nu = flow.interpolate(x, noise, flow_time)
-        v = self.velocity(x_nu, flow_time, cond, ids, mask)
-        return flow.velocity_loss(v, flow.target_velocity(x, noise), mask)
+        out = self.velocity(x_nu, flow_time, cond, ids, mask)
+        if self.config.action_parameterization == "data":
+            return flow.velocity_loss(out, x * mask, mask)  # ||x_hat - x||^2
+        return flow.velocity_loss(out, flow.target_velocity(x, noise), mask)
+
+    def flow_velocity(self, x: Tensor, t: Tensor, cond: Tensor, ids: Tensor, mask: Tensor) -> Tensor:
+        """``v(x_t, t)`` for integration: the network's velocity, or ``(x_hat - x_t) / max(1 - t, gap)``."""
+        out = self.velocity(x, t, cond, ids, mask)
+        if self.config.action_parameterization != "data":
+            return out
+        gap = (1.0 - t.to(x.dtype)).clamp_min(self.config.action_min_gap).reshape(-1, *([1] * (x.dim() - 1)))
+        return (out - x) * mask / gap
 
     def sample(self, z_t: Tensor, s_t: Tensor, embodiment: str | Sequence[str], *, goal: Tensor | None = None,
                indicator: Tensor | float | None = None, steps: int | None = None, noise: Tensor | None = None,
@@ -192,7 +209,7 @@ class FlowPolicy(nn.Module):
         elif tuple(noise.shape) != shape:
             raise ModelError(f"action noise has shape {tuple(noise.shape)}; expected {shape}")
         steps = self.config.action_steps if steps is None else steps
-        return flow.euler(lambda x, t: self.velocity(x, t, cond, ids, mask), noise.to(z_t.dtype) * mask, steps)
+        return flow.euler(lambda x, t: self.flow_velocity(x, t, cond, ids, mask), noise.to(z_t.dtype) * mask, steps)
 
     def copy_adapter(self, source: str, target: str) -> None:
         """Initialise ``target``'s adapter from ``source``'s (onboarding a new robot from a trained one)."""

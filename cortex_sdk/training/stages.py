@@ -389,7 +389,9 @@ def finetune(data: str | Path, task: str, out: str | Path, *, encoder: str | Pat
             raise CheckpointMismatchError(f"encoder checkpoint {enc.path} differs in embodiments: it has adapters for "
                                           f"{sorted(enc_cfg.embodiments)}, this run asks for {embodiment!r}; "
                                           "pretrain an encoder whose model.embodiments include it")
-        cfg = dataclasses.replace(enc_cfg, reactive=objective.reactive)
+        # A new action head: the current parameterization, whatever the encoder checkpoint's record says.
+        cfg = dataclasses.replace(enc_cfg, reactive=objective.reactive,
+                                  action_parameterization=ModelConfig.action_parameterization)
         task_plugin = registry.load_task(task)
         td = TrainingData(data, cfg, train.val_fraction, train.seed, embodiment=embodiment)
         _check_widths(td, cfg)
