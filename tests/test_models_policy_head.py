@@ -65,3 +65,18 @@ def test_records_without_the_field_keep_the_velocity_head():
     assert ModelConfig.from_dict(record).action_parameterization == "velocity"
     assert ModelConfig.from_dict(preset("tiny").to_dict()).action_parameterization == "data"
     assert preset("tiny").action_parameterization == "data"
+
+
+def test_a_discrete_gripper_command_snaps_to_the_levels_of_the_data():
+    from cortex_sdk.training.data import ActionNormalizer
+
+    norm = ActionNormalizer(torch.zeros(ACTION_DIM), torch.ones(ACTION_DIM), {9: [0.2353, 1.0]})
+    chunk = torch.zeros(4, ACTION_DIM)
+    chunk[:, 9] = torch.tensor([0.05, 0.6, 0.62, 1.1])
+    chunk[:, 0] = 0.3
+    out = norm.snap_gripper(chunk)
+    assert out[:, 9].tolist() == [0.2353, 0.2353, 1.0, 1.0] or torch.allclose(out[:, 9], torch.tensor([0.2353, 0.2353, 1.0, 1.0]))
+    assert torch.equal(out[:, :9], chunk[:, :9]) and torch.equal(out[:, 10:], chunk[:, 10:])
+    again = ActionNormalizer.from_dict(norm.to_dict())
+    assert again.gripper_levels == {9: [0.2353, 1.0]}
+    assert ActionNormalizer.from_dict({"shift": [0.0] * ACTION_DIM, "scale": [1.0] * ACTION_DIM}).gripper_levels == {}

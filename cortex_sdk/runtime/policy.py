@@ -14,7 +14,9 @@ dataset statistics (``x_n = (x - shift) / scale``, exactly as training read
 them), resizes images to the model's side by area averaging (the training
 loader's :func:`~cortex_sdk.training.data.observation_batch`), runs one
 :meth:`~cortex_sdk.planning.Planner.decide` and un-normalises the sampled
-chunk, ``a = a_n * scale_a + shift_a``: a chunk of RELATIVE canonical actions
+chunk, ``a = a_n * scale_a + shift_a`` (a gripper that the demonstrations only
+opened and closed, at a few levels, gets the nearest of those levels:
+:meth:`~cortex_sdk.training.data.ActionNormalizer.snap_gripper`): a chunk of RELATIVE canonical actions
 ``(H_act, ACTION_DIM)`` anchored at the end-effector poses of the packet's
 observation (:mod:`cortex_sdk.control.actions`).
 
@@ -183,7 +185,7 @@ class LocalPolicy:
         """Packet -> :class:`PlanResult` (module docstring)."""
         start = time.perf_counter()
         decision = self.planner.decide(self.batch(packet), generator=self.generator)
-        chunk = self.actions.unnormalize(decision.chunk[0]).double().cpu().numpy()
+        chunk = self.actions.snap_gripper(self.actions.unnormalize(decision.chunk[0])).double().cpu().numpy()
         timings = dict(decision.timings_ms)
         timings["inference"] = (time.perf_counter() - start) * 1e3
         candidates = scores = chosen = adv = ind = None

@@ -43,6 +43,10 @@ from cortex_sdk.models.config import ModelConfig
 from cortex_sdk.models.encoder import ObservationBatch
 
 
+MAX_GRIPPER_LEVELS = 4
+"""A gripper action with at most this many distinct values in the training data is discrete."""
+
+
 def dataset_fingerprint(reader: DatasetReader) -> str:
     """A short hash of the dataset's identity: its episodes (uids or offsets), frame count and features."""
     payload = {
@@ -65,6 +69,11 @@ class ActionNormalizer:
     """(ACTION_DIM,)"""
     scale: torch.Tensor
     """(ACTION_DIM,)"""
+    gripper_levels: dict[int, list[float]] = dataclasses.field(default_factory=dict)
+    """Action index -> the gripper commands the training data used, where it used at most
+    :data:`MAX_GRIPPER_LEVELS` (a scripted open/close gripper). :meth:`snap_gripper` maps a
+    sampled command to the nearest of them: a command between "open" and "closed" half-closes
+    the gripper, a state the demonstrations never show, from which a policy drifts further."""
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.shift.to(x)) / self.scale.to(x)
@@ -72,13 +81,24 @@ class ActionNormalizer:
     def unnormalize(self, x: torch.Tensor) -> torch.Tensor:
         return x * self.scale.to(x) + self.shift.to(x)
 
+    def snap_gripper(self, chunk: torch.Tensor) -> torch.Tensor:
+        """Un-normalised chunk ``(..., ACTION_DIM)`` with each discrete gripper command set to its nearest level."""
+        out = chunk.clone()
+        for dim, levels in self.gripper_levels.items():
+            lv = torch.tensor(levels, dtype=chunk.dtype, device=chunk.device)
+            out[..., dim] = lv[(chunk[..., dim, None] - lv).abs().argmin(-1)]
+        return out
+
     def to_dict(self) -> dict[str, Any]:
         return {"space": "relative canonical (cortex_sdk.control.actions)", "normalization": "mean_std",
-                "shift": self.shift.tolist(), "scale": self.scale.tolist()}
+                "shift": self.shift.tolist(), "scale": self.scale.tolist(),
+                "gripper_levels": {str(k): v for k, v in self.gripper_levels.items()}}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "ActionNormalizer":
-        return cls(torch.tensor(data["shift"], dtype=torch.float32), torch.tensor(data["scale"], dtype=torch.float32))
+        levels = {int(k): [float(x) for x in v] for k, v in (data.get("gripper_levels") or {}).items()}
+        return cls(torch.tensor(data["shift"], dtype=torch.float32), torch.tensor(data["scale"], dtype=torch.float32),
+                   levels)
 
 
 class TrainingData:
@@ -188,7 +208,14 @@ class TrainingData:
         scale = flat.std(0).clamp_min(min_scale)
         absent = flat.abs().amax(0) == 0  # padded arm slots stay exactly zero
         shift[absent], scale[absent] = 0.0, 1.0
-        return ActionNormalizer(shift.float(), scale.float())
+        levels: dict[int, list[float]] = {}
+        for dim in range(ARM_ACTION_DIM - 1, ACTION_DIM, ARM_ACTION_DIM):  # the gripper entries
+            if bool(absent[dim]):
+                continue
+            values = torch.unique(flat[:, dim].round(decimals=4))
+            if len(values) <= MAX_GRIPPER_LEVELS:
+                levels[dim] = [float(v) for v in values]
+        return ActionNormalizer(shift.float(), scale.float(), levels)
 
 
 def observation_batch(batch: dict[str, Any], config: ModelConfig, prefix: str = "") -> ObservationBatch:
