@@ -170,6 +170,7 @@ def pick_place_moves(
     pregrasp: float = 0.0,
     park: list[np.ndarray | None] | None = None,
     grip: float = 1.0,
+    release: float | None = None,
 ) -> Generator[Move, Observation, None]:
     """Moves for one arm to pick at ``grasp_position`` (TCP point) and release at ``place_position``.
 
@@ -177,7 +178,9 @@ def pick_place_moves(
     the approach and stay there. ``clearance_z`` is the travel height;
     ``pregrasp`` is the gripper command while approaching (a partly closed
     hand clears neighbours and bin walls: see :func:`pregrasp_command`);
-    ``grip`` is the command while holding (below 1 for a lighter squeeze).
+    ``grip`` is the command while holding (below 1 for a lighter squeeze);
+    ``release`` the command that lets go (default ``pregrasp``; a narrower
+    opening lets a task place items closer to walls and neighbours).
     Yields the eight stages: above item, descend, close, lift, above target,
     descend, open, retreat.
     """
@@ -216,8 +219,9 @@ def pick_place_moves(
     yield move(above_target, grip, speed=0.3, tol=0.015, label="transport")
     yield move(target, grip, speed=0.15, tol=0.01, label="lower")
     # Release to the approach opening, not wide open: open fingers near a bin wall would press on it.
-    yield move(target, pregrasp, speed=0.05, dwell=0.4, tol=0.03, label="release")
-    yield move(above_target, pregrasp, speed=0.3, tol=0.02, label="retreat")
+    let_go = pregrasp if release is None else release
+    yield move(target, let_go, speed=0.05, dwell=0.4, tol=0.03, label="release")
+    yield move(above_target, let_go, speed=0.3, tol=0.02, label="retreat")
 
 
 def park_positions(ee_positions: np.ndarray, active: int, workspace, push: float = 0.15, lift: float = 0.05

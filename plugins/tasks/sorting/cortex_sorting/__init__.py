@@ -15,6 +15,7 @@ the tote by the minimum fix).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 
 import numpy as np
@@ -23,7 +24,10 @@ from cortex_sdk.contract import Outcome, Subtask, Task, Thresholds
 from cortex_sdk.control.rotations import yaw_quat
 from cortex_sdk.sim.expert import (
     PICK_PLACE_FAILURES,
-    WaypointExpert,
+    Move,
+    ReplanningExpert,
+    top_down_rotation,
+    closing_direction,
     object_yaw,
     park_positions,
     pick_place_moves,
@@ -55,6 +59,23 @@ CATEGORIES = (
     Category("paper", True, "box", (0.026, 0.024, 0.02), 0.02, (0.82, 0.82, 0.78, 1)),
     Category("wrapper", True, "box", (0.032, 0.02, 0.012), 0.02, (0.95, 0.5, 0.15, 1)),
 )
+FINGER_HALF_WIDTH = 0.011
+"""Half width of a finger across the closing direction (m)."""
+HOUSING_HALF = (0.0625, 0.03)
+"""Gripper housing half extents along and across the closing direction (m)."""
+HOUSING_BOTTOM = 0.04
+"""Housing underside above the TCP (m)."""
+TIP_DEPTH = 0.02
+"""Finger tips below the TCP (m)."""
+WALL_THICKNESS = 0.01
+RELEASE_MARGIN = 0.01
+"""The fingers open to the item's width plus this to let go (m): a narrow release fits more items in a bin."""
+RELEASE_HEIGHT = 0.01
+"""Gap (m) between a released item and the floor (or pile) under it."""
+NUDGE_PRESS = 0.005
+"""How far (m) the closed fingers press into an object's top while rolling or dragging it."""
+MAX_NUDGES = 3
+"""Nudges per object before the expert tries its best grasp anyway."""
 MAX_OBJECTS = 15
 MIN_OBJECTS = 10
 TOTE_HALF = (0.2, 0.16)
@@ -183,8 +204,12 @@ class Sorting(Task):
     # ------------------------------------------------------------------ expert
 
     def _footprint(self, scene, slot: int) -> float:
+        """Radius of the circle around the object's footprint as it lies now."""
         c = self.category(slot)
-        return float(np.hypot(c.size[0], c.size[1])) if c.shape == "box" else c.size[0]
+        if c.shape == "box":
+            return float(np.hypot(c.size[0], c.size[1]))
+        R = scene.data.body(self.slots[slot]).xmat.reshape(3, 3)
+        return float(c.size[0] if abs(R[2, 2]) > 0.7 else max(c.size))
 
     def _support_z(self, scene, slot: int) -> float:
         """Floor height of the container the object is in (tote or a bin), else the table."""
@@ -196,8 +221,16 @@ class Sorting(Task):
 
     def _grasp(self, scene, slot: int) -> tuple[int, float, float, float]:
         """(slot, yaw, grasp width, finger clearance) of the best top-down grasp of an object."""
-        c = self.category(slot)
         p = self._pos(scene, slot)
+        near = self._neighbours(scene, slot, p)
+        grasp_z = grasp_height(p[2], self._support_z(scene, slot), self._tip(scene))
+        scored = [(yaw, w, self._clearance(p[:2], yaw, w, grasp_z, near)) for yaw, w in self._options(scene, slot)]
+        yaw, width, clearance = max(scored, key=lambda t: t[2])
+        return slot, yaw, width, clearance
+
+    def _options(self, scene, slot: int) -> list[tuple[float, float]]:
+        """(yaw, grasp width) of the top-down grasps an object offers as it lies."""
+        c = self.category(slot)
         R = scene.data.body(self.slots[slot]).xmat.reshape(3, 3)
         upright = abs(R[2, 2]) > 0.9
         if c.shape == "cylinder" and not upright:
@@ -208,37 +241,148 @@ class Sorting(Task):
         else:
             yaw = object_yaw(scene, self.slots[slot])
             options = [(yaw, 2 * c.size[1]), (yaw + np.pi / 2, 2 * c.size[0])]
+        return options
+
+    def _nudge(self, scene, slot: int, clearance: float):
+        """A push that frees an object no grasp reaches without touching a wall, or None.
+
+        A lying cylinder is rolled across its axis by the closed fingers pressing on its top and
+        dragging (the top moves twice as far as the centre), or pushed along its axis from behind
+        its end, low; other objects are dragged by their top. Each candidate is scored by the best
+        grasp clearance at the object's predicted new place; the pusher itself must clear the walls.
+        Returns (start, end, yaw) TCP points of the push.
+        """
+        c = self.category(slot)
+        p = self._pos(scene, slot)
+        R = scene.data.body(self.slots[slot]).xmat.reshape(3, 3)
+        tip = self._tip(scene)
+        support = self._support_z(scene, slot)
+        top = p[2] + self._height(scene, slot)
+        press_z = top - NUDGE_PRESS + tip
+        near = self._neighbours(scene, slot, p)
+        candidates = []  # (direction, start xy, TCP z, TCP travel, predicted object shift)
+        if c.shape == "cylinder" and abs(R[2, 2]) < 0.7:
+            axis = R[:2, 2] / max(np.linalg.norm(R[:2, 2]), 1e-9)
+            across = np.array([-axis[1], axis[0]])
+            for u in (across, -across):
+                candidates.append((u, p[:2] - 0.012 * u, press_z, 0.07, 0.035))
+            low = support + tip + 0.016
+            for u in (axis, -axis):
+                back = c.size[1] + 0.03
+                for shift in (0.05, 0.1, 0.15, 0.2):
+                    candidates.append((u, p[:2] - back * u, low, back - 0.016 + shift, shift))
+        else:
+            for ang in np.linspace(0, 2 * np.pi, 8, endpoint=False):
+                u = np.array([np.cos(ang), np.sin(ang)])
+                candidates.append((u, p[:2].copy(), press_z, 0.05, 0.035))
+        best = None
+        for u, start, z, travel, shift in candidates:
+            yaw = float(np.arctan2(u[1], u[0]))  # closing across the push: the wide side of the closed fingers leads
+            end = start + travel * u
+            pusher = min(self._wall_clearance(q, yaw, -0.025, z) for q in (start, end))
+            if pusher < 0.004:
+                continue
+            if z < top and len(near):  # a low push must not land on a neighbour
+                if np.min(np.linalg.norm(near[:, :2] - start, axis=1) - near[:, 2]) < 0.02:
+                    continue
+            q = p[:2] + shift * u
+            gz = grasp_height(p[2], support, tip)
+            score = max(self._clearance(q, gy, w, gz, near) for gy, w in self._options(scene, slot))
+            if best is None or score > best[0]:
+                best = (score, np.array([*start, z]), np.array([*end, z]), yaw)
+        if best is None or best[0] < clearance + 0.005:
+            return None
+        return best[1], best[2], best[3]
+
+    def _tip(self, scene) -> float:
+        gripper = scene.embodiment.arms[0].gripper
+        return gripper.tip_depth if gripper else 0.0
+
+    def _neighbours(self, scene, slot: int, p: np.ndarray) -> np.ndarray:
+        """(x, y, footprint radius) of the other objects within 25 cm of ``p``."""
         others = [s for s in scene.task_state["active"] if s != slot]
         obstacles = np.array([[*self._pos(scene, s)[:2], self._footprint(scene, s)] for s in others]).reshape(-1, 3)
-        near = obstacles[np.linalg.norm(obstacles[:, :2] - p[:2], axis=1) < 0.25]
-        walls = self.tote if self.tote.contains(p, margin=-0.02) else None
-        scored = [(yaw, w, finger_clearance(p[:2], yaw, w / 2 + FINGER_HALF_THICKNESS + 0.012, near, walls))
-                  for yaw, w in options]
-        yaw, width, clearance = max(scored, key=lambda t: t[2])
-        return slot, yaw, width, clearance
+        return obstacles[np.linalg.norm(obstacles[:, :2] - p[:2], axis=1) < 0.25]
 
-    def _place(self, scene, target_bin, item: ItemSpec, width: float, tip: float, rng) -> np.ndarray:
-        """TCP release point: the emptiest spot of the bin, 1.5 cm above whatever lies there, far
-        enough from the walls for the fingers opening around an item ``width`` wide."""
-        inside = [s for s in scene.task_state["active"] if target_bin.contains(self._pos(scene, s))]
-        margin = max(0.045, (width + 0.025) / 2 + FINGER_HALF_THICKNESS * 2 + 0.006)
-        spots = [target_bin.random_xy(rng, margin=margin) for _ in range(12)]
+    def _clearance(self, xy, yaw: float, width: float, grasp_z: float, near: np.ndarray) -> float:
+        """Free space of a top-down grasp: the open fingers to the neighbours, and every part of the
+        gripper that reaches below a wall top (the fingers' outer faces, the housing) to that wall."""
+        fingers = finger_clearance(xy, yaw, width / 2 + FINGER_HALF_THICKNESS + 0.012, near)
+        return min(fingers, self._wall_clearance(xy, yaw, width, grasp_z))
+
+    def _wall_clearance(self, xy, yaw: float, width: float, grasp_z: float) -> float:
+        d = closing_direction(yaw)
+        n = np.array([-d[1], d[0]])
+        reach = (width + 0.025) / 2 + 2 * FINGER_HALF_THICKNESS  # outer face of an open finger
+        # Along each finger's closing sweep, not only where it lands: a finger outside a wall would close through it.
+        fingers = [np.asarray(xy) + a * f * reach * d + b * FINGER_HALF_WIDTH * n
+                   for a in (1, -1) for b in (1, -1) for f in (0.4, 0.7, 1.0)]
+        housing = [np.asarray(xy) + a * HOUSING_HALF[0] * d + b * HOUSING_HALF[1] * n
+                   for a in (1, 0, -1) for b in (1, -1)]
+        tip_z = grasp_z - TIP_DEPTH  # the project gripper (GripperConfig defaults)
+        best = np.inf
+        for box in (self.tote, *self.bins.values()):
+            top = box.center[2] + box.wall_height
+            points = (fingers if tip_z < top + 0.003 else []) + (housing if grasp_z + HOUSING_BOTTOM < top + 0.003 else [])
+            for q in points:
+                best = min(best, _wall_distance(box, q, tip_z))
+        return float(best)
+
+    def _place(self, scene, target_bin, slot: int, width: float, yaw: float, tip: float, rng) -> np.ndarray:
+        """TCP release point on the bin floor where the item lands clear of what already lies there.
+
+        Candidate spots form a lattice over the bin floor, kept away from the walls by what opens
+        there: along the fingers' closing direction the fingers opening around an item ``width``
+        wide, across it the item's own footprint. The spot with the widest gap to the footprints
+        already in the bin wins (the corners fill first and items stand on the floor, not on one
+        another: an item released on a pile topples and may bounce out of the bin). The release is
+        1 cm above the floor, or above whatever lies under the item's footprint if no spot is free.
+        """
+        own = self._footprint(scene, slot)
+        inside = [s for s in scene.task_state["active"] if s != slot and target_bin.contains(self._pos(scene, s))]
         pos = [self._pos(scene, s) for s in inside]
+        radii = [self._footprint(scene, s) for s in inside]
+        close = np.abs(closing_direction(yaw))
+        finger_reach = (width + RELEASE_MARGIN) / 2 + FINGER_HALF_THICKNESS * 2 + 0.006
+        across = own + 0.006
+        margin = np.maximum(close * finger_reach + (1 - close) * across, across)
+        span = np.maximum(target_bin.inner_half - margin, 0.0)
+        gx, gy = np.meshgrid(np.linspace(-1, 1, 9), np.linspace(-1, 1, 9))
+        spots = target_bin.center[:2] + np.stack([gx.ravel(), gy.ravel()], axis=1) * span
+        spots = spots + rng.uniform(-0.002, 0.002, spots.shape)
 
-        def room(xy):
-            return min((np.linalg.norm(q[:2] - xy) for q in pos), default=1.0)
+        def gap(xy):
+            return min((float(np.linalg.norm(q[:2] - xy)) - r - own for q, r in zip(pos, radii)), default=1.0)
 
-        xy = max(spots, key=room)
+        tall = self._height(scene, slot) > target_bin.wall_height / 2
+
+        def score(xy):
+            # A tall item (taller than the walls when standing) may topple at release: away from the walls.
+            wall = float(np.min(target_bin.inner_half - np.abs(xy - target_bin.center[:2])))
+            g = gap(xy)
+            return min(g, 0.02) + 0.5 * wall if tall else g
+
+        xy = spots[int(np.argmax([score(xy) for xy in spots]))]
         floor = float(target_bin.center[2])
-        pile = [q[2] + self._spec(s).half_height for s, q in zip(inside, pos) if np.linalg.norm(q[:2] - xy) < 0.07]
-        bottom = max([floor, *pile]) + 0.015
-        return np.array([*xy, max(bottom + item.half_height, floor + tip + 0.004)])
+        pile = [q[2] + self._height(scene, s) for s, q, r in zip(inside, pos, radii)
+                if np.linalg.norm(q[:2] - xy) < r + own - 0.01]  # footprints are circumscribed circles
+        bottom = max([floor, *pile]) + RELEASE_HEIGHT
+        return np.array([*xy, max(bottom + self._height(scene, slot), floor + tip + 0.004)])
+
+    def _height(self, scene, slot: int) -> float:
+        """Half height of an object as it lies now (a lying cylinder: its radius)."""
+        c = self.category(slot)
+        R = scene.data.body(self.slots[slot]).xmat.reshape(3, 3)
+        if c.shape == "cylinder":
+            return c.size[0] if abs(R[2, 2]) < 0.7 else c.size[1]
+        return float(np.abs(R[2, :]) @ np.asarray(c.size))
 
     def expert(self, scene, rng, failure=None):
         n_arms = len(scene.embodiment.arms)
         if failure is not None and failure not in self.failure_modes:
             raise ValueError(f"unknown failure mode {failure!r}; choose from {self.failure_modes}")
         injected = {"done": False}
+        nudges = collections.Counter()
 
         def plan():
             while True:
@@ -248,6 +392,17 @@ class Sorting(Task):
                 candidates = [self._grasp(scene, s) for s in remaining]
                 # The object with the most room around its fingers first.
                 slot, yaw, width, clearance = max(candidates, key=lambda c: c[3])
+                if clearance < 0 and nudges[slot] < MAX_NUDGES and failure is None:
+                    push = self._nudge(scene, slot, clearance)
+                    if push is not None:
+                        nudges[slot] += 1
+                        start, end, push_yaw = push
+                        ee = scene.ee_poses()[:, :3, 3]
+                        arm = int(np.argmin(np.linalg.norm(ee[:, :2] - start[:2], axis=1)))
+                        yield from nudge_moves(arm, n_arms, start, end, push_yaw, CLEARANCE_Z + self.table.top_z,
+                                               park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
+                                                                   scene.embodiment.limits.workspace))
+                        continue
                 cat = self.category(slot)
                 target_bin = self.bins[cat.trash]
                 ee = scene.ee_poses()[:, :3, 3]
@@ -255,7 +410,6 @@ class Sorting(Task):
                 gripper = scene.embodiment.arms[arm].gripper
                 tip = gripper.tip_depth if gripper else 0.0
                 p = self._pos(scene, slot)
-                item = self._spec(slot)
                 support = self._support_z(scene, slot)
                 grasp = p.copy()
                 grasp[2] = grasp_height(p[2], support, tip)
@@ -264,10 +418,49 @@ class Sorting(Task):
                     injected["done"] = True
                     perturb = pick_place_perturbation(failure, rng, self.bins[not cat.trash].center + [0, 0, 0.08])
                 pre = pregrasp_command(width, gripper.stroke) if gripper else 0.0
-                place = self._place(scene, target_bin, item, width, tip, rng)
+                place = self._place(scene, target_bin, slot, width, yaw, tip, rng)
+                let_go = pregrasp_command(width, gripper.stroke, RELEASE_MARGIN) if gripper else 0.0
                 yield from pick_place_moves(arm, n_arms, grasp, yaw, place,
-                                            CLEARANCE_Z + self.table.top_z, perturb, pregrasp=pre,
+                                            CLEARANCE_Z + self.table.top_z, perturb, pregrasp=pre, release=let_go,
                                             park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
                                                                 scene.embodiment.limits.workspace))
 
-        return WaypointExpert(plan, n_arms=n_arms, control_dt=scene.config.control_dt, max_moves_s=4.0)
+        return ReplanningExpert(plan, scene, n_arms=n_arms, control_dt=scene.config.control_dt, max_moves_s=4.0)
+
+
+def _wall_distance(box, q: np.ndarray, tip_z: float) -> float:
+    """Signed distance (m) from point ``q`` (reaching down to ``tip_z``) to the walls of ``box``:
+    positive inside its floor (when above it) or outside its outer rim, negative within the wall band
+    or under the floor."""
+    d = np.abs(np.asarray(q, dtype=float) - box.center[:2])
+    inner = box.inner_half
+    outer = inner + WALL_THICKNESS
+    if np.all(d < outer) and tip_z < box.center[2] - 0.002:
+        return -float(np.min(outer - d))
+    if np.all(d < inner):
+        return float(np.min(inner - d))
+    if np.any(d > outer):
+        return float(np.linalg.norm(np.maximum(d - outer, 0.0)))
+    return -float(np.min(np.where(d >= inner, np.minimum(d - inner, outer - d), np.inf)))
+
+
+def nudge_moves(arm: int, n_arms: int, start: np.ndarray, end: np.ndarray, yaw: float, clearance_z: float,
+                park: list[np.ndarray | None] | None = None):
+    """Moves for a push with the closed fingers: above ``start``, down to it, slowly along to ``end``, up."""
+    R = top_down_rotation(yaw)
+
+    def move(pos, speed, tol, label, idle=None):
+        positions = list(idle) if idle is not None else [None] * n_arms
+        rotations = [None] * n_arms
+        grips = [0.0] * n_arms
+        positions[arm], rotations[arm], grips[arm] = np.asarray(pos, dtype=float), R, 1.0
+        return Move(positions, rotations, grips, speed=speed, tolerance=tol, label=label)
+
+    idle = None
+    if park is not None:
+        idle = [None if j == arm or park[j] is None else np.asarray(park[j], float) for j in range(n_arms)]
+    above = np.array([start[0], start[1], clearance_z])
+    yield move(above, 0.4, 0.008, "approach push", idle)
+    yield move(start, 0.1, 0.005, "descend to push")
+    yield move(end, 0.05, 0.01, "push")
+    yield move(np.array([end[0], end[1], clearance_z]), 0.25, 0.015, "lift from push")
