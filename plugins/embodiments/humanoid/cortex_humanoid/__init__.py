@@ -8,7 +8,8 @@
   is mounted on each wrist (one command per arm, like the UR embodiments), tilted
   45 degrees down from the forearm so top-down grasps sit mid-range of the wrist.
   (The ``with_hand`` URDF's 7-DoF Dex3 hands are not used.)
-* The IK keeps each arm (upper arm to gripper) 1.5 cm off the torso.
+* The IK keeps each arm (upper arm to gripper) 1.5 cm off the torso; wrist yaw is limited to
+  +-1.2 rad so the gripper cannot fold into its own forearm.
 * Velocities: the URDF lists motor no-load speeds (20-37 rad/s); the arm is
   limited to 3 rad/s for tabletop work.
 """
@@ -74,6 +75,9 @@ class Humanoid(URDFEmbodiment):
             body_links=("torso_link",),
             body_clearance=0.015,
             max_velocity=3.0,
+            # Beyond +-1.2 rad of wrist yaw the gripper folds into its own forearm (wrist_roll_link):
+            # at +-1.6 they touch, at +-1.2 they keep >= 1.4 cm over the whole wrist-pitch range.
+            position={f"{side}_wrist_yaw_joint": (-1.2, 1.2) for side in ("left", "right")},
         )
 
 
