@@ -215,3 +215,21 @@ def test_recipe_runs_every_part_and_a_rerun_skips_them(runs, tmp_path):
     assert Checkpoint.open(run / "reactive").record["model"]["reactive"] is True
     again = run_recipe(config)
     assert again["seconds"] == summary["seconds"]  # nothing re-ran
+
+
+def test_recipe_widens_the_state_to_a_two_arm_dataset(tmp_path):
+    """dual_ur records a 44-entry robot state; the tiny preset's state_dim is 32."""
+    from cortex_sdk.data.collect import CollectConfig, collect
+    from cortex_sdk.models.config import preset
+    from cortex_sdk.training.stages import fitting_overrides
+
+    data = tmp_path / "dual"
+    result = collect(CollectConfig(task="pick_place", embodiment="dual_ur", episodes=1, out=str(data),
+                                   failure_rate=0.0, camera_size=32, time_limit_s=0.5, workers=1), progress=False)
+    assert not result.errors, result.errors
+    overrides = fitting_overrides(data, "tiny")
+    assert overrides == ["state_dim=44"] and preset("tiny").state_dim == 32
+    assert fitting_overrides(data, "small") == []  # small's 64 already fits
+    record = pretrain_encoder(data, tmp_path / "enc", preset_name="tiny", model_overrides=overrides,
+                              train=TrainConfig(steps=2, batch_size=4, progress=False))
+    assert Checkpoint.open(tmp_path / "enc").record["model"]["state_dim"] == 44, record

@@ -87,6 +87,8 @@ def register_recipe(sub: argparse._SubParsersAction) -> None:
     rec.add_argument("--batch-size", type=int, default=None)
     rec.add_argument("--no-reactive", action="store_true", help="skip the reactive baseline")
     rec.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any RecipeConfig field")
+    rec.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
+                     help="any ModelConfig field (state_dim and force_dim follow the dataset by themselves)")
     rec.add_argument("--no-progress", action="store_true")
     rec.add_argument("--json", action="store_true")
     rec.set_defaults(handler=_recipe)
@@ -105,6 +107,8 @@ def _recipe(args: argparse.Namespace) -> int:
         config.progress = False
     if args.set:
         config = config.override(args.set)
+    if args.model:
+        config.model = (*config.model, *args.model)
     summary = run_recipe(config)
     if args.json:
         print_json(summary)

@@ -24,7 +24,7 @@ from typing import Any
 
 from cortex_sdk.config import Config, require
 from cortex_sdk.training.config import FinetuneConfig, TrainConfig
-from cortex_sdk.training.stages import finetune, pretrain_encoder, pretrain_pro
+from cortex_sdk.training.stages import finetune, fitting_overrides, pretrain_encoder, pretrain_pro
 
 
 @dataclasses.dataclass
@@ -51,6 +51,9 @@ class RecipeConfig(Config):
     """Also train the reactive baseline (same budget) for the ablation."""
     seed: int = 0
     progress: bool = True
+    model: tuple[str, ...] = ()
+    """``ModelConfig`` overrides (``KEY=VALUE``) for the encoder, hence every part; ``state_dim`` and
+    ``force_dim`` are widened to the dataset's by themselves."""
 
     def __post_init__(self) -> None:
         for name in ("episodes", "encoder_steps", "pro_steps", "finetune_steps", "batch_size", "workers"):
@@ -95,9 +98,10 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
             task=config.task, embodiment=config.embodiment, episodes=config.episodes, out=str(out),
             failure_rate=config.failure_rate, workers=config.workers, seed=config.seed,
             time_limit_s=config.time_limit_s, camera_size=config.camera_size), progress=config.progress).to_dict())
+    model = [*fitting_overrides(data, config.preset), *config.model]  # explicit overrides win
     enc = part("encoder", lambda out, resume: pretrain_encoder(
-        data, out, preset_name=config.preset, train=_train(config, config.encoder_steps), resume=resume),
-        config.encoder_steps)
+        data, out, preset_name=config.preset, model_overrides=model, train=_train(config, config.encoder_steps),
+        resume=resume), config.encoder_steps)
     pro = part("pro", lambda out, resume: pretrain_pro(
         data, run / "encoder", out, train=_train(config, config.pro_steps), resume=resume), config.pro_steps)
     cortex = part("cortex", lambda out, resume: finetune(

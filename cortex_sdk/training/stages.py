@@ -126,6 +126,23 @@ def _model_config(name: str, data_cameras: Sequence[str], overrides: Sequence[st
     return cfg.override(list(overrides)) if overrides else cfg
 
 
+def fitting_overrides(data: str | Path, preset_name: str) -> list[str]:
+    """``ModelConfig`` overrides that widen the preset's ``state_dim`` / ``force_dim`` to what the
+    dataset at ``data`` records (never narrower): a two-arm robot's state does not fit ``tiny``."""
+    from cortex_sdk.data.reader import DatasetReader
+
+    reader = DatasetReader(data)
+    fm, base, out = reader.feature_map, preset(preset_name), []
+    width = int(np.prod(reader.features[fm.state]["shape"]))
+    if width > base.state_dim:
+        out.append(f"state_dim={width}")
+    if fm.force:
+        fwidth = int(np.prod(reader.features[fm.force]["shape"]))
+        if fwidth > base.force_dim:
+            out.append(f"force_dim={fwidth}")
+    return out
+
+
 def _check_widths(data: TrainingData, cfg: ModelConfig) -> None:
     fm = data.reader.feature_map
     width = int(np.prod(data.reader.features[fm.state]["shape"]))
