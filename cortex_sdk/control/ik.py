@@ -145,31 +145,24 @@ class DifferentialIK:
         ]
         if workspace is not None:
             self.limits.append(WorkspaceBoxLimit(model, [(b, "body") for b in self.ee_bodies], workspace, cfg.workspace_gain))
-        self.collision_limit: mink.CollisionAvoidanceLimit | None = None
-        if collision_groups:
-            if min_clearance is None:
-                raise EmbodimentError("collision groups need a min_clearance")
-            self.collision_limit = mink.CollisionAvoidanceLimit(
-                model,
-                geom_pairs=[(list(a), list(b)) for a, b in collision_groups],
-                gain=cfg.collision_gain,
-                minimum_distance_from_collisions=min_clearance + cfg.clearance_buffer,
-                collision_detection_distance=min_clearance + cfg.clearance_buffer + cfg.collision_detection_margin,
+        def keep_apart(groups, distance: float | None, what: str) -> mink.CollisionAvoidanceLimit | None:
+            """A mink velocity-damper limit keeping each pair of geom groups ``distance`` apart."""
+            if not groups:
+                return None
+            if distance is None:
+                raise EmbodimentError(f"{what} collision groups need a clearance (m): min_clearance or body_clearance")
+            limit = mink.CollisionAvoidanceLimit(
+                model, geom_pairs=[(list(a), list(b)) for a, b in groups], gain=cfg.collision_gain,
+                minimum_distance_from_collisions=distance,
+                collision_detection_distance=distance + cfg.collision_detection_margin,
             )
-            self.limits.append(self.collision_limit)
-        self.body_limit: mink.CollisionAvoidanceLimit | None = None
-        if body_groups:
-            if body_clearance is None:
-                raise EmbodimentError("body collision groups need a body_clearance")
-            # A velocity damper only (no guard): it keeps an arm off the robot's own body.
-            self.body_limit = mink.CollisionAvoidanceLimit(
-                model,
-                geom_pairs=[(list(a), list(b)) for a, b in body_groups],
-                gain=cfg.collision_gain,
-                minimum_distance_from_collisions=body_clearance,
-                collision_detection_distance=body_clearance + cfg.collision_detection_margin,
-            )
-            self.limits.append(self.body_limit)
+            self.limits.append(limit)
+            return limit
+
+        arm_keep = None if min_clearance is None else min_clearance + cfg.clearance_buffer
+        self.collision_limit = keep_apart(collision_groups, arm_keep, "arm")
+        # The body limit is a velocity damper only (the mapper's guard checks arm-arm clearance alone).
+        self.body_limit = keep_apart(body_groups, body_clearance, "body")
         self.min_clearance = min_clearance
         """The hard minimum; the IK's own target is ``min_clearance + config.clearance_buffer``."""
         self._fromto = np.zeros(6)
