@@ -494,9 +494,10 @@ class IKActionMapper:
             last = k == H - 1
             traj = probe.plan()
             if traj is None:  # resting on its target (or refused: the live stream then holds)
-                if self.ik.clearance(probe.state.q, distmax) < floor:
+                c = self.ik.clearance(probe.state.q, distmax)
+                if c < floor:
                     return k
-                slack, travel = self.ik.clearance(probe.state.q, distmax) - floor, 0.0
+                slack, travel = c - floor, 0.0
                 continue
             # step() retargets on the stream_dt grid: tick k starts at sample ceil(k control_dt / stream_dt).
             tick_span = (retarget(k + 1) - retarget(k)) * cfg.stream_dt

@@ -126,34 +126,32 @@ def _model_config(name: str, data_cameras: Sequence[str], overrides: Sequence[st
     return cfg.override(list(overrides)) if overrides else cfg
 
 
+def _widths(reader) -> tuple[int, int]:
+    """Entries of the dataset's robot state and of its force/torque feature (0 without one)."""
+    fm = reader.feature_map
+    state = int(np.prod(reader.features[fm.state]["shape"]))
+    force = int(np.prod(reader.features[fm.force]["shape"])) if fm.force else 0
+    return state, force
+
+
 def fitting_overrides(data: str | Path, preset_name: str) -> list[str]:
     """``ModelConfig`` overrides that widen the preset's ``state_dim`` / ``force_dim`` to what the
     dataset at ``data`` records (never narrower): a two-arm robot's state does not fit ``tiny``."""
     from cortex_sdk.data.reader import DatasetReader
 
-    reader = DatasetReader(data)
-    fm, base, out = reader.feature_map, preset(preset_name), []
-    width = int(np.prod(reader.features[fm.state]["shape"]))
-    if width > base.state_dim:
-        out.append(f"state_dim={width}")
-    if fm.force:
-        fwidth = int(np.prod(reader.features[fm.force]["shape"]))
-        if fwidth > base.force_dim:
-            out.append(f"force_dim={fwidth}")
-    return out
+    (width, fwidth), base = _widths(DatasetReader(data)), preset(preset_name)
+    return ([f"state_dim={width}"] if width > base.state_dim else []) + (
+        [f"force_dim={fwidth}"] if fwidth > base.force_dim else [])
 
 
 def _check_widths(data: TrainingData, cfg: ModelConfig) -> None:
-    fm = data.reader.feature_map
-    width = int(np.prod(data.reader.features[fm.state]["shape"]))
+    width, fwidth = _widths(data.reader)
     if width > cfg.state_dim:
         raise ConfigError(f"dataset {data.root} has a {width}-entry robot state but model.state_dim = {cfg.state_dim}; "
                           f"pass --set state_dim={width} (or a larger preset)")
-    if fm.force:
-        fwidth = int(np.prod(data.reader.features[fm.force]["shape"]))
-        if fwidth > cfg.force_dim:
-            raise ConfigError(f"dataset {data.root} has {fwidth} force/torque entries but model.force_dim = "
-                              f"{cfg.force_dim}; pass --set force_dim={fwidth}")
+    if fwidth > cfg.force_dim:
+        raise ConfigError(f"dataset {data.root} has {fwidth} force/torque entries but model.force_dim = "
+                          f"{cfg.force_dim}; pass --set force_dim={fwidth}")
     missing = [c for c in data.cameras if c not in cfg.cameras]
     if missing:
         raise CheckpointMismatchError(f"dataset {data.root} has cameras {missing} that the model was not built for "
