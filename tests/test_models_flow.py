@@ -8,7 +8,7 @@ import torch
 
 from cortex_sdk.errors import ConfigError, ModelError
 from cortex_sdk.models import FlowPolicy, FlowTime, WorldModel, euler, interpolate, preset, target_velocity
-from cortex_sdk.models.flow import velocity_loss
+from cortex_sdk.models.flow import data_velocity, velocity_loss
 
 
 @pytest.fixture(autouse=True)
@@ -100,6 +100,20 @@ def test_euler_is_exact_on_the_straight_path_and_counts_calls() -> None:
     assert torch.allclose(euler(lambda xt, t: xt, ones, 4), ones * (1.25**4))
     with pytest.raises(ModelError, match="steps"):
         euler(v, eps, 0)
+
+
+def test_data_velocity_lands_on_the_estimate_and_matches_the_path_velocity() -> None:
+    g = torch.Generator().manual_seed(2)
+    x, eps = torch.randn(4, 3, 2, generator=g), torch.randn(4, 3, 2, generator=g)
+    t = torch.tensor([0.0, 0.3, 0.6, 0.9])
+    # A perfect clean-data estimate gives the straight path's velocity x - eps at every t < 1 - gap.
+    v = data_velocity(x, interpolate(x, eps, t), t, min_gap=0.05)
+    assert torch.allclose(v, target_velocity(x, eps), atol=1e-5)
+    # Euler with a constant estimate ends exactly on it when min_gap <= 1 / steps.
+    out = euler(lambda xt, tt: data_velocity(x, xt, tt, min_gap=0.1), eps, steps=10)
+    assert torch.allclose(out, x, atol=1e-5)
+    with pytest.raises(ModelError, match="min_gap"):
+        data_velocity(x, eps, t, min_gap=0.0)
 
 
 def test_masked_velocity_loss_ignores_masked_out_entries() -> None:

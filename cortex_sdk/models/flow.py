@@ -15,6 +15,15 @@ Inference. Integrate ``dx/dt = v(x, t, c)`` with explicit Euler from
 
     x_{t + dt} = x_t + dt * v(x_t, t, c),   dt = 1 / steps      (euler)
 
+Data parameterisation. A network may estimate the clean data ``x_hat`` instead
+of the velocity (trained with ``|| x_hat - x ||^2``); on the straight path
+``u = (x - x_t) / (1 - t)``, so integration uses (``data_velocity``)::
+
+    v = (x_hat - x_t) / max(1 - t, gap)
+
+A velocity network has to carry the noise ``eps`` of ``x_t`` through its
+trunk to output ``x - eps``; a data network only has to output ``x``.
+
 The world model uses ``Beta(alpha, beta)`` with ``beta >> alpha`` (flow time
 biased toward noise, so a few Euler steps already give scoreable futures);
 the action head uses ``Beta(1.0, 1.5)`` rescaled by ``t_min = 0.001``.
@@ -105,6 +114,19 @@ def interpolate(x: Tensor, noise: Tensor, t: Tensor) -> Tensor:
 def target_velocity(x: Tensor, noise: Tensor) -> Tensor:
     """``u = x - noise``: the constant velocity of the straight path from noise to data."""
     return x - noise
+
+
+def data_velocity(x_hat: Tensor, x_t: Tensor, t: Tensor, min_gap: float) -> Tensor:
+    """``v = (x_hat - x_t) / max(1 - t, min_gap)``: the straight-path velocity implied by a clean-data estimate.
+
+    ``min_gap`` bounds the division near ``t = 1`` (the last Euler step
+    starts at ``t = 1 - 1/steps``, so any ``min_gap <= 1/steps`` leaves the
+    integration exact: it then lands on ``x_hat``).
+    """
+    if not 0.0 < min_gap <= 1.0:
+        raise ModelError(f"data_velocity min_gap = {min_gap} must lie in (0, 1]")
+    gap = (1.0 - _expand_time(t, x_t).to(x_t.dtype)).clamp_min(min_gap)
+    return (x_hat - x_t) / gap
 
 
 def velocity_loss(predicted: Tensor, target: Tensor, mask: Tensor | None = None) -> Tensor:

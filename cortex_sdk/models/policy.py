@@ -20,9 +20,7 @@ Flow matching over the chunk ``x`` ``(H_act, C)``, ``C = ACTION_DIM``::
 With ``ModelConfig.action_parameterization = "data"`` (the default) the network
 outputs an estimate ``x_hat`` of the clean chunk instead, trained with
 ``|| m * (x_hat - x) ||^2 / |m|``, and sampling integrates
-``v = (x_hat - x_nu) / max(1 - nu, gap)`` (the same straight-line flow,
-``u = (x - x_nu) / (1 - nu)``): a velocity network would have to carry the
-noise through its narrow trunk to output ``x - eps``.
+:func:`cortex_sdk.models.flow.data_velocity` (why: the flow module's docstring).
 
 Velocity network: a shared residual normed-MLP trunk over
 ``[W_x vec(x_nu) + W_t emb(nu) + W_c c_t]``, then the embodiment's adapter, a
@@ -191,8 +189,7 @@ class FlowPolicy(nn.Module):
         out = self.velocity(x, t, cond, ids, mask)
         if self.config.action_parameterization != "data":
             return out
-        gap = (1.0 - t.to(x.dtype)).clamp_min(self.config.action_min_gap).reshape(-1, *([1] * (x.dim() - 1)))
-        return (out - x) * mask / gap
+        return flow.data_velocity(out, x, t, self.config.action_min_gap) * mask
 
     def sample(self, z_t: Tensor, s_t: Tensor, embodiment: str | Sequence[str], *, goal: Tensor | None = None,
                indicator: Tensor | float | None = None, steps: int | None = None, noise: Tensor | None = None,
