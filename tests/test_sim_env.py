@@ -132,3 +132,31 @@ def test_observation_images_and_state(pick_sim):
     assert obs.state_vector().shape == (6 + 6 + 9 + 1,)
     assert 0.0 <= obs.gripper_widths[0] <= 0.086
     sim.close()
+
+
+def test_expert_keeps_moving_across_chunk_boundaries(pick_sim):
+    """A straight 20 cm move at 0.2 m/s (along y; up is cut by the workspace box): the arm keeps its speed.
+
+    Each chunk continues the previous chunk's reference and the IK continues the
+    running plan; before, every chunk restarted at the (lagging) measured pose and
+    the arm slowed to about 0.03 m/s at every chunk boundary.
+    """
+    from cortex_sdk.sim.expert import Move, WaypointExpert
+
+    obs = pick_sim.reset(0)
+    start = obs.ee_poses[0]
+    goal = start[:3, 3] + np.array([0.0, 0.2, 0.0])
+
+    def plan():
+        yield Move([goal], [start[:3, :3]], [0.0], speed=0.2, tolerance=0.005)
+
+    expert = WaypointExpert(plan, n_arms=1, control_dt=pick_sim.config.control_dt)
+    positions = [obs.ee_poses[0][:3, 3]]
+    while len(positions) < 48:
+        pick_sim.execute(expert(obs), ticks=pick_sim.config.replan_ticks,
+                         on_step=lambda _r: positions.append(pick_sim.ee_poses()[0][:3, 3]))
+        obs = pick_sim.observe()
+    speed = np.linalg.norm(np.diff(np.array(positions), axis=0), axis=1) / pick_sim.config.control_dt
+    cruise = speed[12:28]  # after the ramp-up, before the goal (20 cm at 0.2 m/s is 30 ticks)
+    assert cruise.min() > 0.17 and cruise.max() < 0.23, np.round(speed, 3)
+    assert np.linalg.norm(positions[-1] - goal) < 0.01

@@ -21,8 +21,22 @@ from typing import Any
 
 import numpy as np
 
-from cortex_sdk.contract import ARM_ACTION_DIM
+from cortex_sdk.contract import ACTION_DIM, ARM_ACTION_DIM
 from cortex_sdk.control.rotations import matrix_to_rot6d, rot6d_to_matrix
+
+
+IDENTITY_ROT6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+"""``matrix_to_rot6d(I)``: the relative rotation that keeps an arm's orientation."""
+
+
+def hold_chunk(gripper: np.ndarray, n_arms: int) -> np.ndarray:
+    """A one-tick relative chunk ``(1, ACTION_DIM)``: every arm stays where it is, gripper commands ``gripper``."""
+    chunk = np.zeros((1, ACTION_DIM))
+    for a in range(n_arms):
+        s = a * ARM_ACTION_DIM
+        chunk[0, s + 3:s + 9] = IDENTITY_ROT6D
+        chunk[0, s + 9] = float(gripper[a])
+    return chunk
 
 
 def _convert(chunk: Any, ee_poses: Any, to_rel: bool) -> Any:

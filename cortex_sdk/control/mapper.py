@@ -274,42 +274,32 @@ class IKActionMapper:
 
     # ------------------------------------------------------------------ mapping
 
-    def map_chunk(self, q: np.ndarray, chunk: np.ndarray) -> JointTrajectory:
-        """IK for every tick of ``chunk`` from measured ``q``; loads the result into the stream."""
+    def map_chunk(self, q: np.ndarray, chunk: np.ndarray, ik_start: np.ndarray | None = None) -> JointTrajectory:
+        """IK for every tick of ``chunk``; loads the result into the stream.
+
+        ``q``: the measured joints (the stream restarts there if its command has
+        drifted more than ``resync_tolerance`` from them). ``ik_start``: the
+        configuration the IK chain starts from, ``q`` by default; a running
+        plan's waypoint continues that plan (chunk rows are then relative to
+        the poses at ``ik_start``).
+        """
         cfg = self.config
-        q0 = self._check_q(q)
+        q_measured = self._check_q(q)
+        q0 = q_measured if ik_start is None else self._check_q(ik_start)
         actions = self._parse_chunk(chunk)
         H = actions.shape[0]
         events: list[SafetyEvent] = []
-        if not self._synced or np.max(np.abs(self.stream_.state.q - q0)) > cfg.resync_tolerance:
+        if not self._synced or np.max(np.abs(self.stream_.state.q - q_measured)) > cfg.resync_tolerance:
             if self._synced:
                 events.append(
                     SafetyEvent(0, None, "resync", "commanded and measured joints differ; stream restarted at q")
                 )
-            self.stream_.reset(q0)
+            self.stream_.reset(q_measured)
             self._synced = True
 
         start = self.ik.ee_poses(q0)
         targets, grip, rejected, clipped = self._decode(actions, start, events)
-
-        waypoints = np.empty((H, self.joint_limits.size))
-        reached = np.empty_like(targets)
-        sub_dt = cfg.control_dt / cfg.ik_iterations
-        q_k = q0.copy()
-        for i in range(H):
-            self.ik.set_targets(targets[i])
-            q_prev = q_k.copy()
-            for _ in range(cfg.ik_iterations):
-                try:
-                    q_k = self.ik.solve(q_k, sub_dt)
-                except IKError as exc:
-                    events.append(SafetyEvent(i, None, "solver", str(exc)))
-                    break
-            q_k, ev = self._keep_clearance(i, q_prev, q_k)
-            if ev:
-                events.append(ev)
-            waypoints[i] = q_k
-            reached[i] = self.ik.ee_poses(q_k)
+        waypoints, reached = self._solve_ticks(q0, targets, events)
 
         pos_err = np.linalg.norm(reached[..., :3, 3] - targets[..., :3, 3], axis=-1)
         rot_err = np.rad2deg(rotation_error(reached[..., :3, :3], targets[..., :3, :3]))
@@ -341,6 +331,43 @@ class IKActionMapper:
             waypoints=waypoints, gripper=grip, targets=targets, reached=reached,
             rejected=rejected, clipped=clipped, unreachable=unreachable, events=tuple(events),
         )
+
+    def follow(self, q: np.ndarray, chunk: np.ndarray) -> np.ndarray:
+        """The IK configuration after following ``chunk`` (relative to the poses at ``q``) from ``q``.
+
+        The same per-tick IK as :meth:`map_chunk` (limits, clearance), without
+        loading anything into the stream: where a chain of past ticks would
+        have left the IK.
+        """
+        q0 = self._check_q(q)
+        events: list[SafetyEvent] = []
+        targets, _, _, _ = self._decode(self._parse_chunk(chunk), self.ik.ee_poses(q0), events)
+        return self._solve_ticks(q0, targets, events)[0][-1]
+
+    def _solve_ticks(self, q0: np.ndarray, targets: np.ndarray, events: list[SafetyEvent]
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """Waypoints ``(H, n_joints)`` and their poses: ``ik_iterations`` IK steps per tick from the previous tick."""
+        cfg = self.config
+        H = targets.shape[0]
+        waypoints = np.empty((H, self.joint_limits.size))
+        reached = np.empty_like(targets)
+        sub_dt = cfg.control_dt / cfg.ik_iterations
+        q_k = q0.copy()
+        for i in range(H):
+            self.ik.set_targets(targets[i])
+            q_prev = q_k.copy()
+            for _ in range(cfg.ik_iterations):
+                try:
+                    q_k = self.ik.solve(q_k, sub_dt)
+                except IKError as exc:
+                    events.append(SafetyEvent(i, None, "solver", str(exc)))
+                    break
+            q_k, ev = self._keep_clearance(i, q_prev, q_k)
+            if ev:
+                events.append(ev)
+            waypoints[i] = q_k
+            reached[i] = self.ik.ee_poses(q_k)
+        return waypoints, reached
 
     def _decode(
         self, actions: np.ndarray, start: np.ndarray, events: list[SafetyEvent]

@@ -372,7 +372,7 @@ def record_episode(sim: Any, writer: Any, plan: EpisodePlan, time_limit_s: float
             def after_tick(_record, before=before):
                 before.append(sim.observe(render=True))
 
-            result = sim.execute(chunk, on_step=after_tick)
+            result = sim.execute(chunk, on_step=after_tick, ticks=sim.config.replan_ticks)
             actions = absolute_targets(result.trajectory.targets, result.trajectory.gripper, ACTION_DIM)
             for t, record in enumerate(result.steps):
                 frame = _frame(before[t], actions[t], record)

@@ -33,12 +33,10 @@ from typing import Any, Protocol
 import numpy as np
 
 from cortex_sdk.config import Config, require
-from cortex_sdk.contract import ARM_ACTION_DIM, Embodiment, Intervention, JointLimits, Outcome, Task
-from cortex_sdk.control.actions import to_absolute, to_relative
+from cortex_sdk.contract import Embodiment, Intervention, JointLimits, Outcome, Task
+from cortex_sdk.control.actions import hold_chunk
 from cortex_sdk.control.mapper import IKActionMapper, JointTrajectory
-from cortex_sdk.control.rotations import rot6d_to_matrix
 from cortex_sdk.errors import ConfigError, LimitViolationError
-from cortex_sdk.runtime.policy import hold_chunk
 
 
 @dataclasses.dataclass
@@ -82,15 +80,12 @@ class SimBackend:
                                                            camera_height=camera_size))
         self.control_dt = self.sim.config.control_dt
         self.mapper = self.sim.mapper
-        self._plan: JointTrajectory | None = None
-        self._ticks = 0
 
     @property
     def max_translation(self) -> float:
         return float(getattr(self.mapper.config, "max_translation", math.inf))
 
     def reset(self, seed: int):
-        self._plan, self._ticks = None, 0
         return self.sim.reset(seed)
 
     def observe(self, render: bool = True):
@@ -100,81 +95,21 @@ class SimBackend:
         return self.sim.ee_poses()
 
     def plan_start(self) -> np.ndarray | None:
-        """Joint configuration a new chunk's IK continues from, or None: the measured joints (see :meth:`command`)."""
-        plan = self._plan
-        if plan is None or self._ticks < 1:
-            return None
-        commanded = self.mapper.stream_.state.q
-        if np.max(np.abs(commanded - self.sim.joint_positions)) > self.mapper.config.resync_tolerance:
-            return None  # the robot does not follow its commands (contact): start from where it is
-        return plan.waypoints[min(self._ticks, plan.horizon) - 1]
+        """Joint configuration a new chunk's IK continues from (:meth:`Simulation.plan_start`)."""
+        return self.sim.plan_start()
 
     def command(self, chunk: np.ndarray, skip: int = 0) -> JointTrajectory:
-        """Map a chunk relative to the CURRENT (measured) end-effector poses; its first ``skip`` rows are past.
+        """Map a chunk relative to the CURRENT end-effector poses, its first ``skip`` rows past.
 
-        Row ``i`` of the chunk targets the end of tick ``i`` after its observation;
-        ``skip`` rows (the decision's latency) have gone by when it is loaded, so
-        the stream starts at row ``skip``. The IK, however, continues a chain:
-
-        * while a plan is running, from the waypoint that plan's IK reached for
-          the tick that just ended, not from the measured joints, which lag the
-          plan by the stream's and actuators' delay (several ticks while moving);
-        * at rest (first decision, after a hold or re-home), from the measured
-          joints through the skipped rows' targets.
-
-        This is how the scripted expert's IK runs within each of its chunks, so
-        recorded targets (which lead the measured pose by that delay) are
-        reproduced whatever tick a chunk is loaded at. An IK restarted from the
-        lagging measured joints sees such a target as several ticks away,
-        saturates its velocity limits and trades position for orientation: the
-        arm moves the wrong way. Targets stay those of the chunk (made absolute at
-        the measured poses).
+        The IK continues the running plan (:meth:`Simulation.load` says how and why).
         """
-        chunk = np.asarray(chunk, dtype=float)
-        if chunk.ndim != 2 or not 0 <= skip < chunk.shape[0]:
-            raise ValueError(f"skip = {skip} must index a row of the chunk of shape {chunk.shape}")
-        measured = self.sim.ee_poses()
-        q0 = self.plan_start()
-        if q0 is None and skip:
-            q0 = self._chain(self.sim.joint_positions, to_absolute(chunk[:skip], measured))
-        rows = chunk[skip:]
-        if q0 is None:
-            q0 = self.sim.joint_positions
-        else:
-            rows = to_relative(to_absolute(rows, measured), self.mapper.ee_poses(q0))
-        traj = self.mapper.map_chunk(q0, rows)
-        self._plan, self._ticks = traj, 0
-        return traj
-
-    def _chain(self, q: np.ndarray, absolute: np.ndarray) -> np.ndarray:
-        """The IK configuration after following absolute targets ``absolute`` (rows) from ``q``."""
-        cfg, ik = self.mapper.config, self.mapper.ik
-        n_arms = self.sim.n_arms
-        T = np.tile(np.eye(4), (n_arms, 1, 1))
-        for row in absolute:
-            for a in range(n_arms):
-                s = a * ARM_ACTION_DIM
-                T[a, :3, 3] = np.clip(row[s:s + 3], self.mapper.workspace.lower, self.mapper.workspace.upper)
-                T[a, :3, :3] = rot6d_to_matrix(row[s + 3:s + 9])
-            ik.set_targets(T)
-            for _ in range(cfg.ik_iterations):
-                try:
-                    q = ik.solve(q, cfg.control_dt / cfg.ik_iterations)
-                except Exception:  # noqa: BLE001 - a failed QP holds, as the mapper does
-                    return q
-        return q
+        return self.sim.load(chunk, skip)
 
     def hold(self) -> JointTrajectory:
-        gripper = self.sim._gripper_cmd.copy()  # noqa: SLF001 - the commanded (not measured) gripper state
-        traj = self.mapper.map_chunk(self.sim.joint_positions, hold_chunk(gripper, self.sim.n_arms))
-        self._plan, self._ticks = None, 0
-        return traj
+        return self.sim.hold()
 
     def step(self) -> Tick:
         record = self.sim.step()
-        self._ticks += 1
-        if record.intervention is not None:
-            self._plan = None  # re-homed: the plan is void
         return Tick(time_s=record.time_s, joint_command=record.joint_command, intervention=record.intervention,
                     progress=record.progress)
 

@@ -37,6 +37,7 @@ import numpy as np
 import torch
 
 from cortex_sdk.contract import ACTION_DIM, ARM_ACTION_DIM, MAX_ARMS, Task
+from cortex_sdk.control.actions import IDENTITY_ROT6D
 from cortex_sdk.errors import ModelError
 from cortex_sdk.models.model import CortexModel
 from cortex_sdk.planning import Planner, PlannerConfig
@@ -44,7 +45,6 @@ from cortex_sdk.training.data import ActionNormalizer, observation_batch
 
 STATE_KEY = "observation.state"
 FORCE_KEY = "observation.force"
-IDENTITY_ROT6D = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
 
 
 @dataclasses.dataclass
@@ -236,14 +236,4 @@ def observation_packet(obs: Any, embodiment: str, cameras: tuple[str, ...] | Non
     images = {k: v for k, v in obs.images.items() if cameras is None or k in cameras}
     return {"embodiment": embodiment, "instruction": obs.instruction, "state": obs.state_vector(),
             "force": np.asarray(obs.force_torque, dtype=np.float32).reshape(-1), "images": images}
-
-
-def hold_chunk(gripper: np.ndarray, n_arms: int) -> np.ndarray:
-    """A one-tick relative chunk that holds every arm where it is with its gripper command unchanged."""
-    chunk = np.zeros((1, ACTION_DIM))
-    for a in range(n_arms):
-        s = a * ARM_ACTION_DIM
-        chunk[0, s + 3:s + 9] = IDENTITY_ROT6D
-        chunk[0, s + 9] = float(gripper[a])
-    return chunk
 

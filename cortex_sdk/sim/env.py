@@ -25,6 +25,7 @@ import mujoco
 import numpy as np
 
 from cortex_sdk.contract import ActionMapper, Embodiment, Intervention, InterventionCause, Task
+from cortex_sdk.control.actions import hold_chunk, to_absolute, to_relative
 from cortex_sdk.control.mapper import IKActionMapper, JointTrajectory
 from cortex_sdk.control.rotations import matrix_to_quat, matrix_to_rot6d
 from cortex_sdk.errors import SimulationError
@@ -140,6 +141,9 @@ class Simulation:
         self.home = np.asarray(embodiment.home_configuration, dtype=float)
         self.task_state: dict[str, Any] = {}
         """Per-scene memory of the task (stages reached, item assignments); cleared on reset."""
+        self._plan: JointTrajectory | None = None
+        """The chunk being executed (see :meth:`load`) and the ticks it has run."""
+        self._plan_ticks = 0
 
     # ------------------------------------------------------------------ set-up
 
@@ -169,6 +173,7 @@ class Simulation:
         self.instruction = self.task.prompt(self.rng)
         mujoco.mj_forward(self.model, self.data)
         self.mapper.reset(self.home, self._gripper_cmd)
+        self._plan, self._plan_ticks = None, 0
         self.deadlock.reset()
         self.interventions = []
         self._was_held = set()
@@ -259,11 +264,68 @@ class Simulation:
 
     # ------------------------------------------------------------------ acting
 
-    def execute(self, chunk: np.ndarray, on_step: Callable[[StepRecord], Any] | None = None) -> ChunkResult:
-        """Execute a canonical chunk tick by tick; stops early on an intervention."""
-        traj = self.mapper.map_chunk(self.joint_positions, chunk)
+    def plan_start(self) -> np.ndarray | None:
+        """Joint configuration a new chunk's IK continues from, or None: the measured joints (see :meth:`load`)."""
+        plan = self._plan
+        if plan is None or self._plan_ticks < 1 or not isinstance(self.mapper, IKActionMapper):
+            return None
+        commanded = self.mapper.stream_.state.q
+        if np.max(np.abs(commanded - self.joint_positions)) > self.mapper.config.resync_tolerance:
+            return None  # the robot does not follow its commands (contact): start from where it is
+        return plan.waypoints[min(self._plan_ticks, plan.horizon) - 1]
+
+    def load(self, chunk: np.ndarray, skip: int = 0) -> JointTrajectory:
+        """Map a chunk relative to the CURRENT (measured) end-effector poses; its first ``skip`` rows are past.
+
+        Row ``i`` of the chunk targets the end of tick ``i`` after its observation;
+        ``skip`` rows (a policy's decision latency) have gone by when it is
+        loaded, so the stream starts at row ``skip``. The IK, however, continues
+        a chain:
+
+        * while a plan is running, from the waypoint that plan's IK reached for
+          the tick that just ended, not from the measured joints, which lag the
+          plan by the stream's and actuators' delay (several ticks while moving);
+        * at rest (first chunk, after a hold or re-home), from the measured
+          joints through the skipped rows' targets.
+
+        An IK restarted from the lagging measured joints sees a target that
+        leads the measured pose (as every running plan's does) as several ticks
+        away, saturates its velocity limits and trades position for orientation,
+        and a chunk that starts at the measured pose makes the stream turn back
+        to it (the arm stops at every chunk boundary). Targets stay those of the
+        chunk (made absolute at the measured poses).
+        """
+        chunk = np.asarray(chunk, dtype=float)
+        if chunk.ndim != 2 or not 0 <= skip < chunk.shape[0]:
+            raise ValueError(f"skip = {skip} must index a row of the chunk of shape {chunk.shape}")
+        measured = self.ee_poses()
+        q0 = self.plan_start()
+        if q0 is None and skip and isinstance(self.mapper, IKActionMapper):
+            q0 = self.mapper.follow(self.joint_positions, chunk[:skip])
+        rows = chunk[skip:]
+        if q0 is None:
+            traj = self.mapper.map_chunk(self.joint_positions, rows)
+        else:
+            rows = to_relative(to_absolute(rows, measured), self.mapper.ee_poses(q0))
+            traj = self.mapper.map_chunk(self.joint_positions, rows, ik_start=q0)
+        self._plan, self._plan_ticks = traj, 0
+        return traj
+
+    def hold(self) -> JointTrajectory:
+        """Stop where the robot is (jerk-limited), grippers as commanded; the running plan ends."""
+        traj = self.mapper.map_chunk(self.joint_positions, hold_chunk(self._gripper_cmd.copy(), self.n_arms))
+        self._plan, self._plan_ticks = None, 0
+        return traj
+
+    def execute(self, chunk: np.ndarray, on_step: Callable[[StepRecord], Any] | None = None,
+                ticks: int | None = None) -> ChunkResult:
+        """Execute the first ``ticks`` rows (all by default) of a canonical chunk tick by tick.
+
+        Loaded by :meth:`load`; stops early on an intervention.
+        """
+        traj = self.load(chunk)
         steps: list[StepRecord] = []
-        for _ in range(traj.horizon):
+        for _ in range(traj.horizon if ticks is None else min(ticks, traj.horizon)):
             record = self.step()
             steps.append(record)
             if on_step is not None:
@@ -284,6 +346,7 @@ class Simulation:
             mujoco.mj_step(self.model, self.data)
             self.monitor.observe(self.data)
         tele = self.monitor.finish()
+        self._plan_ticks += 1
         self._detect_drops(tele)
         progress = float(self.task.progress(self))
         record = StepRecord(
@@ -292,6 +355,8 @@ class Simulation:
         )
         if self.intervention_config.enabled:
             record.intervention = self._check_interventions(tele, progress)
+            if record.intervention is not None:
+                self._plan = None  # re-homed: the plan is void
         return record
 
     def _detect_drops(self, tele: StepTelemetry) -> None:
@@ -346,6 +411,7 @@ class Simulation:
         self._apply_gripper()
         mujoco.mj_forward(self.model, self.data)
         self.mapper.reset(self.home, self._gripper_cmd)
+        self._plan, self._plan_ticks = None, 0
         return "re-homed the arms and opened the grippers"
 
     def close(self) -> None:
@@ -406,7 +472,8 @@ def run_trial(
     while not outcome.success and sim.time < limit:
         chunk = controller(obs)
         decisions += 1
-        result = sim.execute(chunk, on_step=(lambda r: on_step(None, r)) if on_step else None)
+        result = sim.execute(chunk, on_step=(lambda r: on_step(None, r)) if on_step else None,
+                             ticks=sim.config.replan_ticks)
         for e in result.trajectory.events:
             events[e.kind] = events.get(e.kind, 0) + 1
         obs = sim.observe()

@@ -10,6 +10,19 @@ end-effector position, a 6D rotation ``R_delta`` with
 ticks at 30 Hz. Motion is a straight line at bounded speed and a rotation
 about one axis at bounded angular speed; a goal is done when the measured
 end effector is within tolerance and its dwell time has passed.
+
+Each chunk continues the previous one: it starts from the pose the previous
+chunk targeted for the tick that just ended (the *reference*), not from the
+measured pose, which lags the reference by the stream's and actuators' delay
+(2-4 cm at 0.3 m/s). Starting every chunk at the measured pose made the arm
+stop at every chunk boundary (0.03 m/s between two 0.3 m/s stretches) and
+the recorded targets a sawtooth in the lead over the pose, with a phase no
+observation shows. The chunk is relative to the measured pose, as every
+canonical chunk is; the reference is dropped (the chunk starts at the
+measured pose) when the previous chunk has run out (a re-home), and pulled
+back to within ``max_lead_s`` of the move's motion ahead of the measured
+pose where the arm trails it further (blocked by contact, or held back by
+its velocity limits).
 """
 
 from __future__ import annotations
@@ -53,6 +66,13 @@ Plan = Generator[Move, Observation, None]
 class WaypointExpert:
     """Follows a task's plan of :class:`Move` goals with canonical action chunks."""
 
+    max_lead_s = 0.15
+    """A chunk starts at most this much of its move's motion ahead of the measured pose (about the
+    stream's and actuators' delay): an arm blocked by contact, or held back by its velocity limits,
+    is not pulled by an ever larger lead."""
+    min_lead = (0.01, np.deg2rad(5.0))
+    """Floor on that lead (m, rad), so slow moves still continue their reference."""
+
     def __init__(self, plan: Callable[[], Plan], n_arms: int, horizon: int = 12, control_dt: float = 1 / 30,
                  max_moves_s: float = 8.0):
         self.plan_factory = plan
@@ -65,6 +85,31 @@ class WaypointExpert:
         self._arrived_at: float | None = None
         self._goal_started: float = 0.0
         self.finished = False
+        self._rows: list[tuple[np.ndarray, np.ndarray]] = []
+        """Per arm, the target positions ``(H, 3)`` and rotations ``(H, 3, 3)`` of the last chunk."""
+        self._rows_time = 0.0
+        """Observation time of the last chunk (its row ``i`` targets ``_rows_time + (i + 1) dt``)."""
+
+    def _chunk_start(self, obs: Observation, arm: int, speed: float, angular_speed: float
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """Where arm ``arm``'s chunk starts: the reference when it continues the previous chunk, else measured."""
+        T = obs.ee_poses[arm]
+        if not self._rows:
+            return T[:3, 3], T[:3, :3]  # the first chunk
+        elapsed = round((obs.time_s - self._rows_time) / self.dt)
+        if not 1 <= elapsed <= self.horizon:
+            return T[:3, 3], T[:3, :3]  # the previous chunk ran out
+        positions, rotations = self._rows[arm]
+        p, R = positions[elapsed - 1], rotations[elapsed - 1]
+        lead = p - T[:3, 3]
+        dist, max_dist = float(np.linalg.norm(lead)), max(self.min_lead[0], speed * self.max_lead_s)
+        if dist > max_dist:
+            p = T[:3, 3] + lead * (max_dist / dist)
+        axis, angle = matrix_to_axis_angle(R @ T[:3, :3].T)
+        max_angle = max(self.min_lead[1], angular_speed * self.max_lead_s)
+        if angle > max_angle:
+            R = axis_angle_to_matrix(axis, max_angle) @ T[:3, :3]
+        return p, R
 
     def _next(self, obs: Observation) -> None:
         try:
@@ -109,26 +154,36 @@ class WaypointExpert:
     def chunk(self, obs: Observation) -> np.ndarray:
         """Canonical chunk moving each arm toward the goal at bounded speed, then holding."""
         out = np.zeros((self.horizon, ACTION_DIM))
-        ticks = np.arange(1, self.horizon + 1)[:, None] * self.dt
+        ticks = np.arange(1, self.horizon + 1) * self.dt
+        rows = []
         for a in range(self.n_arms):
             T0 = obs.ee_poses[a]
             base = a * ARM_ACTION_DIM
             g = self.goal
-            target_p = g.positions[a] if g is not None and g.positions[a] is not None else T0[:3, 3]
-            target_R = g.rotations[a] if g is not None and g.rotations[a] is not None else T0[:3, :3]
             grip = obs.gripper_commands[a] if g is None else g.gripper[a]
             speed = g.speed if g is not None else 0.0
             ang_speed = g.angular_speed if g is not None else 0.0
-            delta = target_p - T0[:3, 3]
+            if g is None or (g.positions[a] is None and g.rotations[a] is None):
+                # An idle arm holds where it is: the IK's clearance may push it aside for the other arm,
+                # and a held reference would push back (both arms then stall at the clearance).
+                p0, R0 = T0[:3, 3], T0[:3, :3]
+            else:
+                p0, R0 = self._chunk_start(obs, a, speed, ang_speed)
+            target_p = g.positions[a] if g is not None and g.positions[a] is not None else p0
+            target_R = g.rotations[a] if g is not None and g.rotations[a] is not None else R0
+            delta = target_p - p0
             dist = float(np.linalg.norm(delta))
-            step = np.minimum(ticks[:, 0] * speed, dist)
+            step = np.minimum(ticks * speed, dist)
             direction = delta / dist if dist > 1e-9 else np.zeros(3)
-            out[:, base : base + 3] = step[:, None] * direction
-            axis, angle = matrix_to_axis_angle(target_R @ T0[:3, :3].T)
-            for i, t in enumerate(ticks[:, 0]):
-                R = axis_angle_to_matrix(axis, min(angle, t * ang_speed))
-                out[i, base + 3 : base + 9] = matrix_to_rot6d(R)
+            positions = p0 + step[:, None] * direction
+            # Relative to the measured chunk-start pose T0, as every canonical chunk is.
+            out[:, base : base + 3] = positions - T0[:3, 3]
+            axis, angle = matrix_to_axis_angle(target_R @ R0.T)
+            rotations = np.stack([axis_angle_to_matrix(axis, min(angle, t * ang_speed)) @ R0 for t in ticks])
+            out[:, base + 3 : base + 9] = matrix_to_rot6d(rotations @ T0[:3, :3].T)
             out[:, base + 9] = grip
+            rows.append((positions, rotations))
+        self._rows, self._rows_time = rows, obs.time_s
         return out
 
 

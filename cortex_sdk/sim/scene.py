@@ -43,6 +43,10 @@ class SimConfig(Config):
     """``state`` adds the privileged object state (poses and categories) to observations."""
     render: bool = True
     """Render the policy cameras each control step (experts and telemetry do not need them)."""
+    replan_ticks: int = 6
+    """Ticks of each controller chunk that :func:`~cortex_sdk.sim.env.run_trial` and collection execute
+    before asking for the next (the deploy loop's rhythm: a new chunk arrives before the running one
+    ends). The rest of the chunk is lookahead: a chunk run to its end brings the stream to rest."""
     table_margin: float = 0.15
     table_thickness: float = 0.04
     table_height: float = 0.75
@@ -50,6 +54,8 @@ class SimConfig(Config):
     def __post_init__(self) -> None:
         require(self.control_hz > 0, f"sim.control_hz = {self.control_hz} must be > 0")
         require(self.physics_substeps >= 1, "sim.physics_substeps must be >= 1")
+        require(isinstance(self.replan_ticks, int) and self.replan_ticks >= 1,
+                f"sim.replan_ticks = {self.replan_ticks!r} must be an integer >= 1")
         require(
             self.timestep <= 0.002 + 1e-12,
             f"sim physics step {self.timestep * 1e3:.2f} ms exceeds 2 ms; raise physics_substeps",
