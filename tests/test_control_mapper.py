@@ -211,3 +211,24 @@ def test_two_arms_keep_clearance_and_limits(seed, noise):
         # stream (which lags and rounds the path) above d_min + stream_clearance_margin.
         assert clear_wp >= d_min, clear_wp
         assert clear_stream >= d_min, clear_stream
+
+
+def test_a_chunk_continuing_a_plan_keeps_the_stream_and_follows_from_the_plan():
+    """``ik_start`` (a running plan's waypoint) seeds the IK without restarting the stream there;
+    only a stream far from the MEASURED joints resyncs. ``follow`` ends where map_chunk's IK ends."""
+    emb = SINGLE
+    mapper = emb.action_mapper()
+    home = np.asarray(emb.home_configuration, dtype=float)
+    mapper.reset(home, np.zeros(1))
+    ahead = home.copy()
+    ahead[0] += 0.4  # a plan waypoint 0.4 rad (> resync_tolerance) ahead of the stream on the base joint
+    assert 0.4 > mapper.config.resync_tolerance
+    traj = mapper.map_chunk(home, hold_chunk(emb), ik_start=ahead)
+    assert "resync" not in [e.kind for e in traj.events]
+    np.testing.assert_allclose(mapper.stream_.state.q, home, atol=1e-9)  # the stream was not moved
+    np.testing.assert_allclose(traj.waypoints[0], ahead, atol=2e-3)  # the IK holds the plan's pose
+    assert np.allclose(mapper.follow(ahead, hold_chunk(emb)), traj.waypoints[-1], atol=1e-6)
+    # Measured joints far from the stream's command do restart it (at the measured joints).
+    traj = mapper.map_chunk(ahead, hold_chunk(emb))
+    assert "resync" in [e.kind for e in traj.events]
+    np.testing.assert_allclose(mapper.stream_.state.q, ahead, atol=1e-9)
