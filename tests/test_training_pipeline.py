@@ -1,7 +1,7 @@
 """Training end to end on a small collected dataset: every loss falls, insulation and PRO freezing hold,
 checkpoints round-trip and mismatches fail with the differing part named.
 
-One real dataset (8 scripted-expert pick-and-place episodes on single_ur, 32 px cameras, two with a
+One real dataset (12 scripted-expert pick-and-place episodes on single_ur, 32 px cameras, two with a
 drop event) is collected once per session; the encoder, PRO and finetune runs are shared by the tests
 of this module (tiny preset, a few dozen steps each).
 """
@@ -49,7 +49,7 @@ def collected(tmp_path_factory, name: str, episodes: int, seed: int, time_limit_
 
 def fast(steps: int, **kw) -> TrainConfig:
     values = dict(steps=steps, batch_size=16, lr=1e-3, warmup_steps=5, save_every=steps, val_every=max(1, steps // 2),
-                  val_batches=2, log_every=5, progress=False, val_fraction=0.25, seed=1)
+                  val_batches=2, log_every=5, progress=False, val_fraction=0.25, seed=2)
     values.update(kw)
     return TrainConfig(**values)
 
@@ -60,9 +60,10 @@ def val_curve(path: Path, key: str) -> list[float]:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    # Seed 64 puts drops (early_release) in episodes 0 and 1; split seed 1 holds out episodes 0 and 5
-    # (one drop-and-fail, one success), so held-out risk and termination AUROC are defined.
-    data = collected(tmp_path_factory, "pp8", episodes=8, seed=64, time_limit_s=9.0)
+    # Seed 64 puts drops (early_release) in episodes 0 and 1; split seed 2 holds out episodes 0, 2 and 9
+    # (one drop-and-fail, two successes), so held-out risk and termination AUROC are defined. With 8
+    # episodes (6 to train on) the termination head overfit: its held-out loss rose while training's fell.
+    data = collected(tmp_path_factory, "pp12", episodes=12, seed=64, time_limit_s=9.0)
     out = tmp_path_factory.mktemp("runs")
     r = {"data": data, "out": out}
     r["encoder"] = out / "encoder"
