@@ -519,10 +519,16 @@ class Shoebox(Task):
         release = hinge + axis_angle_to_matrix(axis, stop) @ (grasp - hinge)
         turn = axis_angle_to_matrix(axis, min(stop, TOOL_TURN_MAX)) @ R0
         yield one_arm(arm, release, turn, 0.0, speed=0.05, tol=0.03, dwell=0.3, label="release lid")
+        # Back off the lid along its normal first: the open fingers still straddle the tab along the
+        # hinge axis, and sliding straight along it pressed a finger into the tab (130-260 N, the arm
+        # stalled until the move timed out).
+        normal = axis_angle_to_matrix(axis, stop) @ R_box[:, 2]
+        clear = release + 0.05 * normal
+        yield one_arm(arm, clear, turn, 0.0, speed=0.1, tol=0.02, label="off the tab")
         # Slide off the lid's end along the hinge (the housing is 6 cm wide that way) and go home.
         side = -1.0 if TAB_Y <= 0 else 1.0
         beside = side * (box.inner_half[1] + 0.1)
-        yield one_arm(arm, release + axis * (beside - TAB_Y), turn, 0.0, speed=0.3, tol=0.03,
+        yield one_arm(arm, clear + axis * (beside - TAB_Y), turn, 0.0, speed=0.3, tol=0.03,
                       label="slide off lid")
         if release_early:
             yield go_home(arm)
