@@ -94,10 +94,6 @@ class SimBackend:
     def ee_poses(self) -> np.ndarray:
         return self.sim.ee_poses()
 
-    def plan_start(self) -> np.ndarray | None:
-        """Joint configuration a new chunk's IK continues from (:meth:`Simulation.plan_start`)."""
-        return self.sim.plan_start()
-
     def command(self, chunk: np.ndarray, skip: int = 0) -> JointTrajectory:
         """Map a chunk relative to the CURRENT end-effector poses, its first ``skip`` rows past.
 
