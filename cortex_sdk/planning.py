@@ -62,6 +62,9 @@ class PlannerConfig(Config):
     """Euler steps of action sampling (None: model.action_steps)."""
     action_horizon: int | None = None
     """Actions of the chunk to return (a prefix; None: the whole trained chunk)."""
+    action_temperature: float = 1.0
+    """Scale of the action head's starting noise: 1 samples the learned distribution, 0 integrates
+    from the noise mean (a deterministic chunk, no decision-to-decision jitter)."""
     risk_weight: float = 1.0
     """lambda in S = dp - lambda * rho + beta * d."""
     completion_weight: float = 0.5
@@ -80,6 +83,8 @@ class PlannerConfig(Config):
             value = getattr(self, field)
             require(value is None or (isinstance(value, int) and value >= 1),
                     f"planner.{field} = {value!r} must be None or an integer >= 1")
+        require(0.0 <= self.action_temperature <= 1.0,
+                f"planner.action_temperature = {self.action_temperature} must lie in [0, 1]")
         require(self.risk_weight >= 0, f"planner.risk_weight (lambda) = {self.risk_weight} must be >= 0")
         require(self.completion_weight >= 0, f"planner.completion_weight (beta) = {self.completion_weight} must be >= 0")
         require(len(self.eps) >= 1 and all(e >= 0 for e in self.eps),
@@ -219,9 +224,16 @@ class Planner:
             else:
                 timings["world_model"] = timings["pro"] = 0.0
             with self._timed(timings, "policy"):
+                direct = model.encoder.direct_observation(obs) if model.config.direct_dim else None
+                if action_noise is None and cfg.action_temperature != 1.0:
+                    shape = (b, model.config.action_horizon, model.policy.action_masks.shape[1])
+                    gen_dev = generator.device if generator is not None else z_t.device
+                    action_noise = cfg.action_temperature * torch.randn(shape, generator=generator,
+                                                                        device=gen_dev).to(z_t)
                 chunk = model.policy.sample(z_t, s_t, obs.embodiment, goal=goal,
                                             indicator=None if self.reactive else 1.0,
-                                            steps=cfg.action_steps, noise=action_noise, generator=generator)
+                                            steps=cfg.action_steps, noise=action_noise, generator=generator,
+                                            observation=direct)
         if cfg.action_horizon is not None:
             chunk = chunk[:, : cfg.action_horizon]
         if self.device.type == "cuda":

@@ -96,6 +96,13 @@ def test_collected_dataset_has_the_documented_features(collected):
     assert feats["observation.state"]["names"] == state_names(emb)
     assert feats["observation.force"]["shape"] == [6]
     assert feats["action"]["shape"] == [ACTION_DIM]
+    # The state observation mode's privileged object poses: the item's position and 6D rotation.
+    env = feats["observation.environment_state"]
+    assert env["shape"] == [9] and env["names"][:3] == ["item.x", "item.y", "item.z"]
+    poses = reader.column("observation.environment_state")
+    start = reader.bounds[0][0]
+    assert np.linalg.norm(poses[start, 3:6]) == pytest.approx(1.0, abs=1e-5)  # a unit rotation column
+    assert np.ptp(poses[:, 1]) > 0.1  # the item travels from the source bin to the target bin (0.4 m apart in y)
     for channel in (*CHANNELS, "grasp", "drop"):
         assert feats[f"telemetry.{channel}"]["shape"] == [1]
         assert np.all(np.isfinite(reader.column(f"telemetry.{channel}")))

@@ -88,20 +88,22 @@ def test_state_observation_mode_without_images() -> None:
         model.encode(ObservationBatch({}, torch.randn(2, 6), "single_ur", ["pick", "place"]))
 
 
-def test_text_and_vision_backbones_load_from_a_local_directory(tmp_path) -> None:
-    source = tiny_model(seed=3)
+@pytest.mark.parametrize("features,kind", [("flatten", "cortex_vision"), ("keypoints", "cortex_keypoints")])
+def test_text_and_vision_backbones_load_from_a_local_directory(tmp_path, features, kind) -> None:
+    source = tiny_model(seed=3, vision_features=features)
     c = source.config
     save_backbone(source.text, tmp_path / "text", "cortex_text",
                   {"vocab": c.text_vocab, "dim": c.text_dim, "max_tokens": c.text_max_tokens, "hidden_dim": c.hidden_dim})
-    save_backbone(source.encoder.vision, tmp_path / "vision", "cortex_vision",
-                  {"image_size": c.image_size, "channels": c.conv_channels, "dim": c.hidden_dim})
+    save_backbone(source.encoder.vision, tmp_path / "vision", kind,
+                  {"image_size": c.image_size, "channels": c.conv_channels, "dim": c.hidden_dim,
+                   "keypoints": c.keypoints})
     seeded = tiny_model(seed=4, text_backbone_dir=str(tmp_path / "text"), vision_backbone_dir=str(tmp_path / "vision"))
     prompts = ["pick up the red cube", "sort the trash"]
     assert torch.allclose(seeded.embed_instruction(prompts), source.embed_instruction(prompts))
     images = torch.rand(2, 3, c.image_size, c.image_size)
     assert torch.allclose(seeded.encoder.vision(images), source.encoder.vision(images))
     with pytest.raises(CheckpointMismatchError, match="kind"):
-        load_backbone(tmp_path / "text", expected_kinds=("cortex_vision",))
+        load_backbone(tmp_path / "text", expected_kinds=("cortex_vision", "cortex_keypoints"))
 
 
 def test_model_weights_round_trip_through_safetensors(tmp_path) -> None:

@@ -163,7 +163,7 @@ def test_world_model_learns_a_2d_mixture() -> None:
 def test_action_head_learns_a_2d_mixture() -> None:
     """Chunk of one action, mixture in its first two dims (single-arm mask): moments after a short run."""
     torch.manual_seed(0)
-    cfg = preset("tiny", latent_dim=2, context_dim=8, action_horizon=1)
+    cfg = preset("tiny", latent_dim=2, context_dim=8, action_horizon=1, policy_observation=False)
     policy = FlowPolicy(cfg)
     g = torch.Generator().manual_seed(0)
     batch = 256

@@ -23,7 +23,7 @@ def _joint_loss(model, obs, seed: int = 0):
     actions = torch.randn(b, cfg.action_horizon, 20, generator=g)
     l_wm = model.world_model.loss(z, s, z_future, generator=g)
     l_fm = model.policy.loss(z, s, actions, obs.embodiment, goal=z_future[:, cfg.goal_step - 1], indicator=1.0,
-                             generator=g)
+                             generator=g, observation=model.encoder.direct_observation(obs))
     return l_fm + 0.5 * l_wm, z_future
 
 
@@ -81,9 +81,11 @@ def test_each_embodiment_has_its_own_adapter_and_copy_adapter_seeds_one() -> Non
     g = torch.Generator().manual_seed(0)
     z, s = torch.randn(2, cfg.latent_dim, generator=g), torch.randn(2, cfg.context_dim, generator=g)
     goal, noise = torch.randn(2, cfg.latent_dim, generator=g), torch.randn(2, cfg.action_horizon, 20, generator=g)
+    state = torch.randn(2, cfg.direct_dim, generator=g)
     with torch.no_grad():
-        dual = policy.sample(z, s, "dual_ur", goal=goal, indicator=1.0, noise=noise)
-        humanoid = policy.sample(z, s, "humanoid", goal=goal, indicator=1.0, noise=noise)
+        dual = policy.sample(z, s, "dual_ur", goal=goal, indicator=1.0, noise=noise, observation=state)
+        humanoid = policy.sample(z, s, "humanoid", goal=goal, indicator=1.0, noise=noise, observation=state)
         assert not torch.allclose(dual, humanoid)
         policy.copy_adapter("dual_ur", "humanoid")
-        assert torch.equal(policy.sample(z, s, "humanoid", goal=goal, indicator=1.0, noise=noise), dual)
+        assert torch.equal(policy.sample(z, s, "humanoid", goal=goal, indicator=1.0, noise=noise, observation=state),
+                           dual)

@@ -31,7 +31,7 @@ def _task(config: ModelConfig, n: int, seed: int = 0):
 
 
 def _fit(parameterization: str, steps: int = 800) -> float:
-    config = dataclasses.replace(preset("tiny", embodiments={"single_ur": 1}, reactive=True),
+    config = dataclasses.replace(preset("tiny", embodiments={"single_ur": 1}, reactive=True, policy_observation=False),
                                  action_parameterization=parameterization)
     torch.manual_seed(0)
     policy = FlowPolicy(config)

@@ -124,7 +124,8 @@ def test_reactive_mode_runs_without_world_model_or_pro() -> None:
     assert d.candidates is None and d.scores is None and d.chosen is None
     assert d.timings_ms["world_model"] == 0.0 and d.timings_ms["pro"] == 0.0
     with pytest.raises(ModelError, match="reactive"):
-        reactive.policy.conditioning(d.latent, d.context, goal=d.latent, indicator=1.0)
+        reactive.policy.conditioning(d.latent, d.context, goal=d.latent, indicator=1.0,
+                                     observation=torch.zeros(2, reactive.config.direct_dim), embodiment="dual_ur")
 
 
 def test_eps_follows_the_predicted_subtask(model) -> None:

@@ -12,6 +12,8 @@ from cortex_cli.main import main
 from cortex_sdk import registry
 from cortex_sdk.data.collect import camera_names, state_names
 from cortex_sdk.runtime import DeployConfig, LocalPolicy, SimBackend, chunk_problem, deploy, read_log, summarize
+from cortex_sdk.runtime.log import DecisionLog
+from cortex_sdk.runtime.loop import Deployment
 
 torch.set_num_threads(1)
 
@@ -184,3 +186,32 @@ def test_failing_planner_holds_then_stops_with_the_reason(setup, tmp_path):
     records = read_log(tmp_path / "broken.jsonl")
     assert [r["outcome"] for r in records if r["type"] == "decision"] == ["error"] * 3
     assert [r["why"] for r in records if r["type"] == "event"] == ["error"] * 3
+
+
+def test_crossfade_hands_over_linearly_and_switches_the_gripper_once():
+    from cortex_sdk.control.actions import crossfade
+
+    old, new = np.zeros((5, 10)), np.zeros((5, 10))
+    old[:, 3:9] = new[:, 3:9] = [1, 0, 0, 0, 1, 0]
+    new[:, 0] = 0.05
+    old[:, 9], new[:, 9] = 0.0, 1.0
+    out = crossfade(old, new, 1)
+    assert np.allclose(out[:, 0], 0.05 * np.arange(1, 6) / 6)  # w_i = (i + 1) / (n + 1)
+    assert list(out[:, 9]) == [0, 0, 1, 1, 1]  # discrete: never half-closed
+
+
+def test_a_new_chunk_is_crossfaded_into_the_running_one(setup):
+    """Each chunk loaded while another runs blends the rows both cover; ``blend="none"`` blends none."""
+    emb, task = setup
+    blended = {}
+    for blend in ("none", "crossfade"):
+        backend = SimBackend(emb, task)
+        log = DecisionLog()
+        Deployment(backend, _policy(emb, task), DeployConfig(seed=2, seconds=3.0, blend=blend), log).run()
+        backend.close()
+        loaded = [r for r in log.records if r["type"] == "decision" and r.get("outcome") == "loaded"]
+        assert len(loaded) >= 5
+        blended[blend] = [r.get("blended", 0) for r in loaded]
+    assert not any(blended["none"])
+    # Every chunk after the first arrives with the running one's lead_ticks rows still to go.
+    assert blended["crossfade"][0] == 0 and all(1 <= n <= 6 for n in blended["crossfade"][1:]), blended

@@ -8,7 +8,11 @@ the episode's seed. Before the fix the loop restarted the IK of every chunk
 from the measured joints, which lag the running plan by several ticks; the
 recorded targets then looked several ticks away, the velocity-limited IK traded
 position for orientation and the arm moved the wrong way (back and forth above
-the table, never reaching the item).
+the table, never reaching the item). A second cause (11 of 20 seeds replayed
+before it was fixed): each chunk was made absolute at the measured pose, which
+lags the running plan's targets by centimetres while moving, so every chunk
+boundary stepped the target by the lag difference and the lag grew; now a
+chunk continues the running plan's target (runtime/loop.py, *Continuity*).
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ from cortex_sdk.runtime.loop import Deployment  # noqa: E402
 from cortex_sdk.runtime.policy import PlanResult  # noqa: E402
 from cortex_sdk.training.data import TrainingData  # noqa: E402
 
-SEED = 3  # a clean pick_place episode (the expert places the item in about 7 s)
+SEED = 3  # a clean pick_place episode (the expert places the item in about 6 s)
 
 
 @pytest.fixture(scope="module")
@@ -87,17 +91,28 @@ class _TickedDeployment(Deployment):
         super()._submit(pool)
 
 
+REPLAY_SEEDS = (0, 1, 3, 4, 7, 10)
+"""Seeds 1, 4, 7 and 10 failed the replay before chunks continued the running plan's targets."""
+
+
+@pytest.mark.slow
 def test_recorded_actions_through_the_deploy_path_reproduce_the_expert(tmp_path, backend):
     out = tmp_path / "ds"
-    result = collect(CollectConfig(task="pick_place", embodiment="single_ur", episodes=1, out=str(out),
-                                   failure_rate=0.0, seed=SEED, time_limit_s=15.0), progress=False)
-    assert result.episodes[0].success
+    collected = []
+    for i, seed in enumerate(REPLAY_SEEDS):
+        result = collect(CollectConfig(task="pick_place", embodiment="single_ur", episodes=1, out=str(out),
+                                       failure_rate=0.0, seed=seed, time_limit_s=15.0), progress=False)
+        collected.append(result.episodes[0])
+    assert all(e.success for e in collected)
     data = TrainingData(out, preset("tiny"), 0.0, 0)
-    policy = _Replay(data, 0)
-    log = DecisionLog()
-    _TickedDeployment(backend, policy, DeployConfig(seed=SEED, seconds=15.0), log).run()
-    end = next(r for r in log.records if r["type"] == "end")
-    loaded = [r for r in log.records if r["type"] == "decision" and r.get("outcome") == "loaded"]
-    assert loaded and all(r["offset"] >= 1 for r in loaded)
-    assert end["success"], end
-    assert end["completion_time_s"] < 1.2 * result.episodes[0].sim_time_s + 1.0
+    assert data.reader.num_episodes == len(REPLAY_SEEDS)
+    reproduced = []
+    for episode, expert in enumerate(collected):
+        log = DecisionLog()
+        _TickedDeployment(backend, _Replay(data, episode), DeployConfig(seed=expert.seed, seconds=15.0), log).run()
+        end = next(r for r in log.records if r["type"] == "end")
+        loaded = [r for r in log.records if r["type"] == "decision" and r.get("outcome") == "loaded"]
+        assert loaded and all(r["offset"] >= 1 for r in loaded)
+        reproduced.append(end["success"] and end["completion_time_s"] < 1.2 * expert.sim_time_s + 1.0)
+    # Measured 20 of 20 over seeds 0-19 (11 of 20 before): a rate, so one unlucky seed cannot hide a regression.
+    assert sum(reproduced) >= len(REPLAY_SEEDS) - 1, reproduced

@@ -23,6 +23,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--time-limit", type=float, default=None,
                         help="seconds per episode (default: the task's time limit)")
     parser.add_argument("--camera-size", type=int, default=96, help="square camera resolution (default 96)")
+    parser.add_argument("--action-noise", type=float, default=0.0, metavar="M",
+                        help="DART noise: execute half the expert's chunks shifted by N(0, M^2) m, record the expert's")
     parser.add_argument("--out", required=True, help="dataset directory (created, or appended to)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     parser.add_argument("--json", action="store_true", help="print the run summary as JSON")
@@ -35,7 +37,7 @@ def _collect(args: argparse.Namespace) -> int:
     config = CollectConfig(
         task=args.task, embodiment=args.embodiment, episodes=args.episodes, out=args.out,
         failure_rate=args.failure_rate, workers=args.workers, seed=args.seed, time_limit_s=args.time_limit,
-        camera_size=args.camera_size,
+        camera_size=args.camera_size, action_noise=args.action_noise,
     )
     result = collect(config, progress=not args.no_progress)
     if args.json:

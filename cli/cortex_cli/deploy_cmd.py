@@ -36,6 +36,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--real-time", action="store_true", help="pace ticks to the wall clock (30 Hz)")
     parser.add_argument("--lead-ticks", type=int, default=6, help="request the next chunk this many ticks before "
                                                                   "the current one runs out")
+    parser.add_argument("--blend", choices=("crossfade", "none"), default="crossfade",
+                        help="how a new chunk takes over from the running one (default crossfade)")
+    parser.add_argument("--temperature", type=float, default=1.0,
+                        help="scale of the action head's starting noise (0: deterministic chunks; default 1)")
     parser.add_argument("--camera-size", type=int, default=96, help="rendered camera side in pixels")
     parser.add_argument("--video", type=Path, help="write the scene camera to this MP4")
     parser.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer (needs a display)")
@@ -76,7 +80,8 @@ def _policy(args: argparse.Namespace, embodiment: Any, task: Any) -> Any:
 
     torch.set_num_threads(max(1, args.threads))
     if args.checkpoint is not None:
-        return LocalPolicy.from_checkpoint(args.checkpoint, task, seed=args.seed, k=args.k, wm_steps=args.wm_steps)
+        return LocalPolicy.from_checkpoint(args.checkpoint, task, seed=args.seed, k=args.k, wm_steps=args.wm_steps,
+                                           action_temperature=args.temperature)
     print(f"note: no --checkpoint: planning with a freshly initialised {args.preset!r} model, so the motions are "
           "random small steps (train one with `cortex train`)", file=sys.stderr)
     return LocalPolicy.untrained(args.preset, camera_names(embodiment), embodiment.name, len(embodiment.arms),
@@ -105,6 +110,7 @@ def _run_sim(args: argparse.Namespace) -> int:
         raise ConfigError(f"task {task.name!r} does not support embodiment {embodiment.name!r}; it supports "
                           f"{', '.join(task.embodiments)}")
     config = DeployConfig(seed=args.seed, seconds=args.seconds, lead_ticks=args.lead_ticks, real_time=args.real_time,
+                          blend=args.blend,
                           video=None if args.video is None else str(args.video), viewer=args.viewer)
     log = args.log or Path("runs/deploy") / f"{embodiment.name}-{task.name}-seed{args.seed}.jsonl"
     policy = _policy(args, embodiment, task)

@@ -33,8 +33,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "defines them, completion time, human interventions by cause, 95%% confidence intervals; "
                     "writes OUT/results.json, OUT/table.md, success and ms-per-decision plots against k, and "
                     "videos of failed trials. `cortex eval combine DIR... --out DIR` merges evaluations.")
-    parser.add_argument("action", nargs="?", choices=("combine",), help="combine: merge evaluation directories")
-    parser.add_argument("sources", nargs="*", metavar="DIR", help="evaluation directories for `combine`")
+    parser.add_argument("action", nargs="?", choices=("combine", "twin"),
+                        help="combine: merge evaluation directories; twin: write the results JSON of a report "
+                             "from METHOD=DIR pairs (docs/results/<task>.json)")
+    parser.add_argument("sources", nargs="*", metavar="DIR", help="evaluation directories (`twin`: METHOD=DIR)")
     parser.add_argument("--task", help="task plugin, e.g. pick_place")
     parser.add_argument("--embodiment", help="embodiment plugin, e.g. single_ur")
     parser.add_argument("--checkpoint", type=Path, help="finetune checkpoint (RUN/cortex or RUN/reactive)")
@@ -50,6 +52,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--camera-size", type=int, default=96, help="rendered camera side in pixels")
     parser.add_argument("--no-videos", action="store_true", help="do not keep videos of failed trials")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    parser.add_argument("--blend", choices=("crossfade", "none"), default="crossfade",
+                        help="how a new chunk takes over from the running one (default crossfade)")
+    parser.add_argument("--temperature", type=float, default=1.0,
+                        help="scale of the action head's starting noise (0: deterministic chunks; default 1)")
     parser.add_argument("--out", type=Path, help="output directory")
     parser.add_argument("--quiet", action="store_true", help="no per-trial progress lines")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
@@ -68,6 +74,20 @@ def _print_summary(results: dict) -> None:
 def _handle(args: argparse.Namespace) -> int:
     from cortex_sdk.evaluation import DEFAULT_SEED_START, EvalConfig, combine, run_evaluation
 
+    if args.action == "twin":
+        import json
+
+        from cortex_sdk.evaluation.report import results_twin
+
+        pairs = [p.split("=", 1) for p in args.sources]
+        if not pairs or any(len(p) != 2 for p in pairs) or args.out is None:
+            raise ConfigError("`cortex eval twin` needs METHOD=DIR pairs and --out FILE: cortex eval twin "
+                              "cortex=runs/eval/c reactive=runs/eval/r --out docs/results/pick_place.json")
+        twin = results_twin(dict(pairs))
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(twin, indent=2) + "\n")
+        print_json(twin) if args.json else print(f"wrote {args.out}")
+        return 0
     if args.action == "combine":
         if not args.sources:
             raise ConfigError("`cortex eval combine` needs evaluation directories: cortex eval combine A B --out C")
@@ -85,7 +105,7 @@ def _handle(args: argparse.Namespace) -> int:
             trials=args.trials, ks=args.k, workers=args.workers,
             seed_start=DEFAULT_SEED_START if args.seed_start is None else args.seed_start,
             time_limit_s=args.time_limit, camera_size=args.camera_size, videos=not args.no_videos,
-            failure=args.failure, threads=args.threads)
+            failure=args.failure, threads=args.threads, blend=args.blend, action_temperature=args.temperature)
         results = run_evaluation(config, progress=not args.quiet)
     if args.json:
         print_json(results)

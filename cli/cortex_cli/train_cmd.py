@@ -79,6 +79,8 @@ def register_recipe(sub: argparse._SubParsersAction) -> None:
     rec.add_argument("--embodiment", required=True)
     rec.add_argument("--out", required=True, help="run directory (data, encoder, pro, cortex, reactive)")
     rec.add_argument("--preset", default="small")
+    rec.add_argument("--obs", choices=("vision", "state"), default=None,
+                     help="observation mode: cameras (default) or robot state plus the simulation's object poses")
     rec.add_argument("--episodes", type=int, default=None)
     rec.add_argument("--workers", type=int, default=None, help="collection processes")
     rec.add_argument("--encoder-steps", type=int, default=None)
@@ -99,7 +101,8 @@ def _recipe(args: argparse.Namespace) -> int:
 
     values = {"task": args.task, "embodiment": args.embodiment, "out": args.out, "preset": args.preset,
               "episodes": args.episodes, "workers": args.workers, "encoder_steps": args.encoder_steps,
-              "pro_steps": args.pro_steps, "finetune_steps": args.finetune_steps, "batch_size": args.batch_size}
+              "pro_steps": args.pro_steps, "finetune_steps": args.finetune_steps, "batch_size": args.batch_size,
+              "observation": args.obs}
     config = RecipeConfig(**{k: v for k, v in values.items() if v is not None})
     if args.no_reactive:
         config.reactive = False

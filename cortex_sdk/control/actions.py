@@ -78,3 +78,24 @@ def absolute_targets(targets: np.ndarray, gripper: np.ndarray, width: int) -> np
         out[:, s + 3 : s + 9] = matrix_to_rot6d(targets[:, a, :3, :3])
         out[:, s + 9] = gripper[:, a]
     return out
+
+
+def crossfade(old: np.ndarray, new: np.ndarray, n_arms: int) -> np.ndarray:
+    """Absolute chunks ``(n, width)`` of the same ticks, ``old`` handing over to ``new`` linearly.
+
+    Row ``i`` of ``n`` takes ``w_i = (i + 1) / (n + 1)`` of ``new``: positions and 6D rotations
+    are interpolated (``rot6d_to_matrix`` re-orthonormalises; two chunks a few ticks apart differ by
+    degrees, far from the antipodal case where a 6D blend degenerates), and each gripper command
+    switches to the new chunk's at ``w >= 1/2`` (it is discrete: a blend would half-close it).
+    Why: a fresh chunk replacing the running one mid-motion puts a step into the target stream.
+    """
+    old, new = np.asarray(old, dtype=float), np.asarray(new, dtype=float)
+    if old.shape != new.shape:
+        raise ValueError(f"crossfade needs chunks of one shape, got {old.shape} and {new.shape}")
+    n = old.shape[0]
+    w = (np.arange(1, n + 1) / (n + 1))[:, None]
+    out = (1.0 - w) * old + w * new
+    for a in range(n_arms):
+        g = a * ARM_ACTION_DIM + ARM_ACTION_DIM - 1
+        out[:, g] = np.where(w[:, 0] >= 0.5, new[:, g], old[:, g])
+    return out

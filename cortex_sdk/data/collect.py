@@ -78,7 +78,7 @@ import numpy as np
 
 from cortex_sdk.config import Config, require
 from cortex_sdk.contract import ACTION_DIM, ARM_ACTION_DIM, MAX_ARMS, Embodiment, InterventionCause, Task
-from cortex_sdk.control.actions import absolute_targets
+from cortex_sdk.control.actions import absolute_targets, to_absolute
 from cortex_sdk.control.rotations import rot6d_to_matrix
 from cortex_sdk.data import format as fmt
 from cortex_sdk.data.spec import DatasetSpec
@@ -111,6 +111,11 @@ class CollectConfig(Config):
     """Seconds per episode; None uses the task's ``thresholds.time_limit_s``."""
     camera_size: int = 96
     """Square camera resolution (pixels) of every recorded camera."""
+    action_noise: float = 0.0
+    """m: DART-style noise injection. Half of the expert's chunks are executed shifted by a random
+    translation (per arm, N(0, action_noise^2) per axis, the same for the whole chunk) while the dataset
+    records the expert's own chunk: the demonstrations then show how the expert recovers from small
+    deviations, the states a cloned policy drifts into and clean demonstrations never visit."""
 
     def __post_init__(self) -> None:
         require(isinstance(self.episodes, int) and self.episodes >= 1,
@@ -124,6 +129,7 @@ class CollectConfig(Config):
         require(16 <= self.camera_size <= 1024 and self.camera_size % 2 == 0,
                 f"collect.camera_size = {self.camera_size} must be an even number in 16..1024")
         require(bool(str(self.out).strip()), "collect.out is empty; give the dataset directory")
+        require(0.0 <= self.action_noise <= 0.05, f"collect.action_noise = {self.action_noise} m must lie in [0, 0.05]")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -269,7 +275,25 @@ def action_names(embodiment: Embodiment) -> list[str]:
     return names
 
 
-def collection_spec(embodiment: Embodiment, task: Task, camera_size: int = 96) -> DatasetSpec:
+def environment_state_names(object_names: Sequence[str]) -> list[str]:
+    """Names of :meth:`Observation.environment_vector` entries: per object ``x y z`` and the 6D rotation."""
+    return [f"{obj}.{c}" for obj in object_names for c in ("x", "y", "z", *ROTATION_NAMES)]
+
+
+def scene_object_names(embodiment: Embodiment, task: Task) -> tuple[str, ...]:
+    """The task objects (free bodies) of ``task``'s scene on ``embodiment``, in simulation order."""
+    from cortex_sdk.sim.env import Simulation
+    from cortex_sdk.sim.scene import SimConfig
+
+    sim = Simulation(embodiment, task, SimConfig(render=False))
+    try:
+        return tuple(sim.object_names)
+    finally:
+        sim.close()
+
+
+def collection_spec(embodiment: Embodiment, task: Task, camera_size: int = 96,
+                    object_names: Sequence[str] = ()) -> DatasetSpec:
     """The :class:`DatasetSpec` of a collection of ``task`` on ``embodiment`` (module docstring)."""
     from cortex_sdk.data.format import FORCE_NAMES
     from cortex_sdk.sim.telemetry import CHANNELS
@@ -281,6 +305,7 @@ def collection_spec(embodiment: Embodiment, task: Task, camera_size: int = 96) -
         cameras={cam: [camera_size, camera_size] for cam in camera_names(embodiment)},
         force=True,
         force_names=[f"{arm.name}.{c}" for arm in embodiment.arms for c in FORCE_NAMES],
+        environment_state_names=environment_state_names(object_names),
         telemetry=[*CHANNELS, *EXTRA_TELEMETRY],
         progress=True,
         subtasks=[s.name for s in task.subtasks],
@@ -336,6 +361,9 @@ def _frame(obs: Any, action: np.ndarray, record: Any) -> dict[str, Any]:
     frame: dict[str, Any] = {fmt.CAMERA_PREFIX + cam: img for cam, img in obs.images.items()}
     frame[fmt.STATE_KEY] = obs.state_vector()
     frame[fmt.FORCE_KEY] = obs.force_torque.reshape(-1)
+    env = obs.environment_vector()
+    if env is not None and env.size:
+        frame[fmt.ENV_STATE_KEY] = env
     frame[fmt.ACTION_KEY] = action
     for channel, value in zip(CHANNELS, tele.vector()):
         frame[fmt.TELEMETRY_PREFIX + channel] = value
@@ -347,7 +375,17 @@ def _frame(obs: Any, action: np.ndarray, record: Any) -> dict[str, Any]:
     return frame
 
 
-def record_episode(sim: Any, writer: Any, plan: EpisodePlan, time_limit_s: float | None = None) -> EpisodeSummary:
+def _perturbed(chunk: np.ndarray, n_arms: int, rng: np.random.Generator, sigma: float) -> np.ndarray:
+    """``chunk`` with each arm's translations shifted by one N(0, sigma^2 I) offset (rotations, gripper kept)."""
+    out = np.array(chunk, dtype=float, copy=True)
+    for a in range(n_arms):
+        s = a * ARM_ACTION_DIM
+        out[:, s:s + 3] += rng.normal(0.0, sigma, 3)
+    return out
+
+
+def record_episode(sim: Any, writer: Any, plan: EpisodePlan, time_limit_s: float | None = None,
+                   action_noise: float = 0.0) -> EpisodeSummary:
     """Run the task's expert for one planned episode in ``sim`` and record it with ``writer``.
 
     The episode is committed (crash-safe) when this returns; on an exception
@@ -363,6 +401,8 @@ def record_episode(sim: Any, writer: Any, plan: EpisodePlan, time_limit_s: float
     writer.start_episode(task=sim.instruction, embodiment=sim.embodiment.name)
     events: dict[str, int] = {}
     frames = 0
+    noise = np.random.default_rng([plan.seed, 0xDA27])  # its own stream: the scene's randomisation is untouched
+    n_arms = len(sim.embodiment.arms)
     try:
         outcome = task.outcome(sim)
         while not outcome.success and sim.time < limit:
@@ -372,8 +412,16 @@ def record_episode(sim: Any, writer: Any, plan: EpisodePlan, time_limit_s: float
             def after_tick(_record, before=before):
                 before.append(sim.observe(render=True))
 
-            result = sim.execute(chunk, on_step=after_tick, ticks=sim.config.replan_ticks)
+            perturb = action_noise > 0 and noise.random() < 0.5
+            executed = _perturbed(chunk, n_arms, noise, action_noise) if perturb else chunk
+            result = sim.execute(executed, on_step=after_tick, ticks=sim.config.replan_ticks)
             actions = absolute_targets(result.trajectory.targets, result.trajectory.gripper, ACTION_DIM)
+            if perturb:  # the label is what the expert asked for, not the shifted chunk that ran
+                width = n_arms * ARM_ACTION_DIM
+                intended = to_absolute(np.asarray(chunk, dtype=float)[:, :width], obs.ee_poses)
+                actions = actions.copy()
+                rows = min(len(actions), len(intended))
+                actions[:rows, :width] = intended[:rows]
             for t, record in enumerate(result.steps):
                 frame = _frame(before[t], actions[t], record)
                 if frame[fmt.FAILURE_KEY]:
@@ -389,7 +437,7 @@ def record_episode(sim: Any, writer: Any, plan: EpisodePlan, time_limit_s: float
         except Exception:  # noqa: BLE001 - keep the original error; repair drops the folder later
             pass
         raise
-    writer.end_episode(outcome, interventions=list(sim.interventions), failure_cause=plan.failure)
+    writer.end_episode(outcome, interventions=list(sim.interventions), failure_cause=plan.failure, seed=plan.seed)
     return EpisodeSummary(
         index=plan.index, seed=plan.seed, failure=plan.failure, frames=frames, success=bool(outcome.success),
         credit=float(outcome.credit), detail=outcome.detail,
@@ -423,10 +471,11 @@ def _worker_main(worker: int, config_data: dict[str, Any], jobs: Any, results: A
 
         config = CollectConfig.from_dict(config_data)
         embodiment, task = _build(config)
+        # The state observation mode also records the object poses (observation.environment_state).
         sim = Simulation(embodiment, task, SimConfig(render=True, camera_width=config.camera_size,
-                                                     camera_height=config.camera_size))
+                                                     camera_height=config.camera_size, observation_mode="state"))
         writer = DatasetWriter(config.out)  # the parent created the dataset; its spec is on disk
-        expected = collection_spec(embodiment, task, config.camera_size).features()
+        expected = collection_spec(embodiment, task, config.camera_size, sim.object_names).features()
         if writer.spec.features() != expected or set(sim.cameras) != set(camera_names(embodiment)):
             raise DatasetError(f"{config.out} holds features that differ from this collection's; "
                                "record into a new directory")
@@ -444,7 +493,7 @@ def _worker_main(worker: int, config_data: dict[str, Any], jobs: Any, results: A
             plan = EpisodePlan(**item)
             results.put(("start", worker, plan.index))
             try:
-                summary = record_episode(sim, writer, plan, config.time_limit_s)
+                summary = record_episode(sim, writer, plan, config.time_limit_s, config.action_noise)
             except KeyboardInterrupt:
                 raise
             except Exception as exc:  # noqa: BLE001 - one bad episode must not stop the others
@@ -509,7 +558,7 @@ def collect(config: CollectConfig, progress: bool = True,
     wall = time.perf_counter()
     embodiment, task = _build(config)
     plans = plan_episodes(config, task.failure_modes)
-    spec = collection_spec(embodiment, task, config.camera_size)
+    spec = collection_spec(embodiment, task, config.camera_size, scene_object_names(embodiment, task))
     # Creating the dataset here checks an existing one for the same features before any work starts.
     DatasetWriter(config.out, spec)
     os.environ.setdefault("MUJOCO_GL", "egl")  # inherited by the spawned workers

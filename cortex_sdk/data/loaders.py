@@ -40,6 +40,12 @@ from cortex_sdk.data.reader import DatasetReader
 from cortex_sdk.data.stats import NormMode, Normalizer
 from cortex_sdk.errors import DatasetError
 
+POSITION_MAX_SCALE = 0.05
+"""Cap (m) on the normalisation scale of position entries (``*.x``, ``*.y``, ``*.z``) of the robot and
+object state: a centimetre stays at least 0.2 normalised units however far things travel."""
+ENV_STATE_MIN_SCALE = 0.01
+"""Floor of the normalisation scale of ``observation.environment_state`` entries (m, or 6D-rotation units)."""
+
 Encoder = Callable[[dict[str, Any]], torch.Tensor]
 """``encoder(observation) -> (B, *latent)``; ``observation`` has the fields of
 ``cortex_sdk.models.encoder.ObservationBatch``: ``images`` (camera name ->
@@ -170,12 +176,27 @@ class _Observations:
             raise DatasetError(f"cameras {unknown} are not in the dataset; it has {sorted(fm.cameras)}")
         self.camera_names = names
         self.camera_keys = {c: fm.cameras[c] for c in names}
-        keys = [k for k in (fm.state, fm.action, fm.force) if k is not None]
+        keys = [k for k in (fm.state, fm.action, fm.force, fm.environment_state) if k is not None]
         stats = reader.stats or {}
         self.normalizer = Normalizer.from_stats(stats, keys, config.normalization)
+        if fm.environment_state is not None:
+            # An object's tilt entries barely vary in demonstrations (std ~1e-3); without a floor a
+            # few degrees of tilt at deploy time would read as tens of standard deviations.
+            key = fm.environment_state
+            self.normalizer.scale[key] = np.maximum(self.normalizer.scale[key], ENV_STATE_MIN_SCALE)
+        for key in (fm.state, fm.environment_state):
+            # Positions: items travel 0.4 m between bins, so their std is ~0.17 m and an item's place inside
+            # its bin (+-4.5 cm, what the grasp depends on) would span only +-0.27 normalised units, too
+            # little for the head to resolve (measured: the first chunk's y correlated 0.2 with the expert's,
+            # x, whose std is 1 cm, 0.998). A cap on the scale keeps a centimetre at >= 0.2 units.
+            names = reader.features.get(key, {}).get("names") if key else None
+            if names:
+                cap = np.array([POSITION_MAX_SCALE if n.endswith((".x", ".y", ".z")) else np.inf for n in names])
+                self.normalizer.scale[key] = np.minimum(self.normalizer.scale[key], cap).astype(np.float32)
         self.state = self._norm(fm.state)
         self.action = self._norm(fm.action)
         self.force = self._norm(fm.force) if fm.force else None
+        self.environment_state = self._norm(fm.environment_state) if fm.environment_state else None
         n = reader.num_frames
         self.task_index = torch.from_numpy(reader.column("task_index").reshape(-1).astype(np.int64)) \
             if "task_index" in reader.features else torch.zeros(n, dtype=torch.int64)
@@ -205,6 +226,7 @@ class _Observations:
             "images": self.images(idx),
             "state": self.state[tidx],
             "force": None if self.force is None else self.force[tidx],
+            "environment_state": None if self.environment_state is None else self.environment_state[tidx],
             "embodiment": [self.embodiment[int(e)] for e in self.episode_of[tidx]],
             "instruction": [tasks[int(t)] if tasks else "" for t in self.task_index[tidx]],
         }
@@ -309,6 +331,8 @@ class WindowDataset(torch.utils.data.Dataset):
         out["risk"] = torch.from_numpy((risk > 0).astype(np.float32))
         if self.obs.force is not None:
             out["observation.force"] = self.obs.force[tt]
+        if self.obs.environment_state is not None:
+            out[fmt.ENV_STATE_KEY] = self.obs.environment_state[tt]
         if self.latents is not None:
             out["latent"] = self.latents.latents[tt]
             out["future.latent"] = self.latents.latents[torch.from_numpy(fut_idx)]
@@ -346,4 +370,5 @@ def observation_fields(batch: dict[str, Any], prefix: str = "") -> dict[str, Any
     """
     images = {k[len(prefix + fmt.CAMERA_PREFIX):]: v for k, v in batch.items() if k.startswith(prefix + fmt.CAMERA_PREFIX)}
     return {"images": images, "state": batch["observation.state"], "force": batch.get("observation.force"),
-            "embodiment": list(batch["embodiment"]), "instruction": list(batch["task"])}
+            "embodiment": list(batch["embodiment"]), "instruction": list(batch["task"]),
+            "object_state": batch.get(fmt.ENV_STATE_KEY)}

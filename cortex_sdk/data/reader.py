@@ -47,6 +47,8 @@ class FeatureMap:
     force: str | None = None
     telemetry: dict[str, str] = dataclasses.field(default_factory=dict)
     progress: str | None = None
+    environment_state: str | None = None
+    """Privileged scene state (object poses) for the ``state`` observation mode; None when not recorded."""
 
     @classmethod
     def from_json(cls, source: str | Path | dict) -> "FeatureMap":
@@ -60,7 +62,7 @@ class FeatureMap:
                 raise DatasetError(f"feature map {path} does not exist; check the --map path") from None
             except json.JSONDecodeError as exc:
                 raise DatasetError(f"feature map {path} is not valid JSON ({exc}); fix the file") from None
-        allowed = {"cameras", "state", "action", "force", "telemetry", "progress"}
+        allowed = {"cameras", "state", "action", "force", "telemetry", "progress", "environment_state"}
         unknown = sorted(set(data) - allowed)
         if unknown or "state" not in data or "action" not in data:
             raise DatasetError(
@@ -68,7 +70,8 @@ class FeatureMap:
                 f"{sorted(allowed - {'state', 'action'})} (unknown: {unknown})"
             )
         return cls(cameras=dict(data.get("cameras", {})), state=data["state"], action=data["action"],
-                   force=data.get("force"), telemetry=dict(data.get("telemetry", {})), progress=data.get("progress"))
+                   force=data.get("force"), telemetry=dict(data.get("telemetry", {})), progress=data.get("progress"),
+                   environment_state=data.get("environment_state"))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -80,7 +83,7 @@ class FeatureMap:
             if key not in features or features[key]["dtype"] not in fmt.VISUAL_DTYPES:
                 problems.append(f"camera {name!r} -> {key!r} is not a video/image feature")
         for role, key in [("state", self.state), ("action", self.action), ("force", self.force),
-                          ("progress", self.progress), *[(f"telemetry {c!r}", k) for c, k in self.telemetry.items()]]:
+                          ("progress", self.progress), ("environment_state", self.environment_state), *[(f"telemetry {c!r}", k) for c, k in self.telemetry.items()]]:
             if key is None:
                 continue
             if key not in features or features[key]["dtype"] not in fmt.NUMERIC_DTYPES:
@@ -120,7 +123,9 @@ def infer_feature_map(features: dict[str, dict]) -> FeatureMap:
     force = fmt.FORCE_KEY if fmt.FORCE_KEY in features else None
     telemetry = {k[len(fmt.TELEMETRY_PREFIX):]: k for k in numeric if k.startswith(fmt.TELEMETRY_PREFIX)}
     progress = fmt.PROGRESS_KEY if fmt.PROGRESS_KEY in features else None
-    return FeatureMap(cameras=cams, state=state, action=action, force=force, telemetry=telemetry, progress=progress)
+    env = fmt.ENV_STATE_KEY if fmt.ENV_STATE_KEY in features else None
+    return FeatureMap(cameras=cams, state=state, action=action, force=force, telemetry=telemetry, progress=progress,
+                      environment_state=env)
 
 
 _EPISODE_REQUIRED = ("episode_index", "length", "dataset_from_index", "dataset_to_index",

@@ -13,6 +13,7 @@ from cortex_sdk.data.format import (
     DEFAULT_CHUNK_SIZE,
     DEFAULT_DATA_FILE_SIZE_IN_MB,
     DEFAULT_VIDEO_FILE_SIZE_IN_MB,
+    ENV_STATE_KEY,
     FAILURE_KEY,
     FORCE_KEY,
     FORCE_NAMES,
@@ -45,6 +46,8 @@ class DatasetSpec(Config):
     force: bool = True
     force_names: list[str] = dataclasses.field(default_factory=lambda: list(FORCE_NAMES))
     """Entries of ``observation.force``: one wrist ``[fx fy fz tx ty tz]`` by default, 6 per arm for several."""
+    environment_state_names: list[str] = dataclasses.field(default_factory=list)
+    """Entries of ``observation.environment_state`` (privileged object poses); empty omits the feature."""
     telemetry: list[str] = dataclasses.field(default_factory=_default_telemetry)
     progress: bool = True
     subtasks: list[str] = dataclasses.field(default_factory=list)
@@ -90,6 +93,9 @@ class DatasetSpec(Config):
         feats[ACTION_KEY] = {"dtype": "float32", "shape": [len(self.action_names)], "names": list(self.action_names)}
         if self.force:
             feats[FORCE_KEY] = {"dtype": "float32", "shape": [len(self.force_names)], "names": list(self.force_names)}
+        if self.environment_state_names:
+            feats[ENV_STATE_KEY] = {"dtype": "float32", "shape": [len(self.environment_state_names)],
+                                    "names": list(self.environment_state_names)}
         for channel in self.telemetry:
             feats[TELEMETRY_PREFIX + channel] = {"dtype": "float32", "shape": [1], "names": None}
         if self.progress:

@@ -318,12 +318,15 @@ class DatasetWriter:
         outcome: Outcome | None = None,
         interventions: Sequence[Intervention] = (),
         failure_cause: str | None = None,
+        seed: int | None = None,
     ) -> int:
         """Commit the episode (crash-safe from here on); returns its number of frames.
 
         ``outcome`` is the task's success and credit (``None`` when unknown,
         e.g. imported demonstrations); ``failure_cause`` names what went wrong
-        (the injected failure mode, or the cause of the end).
+        (the injected failure mode, or the cause of the end); ``seed`` the
+        simulation seed the episode was reset with (``cortex/seed``: which seeds a
+        policy was trained on, so evaluation can keep clear of them).
         """
         ep = self._episode
         if ep is None:
@@ -362,6 +365,7 @@ class DatasetWriter:
             "interventions": len(interventions),
             "intervention_causes": [i.cause.value for i in interventions],
             "failure_cause": failure_cause,
+            "seed": None if seed is None else int(seed),
             "stats": stats_to_json(stats),
         }
         fmt.atomic_write_json(ep.folder / "episode.json", record)
@@ -627,6 +631,7 @@ def _publish(root: Path, info: dict, spec: DatasetSpec, rows: list[dict[str, Any
             "intervention_causes": rec["intervention_causes"],
             "failure_cause": rec["failure_cause"],
             "cortex/uid": rec["uid"],
+            "cortex/seed": rec.get("seed"),
         })
 
     fmt.atomic_write_parquet(root / fmt.TASKS_PATH, fmt.tasks_table(tasks))
@@ -645,6 +650,7 @@ _EPISODE_TYPES = {
     "meta/episodes/chunk_index": pa.int64(), "meta/episodes/file_index": pa.int64(),
     "embodiment": pa.string(), "success": pa.bool_(), "credit": pa.float64(), "interventions": pa.int64(),
     "intervention_causes": pa.list_(pa.string()), "failure_cause": pa.string(), "cortex/uid": pa.string(),
+    "cortex/seed": pa.int64(),
 }
 
 

@@ -75,6 +75,10 @@ class EvalConfig(Config):
     failure: str | None = None
     """``expert`` only: inject this failure mode of the task into the scripted expert."""
     lead_ticks: int = 6
+    blend: str = "crossfade"
+    """How each new chunk takes over from the running one (:class:`~cortex_sdk.runtime.DeployConfig`)."""
+    action_temperature: float = 1.0
+    """Scale of the action head's starting noise (:class:`~cortex_sdk.planning.PlannerConfig`; 0: deterministic)."""
     threads: int = 1
     """Torch threads per worker."""
 
@@ -172,8 +176,8 @@ def count_causes(interventions: list[dict[str, Any]]) -> dict[str, int]:
 def training_seeds(checkpoint: str | Path) -> dict[str, Any]:
     """The reset seeds of a checkpoint's training episodes: ``{"start", "stop", "source"}`` (stop exclusive).
 
-    The dataset records its episode count, not its seeds; the seeds follow from
-    the collection's first seed: ``RUN/recipe.json`` (``cortex train``) when it
+    Read from the dataset's per-episode ``cortex/seed`` where it records them; older datasets
+    record only their episode count, and the seeds follow from the collection's first seed: ``RUN/recipe.json`` (``cortex train``) when it
     sits beside the dataset, else ``cortex collect``'s default first seed, 0.
     """
     from cortex_sdk.training import Checkpoint
@@ -182,6 +186,12 @@ def training_seeds(checkpoint: str | Path) -> dict[str, Any]:
     dataset = record.get("dataset", {})
     episodes = int(dataset.get("episodes") or 0)
     root = Path(dataset["root"]) if dataset.get("root") else None
+    if root is not None and (root / "meta" / "info.json").is_file():
+        from cortex_sdk.data.reader import DatasetReader
+
+        seeds = [e.get("cortex/seed") for e in DatasetReader(root).episodes]
+        if seeds and all(s is not None for s in seeds):  # recorded per episode since collection records them
+            return {"start": int(min(seeds)), "stop": int(max(seeds)) + 1, "source": f"{root} (cortex/seed)"}
     recipe = root.parent / "recipe.json" if root is not None else None
     if recipe is not None and recipe.is_file():
         cfg = json.loads(recipe.read_text()).get("config", {})
@@ -280,7 +290,8 @@ def _policy_trial(config: EvalConfig, k: int | None, seed: int) -> TrialRecord:
     torch.set_num_threads(config.threads)
     task, embodiment = _plugins(config)
     backend = _cached("backend", lambda: SimBackend(embodiment, task, camera_size=config.camera_size))
-    policy = _cached(f"policy:{k}", lambda: LocalPolicy.from_checkpoint(config.checkpoint, task, seed=seed, k=k))
+    policy = _cached(f"policy:{k}", lambda: LocalPolicy.from_checkpoint(
+        config.checkpoint, task, seed=seed, k=k, action_temperature=config.action_temperature))
     policy.generator.manual_seed(seed)  # each trial's decisions depend on its seed only, not on the worker's history
     tag = config.method if k is None else f"{config.method}_k{k}"
     log = Path(config.out) / "logs" / f"{tag}_seed{seed}.jsonl"
@@ -288,7 +299,7 @@ def _policy_trial(config: EvalConfig, k: int | None, seed: int) -> TrialRecord:
     video = _video_path(config, config.method, k, seed) if config.videos else None
     if video is not None:
         video.parent.mkdir(parents=True, exist_ok=True)
-    deploy_config = DeployConfig(seed=seed, seconds=config.time_limit_s, lead_ticks=config.lead_ticks,
+    deploy_config = DeployConfig(seed=seed, seconds=config.time_limit_s, lead_ticks=config.lead_ticks, blend=config.blend,
                                  video=None if video is None else str(video))
     report = deploy(backend, policy, deploy_config, log_path=log, cameras=camera_names(embodiment),
                     describe={"evaluation": config.method})

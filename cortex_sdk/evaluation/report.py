@@ -28,6 +28,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from cortex_sdk.contract import InterventionCause
 from cortex_sdk.errors import ConfigError
 from cortex_sdk.evaluation.protocol import TrialRecord, count_causes
@@ -222,3 +224,45 @@ def combine(paths: list[str | Path], out: str | Path | None = None) -> dict[str,
     if out is not None:
         return write_outputs(meta, trials, out)
     return {**meta, "groups": aggregate(trials), "trials": [t.to_dict() for t in trials]}
+
+
+RESULT_METHODS = ("cortex", "reactive", "cortex_state", "reactive_state", "cortex_random_select", "expert",
+                  "lerobot_act", "lerobot_diffusion")
+"""Method names of a results twin (DESIGN.md section 9)."""
+
+
+def results_twin(sources: dict[str, str | Path], train_seeds: list[int] | None = None) -> dict[str, Any]:
+    """The machine-readable twin of a report, ``docs/results/<task>.json`` (DESIGN.md section 9).
+
+    ``sources`` maps a method name of :data:`RESULT_METHODS` to an evaluation directory (``cortex eval --out``);
+    success is counted on the strict check, and success without intervention beside it.
+    """
+    unknown = sorted(set(sources) - set(RESULT_METHODS))
+    if unknown:
+        raise ConfigError(f"results twin: unknown method names {unknown}; use {list(RESULT_METHODS)}")
+    runs = {name: load_results(path) for name, path in sources.items()}
+    where = {(r["task"], r["embodiment"]) for r in runs.values()}
+    if len(where) != 1:
+        raise ConfigError(f"results twin: the evaluations cover different tasks/embodiments {sorted(where)}")
+    task, embodiment = next(iter(where))
+    methods, codes, eval_seeds = {}, set(), set()
+    for name, run in runs.items():
+        trials = [TrialRecord.from_dict(t) for t in run["trials"]]
+        codes.add(run.get("code"))
+        eval_seeds.update(t.seed for t in trials)
+        clean = sum(1 for t in trials if t.success and not t.interventions)
+        ms = [t.ms_per_decision for t in trials if t.ms_per_decision is not None]
+        interval = wilson_interval(sum(t.success for t in trials), len(trials)).to_dict()
+        methods[name] = {
+            "trials": len(trials), "success": interval["value"], "success_ci": [interval["low"], interval["high"]],
+            "success_without_intervention": round(clean / len(trials), 4),
+            "credit": round(float(np.mean([t.credit for t in trials])), 4),
+            "interventions": sum(len(t.interventions) for t in trials),
+            "ms_per_decision": round(float(np.mean(ms)), 2) if ms else None,
+            "source": str(sources[name]), "seeds": [min(t.seed for t in trials), max(t.seed for t in trials) + 1],
+            "checkpoint": run.get("checkpoint"),
+        }
+        if train_seeds is None and run.get("training_seeds"):
+            train_seeds = [run["training_seeds"]["start"], run["training_seeds"]["stop"]]
+    return {"task": task, "embodiment": embodiment, "code": sorted(c for c in codes if c),
+            "train_seeds": train_seeds, "eval_seeds": [min(eval_seeds), max(eval_seeds) + 1], "methods": methods}

@@ -7,8 +7,9 @@ A backbone directory holds two files::
 
 ``kind`` picks a factory registered with :func:`register_backbone`; the
 factory builds the module from ``config`` and the weights are loaded into it
-strictly. The built-in kinds are ``cortex_text`` (:class:`TextEncoder`) and
-``cortex_vision`` (:class:`~cortex_sdk.models.encoder.ImageTrunk`), so a
+strictly. The built-in kinds are ``cortex_text`` (:class:`TextEncoder`),
+``cortex_vision`` (:class:`~cortex_sdk.models.encoder.ImageTrunk`) and
+``cortex_keypoints`` (:class:`~cortex_sdk.models.encoder.KeypointTrunk`), so a
 trained model's text or image trunk can seed another model. To plug in, say,
 a local vision-language model, register a factory for a new kind that
 returns an ``nn.Module`` with an integer attribute ``dim`` (the embedding
@@ -85,3 +86,8 @@ def _register_builtin() -> None:
         from cortex_sdk.models.encoder import ImageTrunk
 
         register_backbone("cortex_vision", lambda c: ImageTrunk(c["image_size"], c["channels"], c["dim"]))
+    if "cortex_keypoints" not in _FACTORIES:
+        from cortex_sdk.models.encoder import KeypointTrunk
+
+        register_backbone("cortex_keypoints", lambda c: KeypointTrunk(c["image_size"], c["channels"], c["dim"],
+                                                                      c.get("keypoints", 32)))

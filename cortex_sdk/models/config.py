@@ -45,6 +45,10 @@ class ModelConfig(Config):
     """Force/torque width (6 per arm, MAX_ARMS arms), zero-padded; absent force is flagged."""
     object_state_dim: int = 0
     """Privileged object-state width for the ``state`` observation mode (0 = not used)."""
+    observation_mode: str = "vision"
+    """``"vision"``: camera images (+ robot state, force, instruction). ``"state"``: no images; the
+    privileged object state (LeRobot's ``observation.environment_state``, ``object_state_dim`` wide)
+    instead: the pipeline's upper bound, where a failure is in actions or execution, not perception."""
     embodiments: dict[str, int] = dataclasses.field(default_factory=lambda: dict(DEFAULT_EMBODIMENTS))
     """Embodiment name -> number of arms (sets its action mask and picks its adapters)."""
     # --- instruction
@@ -57,6 +61,12 @@ class ModelConfig(Config):
     vision_backbone_dir: str | None = None
     """Local directory holding pretrained image-trunk weights (see models.encoder)."""
     # --- latent and context
+    vision_features: str = "keypoints"
+    """Image trunk: ``keypoints`` (spatial-softmax keypoints, :class:`~cortex_sdk.models.encoder.KeypointTrunk`)
+    or ``flatten`` (a flattened conv map, :class:`~cortex_sdk.models.encoder.ImageTrunk`; records without
+    the field predate the choice and use it)."""
+    keypoints: int = 32
+    """Spatial-softmax keypoint maps per camera (``vision_features = "keypoints"``)."""
     conv_channels: int = 16
     latent_dim: int = 32
     """d_z: width of the visual latent z_t shared by world model, PRO and policy."""
@@ -104,6 +114,10 @@ class ModelConfig(Config):
     ``x - eps``; at the tiny preset (64 wide, 240 values) it cannot, and its samples ignore the observation."""
     action_min_gap: float = 0.05
     """Floor on ``1 - t`` when a data estimate is turned into a velocity (``action_parameterization = "data"``)."""
+    policy_observation: bool = True
+    """Feed the normalised robot state (and object state) to the action head directly, beside ``z_t``:
+    a head that sees proprioception only through a 32-wide latent cannot place the gripper to a centimetre.
+    Records without the field predate it: False."""
     reactive: bool = False
     """Reactive ablation: no world model, no PRO; the policy sees s_t and z_t only."""
 
@@ -135,6 +149,14 @@ class ModelConfig(Config):
         require(self.pro_dim % self.pro_heads == 0, f"model.pro_dim = {self.pro_dim} must be divisible by model.pro_heads = {self.pro_heads}")
         for field in ("wm_flow_alpha", "wm_flow_beta", "action_flow_alpha", "action_flow_beta"):
             require(getattr(self, field) > 0, f"model.{field} = {getattr(self, field)} must be > 0")
+        require(self.vision_features in ("keypoints", "flatten"),
+                f"model.vision_features = {self.vision_features!r} must be 'keypoints' or 'flatten'")
+        require(isinstance(self.keypoints, int) and self.keypoints >= 1, f"model.keypoints = {self.keypoints!r} must be >= 1")
+        require(self.observation_mode in ("vision", "state"),
+                f"model.observation_mode = {self.observation_mode!r} must be 'vision' or 'state'")
+        require(self.observation_mode != "state" or self.object_state_dim > 0,
+                "model.observation_mode = 'state' needs model.object_state_dim > 0 (the width of the dataset's "
+                "observation.environment_state); `cortex train --obs state` sets it from the data")
         require(self.action_parameterization in ("data", "velocity"),
                 f"model.action_parameterization = {self.action_parameterization!r} must be 'data' or 'velocity'")
         require(0.0 < self.action_min_gap < 1.0, f"model.action_min_gap = {self.action_min_gap} must lie in (0, 1)")
@@ -142,15 +164,25 @@ class ModelConfig(Config):
 
     @classmethod
     def from_dict(cls, data: dict) -> "ModelConfig":
-        """As :meth:`Config.from_dict`; a record without ``action_parameterization`` predates it: ``"velocity"``."""
+        """As :meth:`Config.from_dict`; a record without ``action_parameterization`` predates it (``"velocity"``),
+        one without ``policy_observation`` too (False), one without ``vision_features`` too (``"flatten"``)."""
         if isinstance(data, dict) and "action_parameterization" not in data:
             data = {**data, "action_parameterization": "velocity"}
+        if isinstance(data, dict) and "policy_observation" not in data:
+            data = {**data, "policy_observation": False}
+        if isinstance(data, dict) and "vision_features" not in data:
+            data = {**data, "vision_features": "flatten"}
         return super().from_dict(data)
 
     @property
     def embodiment_names(self) -> tuple[str, ...]:
         """Embodiment names in adapter order (sorted, so the order never depends on dict history)."""
         return tuple(sorted(self.embodiments))
+
+    @property
+    def direct_dim(self) -> int:
+        """Width of the observation vector the action head reads directly (0 without ``policy_observation``)."""
+        return self.state_dim + self.object_state_dim if self.policy_observation else 0
 
     @property
     def goal_step(self) -> int:
@@ -163,7 +195,8 @@ class ModelConfig(Config):
 
 
 PRESETS: dict[str, dict] = {
-    "tiny": {},
+    # tiny's 32 px images leave a keypoint map one convolution deep; the flattened trunk there.
+    "tiny": dict(vision_features="flatten"),
     "small": dict(
         image_size=96, conv_channels=16, latent_dim=64, context_dim=64, text_dim=64, hidden_dim=256,
         text_vocab=4096, wm_dim=128, wm_layers=2, wm_heads=4, pro_dim=128, pro_layers=1, pro_heads=4,

@@ -2,7 +2,8 @@
 
 ``o_t = (I_t^rgb, r_t, f_t, l_t)`` (+ privileged object state in the
 ``state`` observation mode). Each camera image goes through one shared conv
-trunk (cameras are stacked into the batch, so any subset of the configured
+trunk (spatial-softmax keypoints by default, :class:`KeypointTrunk`; cameras
+are stacked into the batch, so any subset of the configured
 cameras costs one conv pass), gets its camera's learned embedding and a
 normed layer, and the cameras are averaged, so one model serves a one-camera
 arm and a three-camera bimanual cell. Robot state, zero-padded to
@@ -111,6 +112,56 @@ class ImageTrunk(nn.Module):
         return self.out(self.convs(images - 0.5))
 
 
+class KeypointTrunk(nn.Module):
+    """Conv trunk ending in spatial-softmax keypoints: ``(N, 3, S, S)`` in [0, 1] -> ``(N, dim)``.
+
+    Stride-2 4x4 convolutions (c, 2c, ...) until the map is at most 16 px wide (96 px -> 12), a
+    3x3 convolution, a 1x1 convolution to ``K`` maps, and per map the expected image coordinates
+    under its softmax (Levine et al. 2016; robomimic's default)::
+
+        (x_k, y_k) = sum_ij softmax_ij(F_k / T) (u_j, v_i),   u, v in [-1, 1]
+
+    then a linear map of the ``2K`` coordinates and LayerNorm. Why: where the item is is a
+    coordinate, and a keypoint carries it at the scale of the image (a flattened conv map carries
+    it as a pattern the next layer has to learn to decode, which a few dozen demonstrations do not
+    teach: measured, the flattened trunk's latent located the item no better than chance on
+    held-out episodes while fitting the training ones).
+    """
+
+    def __init__(self, image_size: int, channels: int, dim: int, keypoints: int = 32) -> None:
+        super().__init__()
+        self.image_size, self.channels, self.dim, self.keypoints = image_size, channels, dim, keypoints
+        layers: list[nn.Module] = [nn.Conv2d(3, channels, 4, 2, 1), nn.Mish()]
+        side, c = image_size // 2, channels
+        while side > 16:
+            layers += [nn.Conv2d(c, 2 * channels, 4, 2, 1), nn.Mish()]
+            side, c = side // 2, 2 * channels
+        layers += [nn.Conv2d(c, 2 * channels, 3, 1, 1), nn.Mish(), nn.Conv2d(2 * channels, keypoints, 1)]
+        self.convs = nn.Sequential(*layers)
+        self.side = side
+        grid = torch.linspace(-1.0, 1.0, side)
+        self.register_buffer("grid_u", grid.repeat(side), persistent=False)  # column coordinate per cell
+        self.register_buffer("grid_v", grid.repeat_interleave(side), persistent=False)  # row coordinate
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+        self.out = nn.Sequential(nn.Linear(2 * keypoints, dim), nn.LayerNorm(dim))
+
+    def keypoint_coordinates(self, images: Tensor) -> Tensor:
+        """``(N, K, 2)`` expected (u, v) of each keypoint map, in [-1, 1]."""
+        maps = self.convs(images - 0.5).flatten(2)  # (N, K, side * side)
+        attention = torch.softmax(maps / self.log_temperature.exp(), -1)
+        return torch.stack([attention @ self.grid_u, attention @ self.grid_v], -1)
+
+    def forward(self, images: Tensor) -> Tensor:
+        return self.out(self.keypoint_coordinates(images).flatten(1))
+
+
+def vision_trunk(config: ModelConfig) -> nn.Module:
+    """The image trunk ``config.vision_features`` names."""
+    if config.vision_features == "keypoints":
+        return KeypointTrunk(config.image_size, config.conv_channels, config.hidden_dim, config.keypoints)
+    return ImageTrunk(config.image_size, config.conv_channels, config.hidden_dim)
+
+
 def _pad(x: Tensor, width: int, what: str, fix: str) -> Tensor:
     if x.dim() != 2:
         raise ModelError(f"{what} must be a 2-D tensor (B, D), got shape {tuple(x.shape)}")
@@ -130,7 +181,7 @@ class ObservationEncoder(nn.Module):
         h = config.hidden_dim
         self.camera_index = {name: i for i, name in enumerate(config.cameras)}
         self.embodiment_index = {name: i for i, name in enumerate(config.embodiment_names)}
-        self.vision = vision if vision is not None else ImageTrunk(config.image_size, config.conv_channels, h)
+        self.vision = vision if vision is not None else vision_trunk(config)
         vdim = int(getattr(self.vision, "dim", h))
         self.vision_proj = nn.Identity() if vdim == h else nn.Linear(vdim, h)
         self.camera_embedding = nn.Embedding(len(config.cameras), h)
@@ -156,7 +207,7 @@ class ObservationEncoder(nn.Module):
 
     def _images(self, obs: ObservationBatch, batch: int, device: torch.device) -> Tensor:
         cfg = self.config
-        if not obs.images:
+        if not obs.images or cfg.observation_mode == "state":
             if self.object_proj is None:
                 raise ModelError("observation has no images; pass at least one camera of "
                                  f"{list(cfg.cameras)} (or configure object_state_dim for the state mode)")
@@ -177,6 +228,19 @@ class ObservationEncoder(nn.Module):
         cam_ids = torch.tensor(cams, dtype=torch.long, device=device)
         feats = self.camera_layer(feats + self.camera_embedding(cam_ids)[:, None, :])
         return feats.mean(0)
+
+    def direct_observation(self, obs: ObservationBatch) -> Tensor:
+        """``[r_t; o^obj]`` zero-padded to ``state_dim (+ object_state_dim)``: what the action head reads beside z_t."""
+        cfg = self.config
+        device = self.camera_embedding.weight.device
+        parts = [_pad(obs.state.to(device), cfg.state_dim, "robot state", "raise model.state_dim")]
+        if cfg.object_state_dim:
+            if obs.object_state is None:
+                raise ModelError("this model reads privileged object state (object_state_dim > 0); "
+                                 "pass ObservationBatch.object_state (observation.environment_state)")
+            parts.append(_pad(obs.object_state.to(device), cfg.object_state_dim, "object state",
+                              "raise model.object_state_dim"))
+        return torch.cat(parts, -1)
 
     def forward(self, obs: ObservationBatch, instruction_embedding: Tensor) -> Tensor:
         cfg = self.config

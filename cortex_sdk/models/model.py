@@ -38,7 +38,7 @@ from cortex_sdk.errors import ConfigError
 from cortex_sdk.models.backbone import load_backbone
 from cortex_sdk.models.config import ModelConfig, preset
 from cortex_sdk.models.context import TaskContext
-from cortex_sdk.models.encoder import ImageTrunk, ObservationBatch, ObservationEncoder
+from cortex_sdk.models.encoder import ObservationBatch, ObservationEncoder, vision_trunk
 from cortex_sdk.models.policy import FlowPolicy
 from cortex_sdk.models.pro import PRO
 from cortex_sdk.models.text import Instruction, TextEncoder
@@ -56,7 +56,7 @@ class CortexModel(nn.Module):
         if config.vision_backbone_dir is not None:
             vision = load_backbone(config.vision_backbone_dir)
         else:
-            vision = ImageTrunk(config.image_size, config.conv_channels, config.hidden_dim)
+            vision = vision_trunk(config)
         self.encoder = ObservationEncoder(config, vision)
         self.context = TaskContext(config)
         self.world_model: WorldModel | None = None if config.reactive else WorldModel(config)

@@ -112,6 +112,9 @@ class FlowPolicy(nn.Module):
         self.register_buffer("action_masks", masks, persistent=False)
         d = config.context_dim
         cond_dim = config.context_dim + config.latent_dim
+        if config.direct_dim:  # W_r [r_t; o^obj], per embodiment: state layouts differ between robots
+            self.observation_proj = PerEmbodimentLinear(len(self.embodiment_index), config.direct_dim, d)
+            cond_dim += d
         if not self.reactive:
             self.goal_proj = nn.Linear(config.latent_dim, d, bias=False)  # W_z
             self.indicator_proj = nn.Linear(1, d, bias=False)  # W_I
@@ -136,17 +139,31 @@ class FlowPolicy(nn.Module):
         return self.action_masks[self.embodiment_ids(embodiment, batch)][:, None, :]
 
     def conditioning(self, z_t: Tensor, s_t: Tensor, goal: Tensor | None = None,
-                     indicator: Tensor | float | None = None) -> Tensor:
-        """``c_t = [s_t; z_t; W_z z*; W_I I_t]`` (or ``[s_t; z_t]`` when reactive)."""
+                     indicator: Tensor | float | None = None, observation: Tensor | None = None,
+                     embodiment: str | Sequence[str] | None = None) -> Tensor:
+        """``c_t = [s_t; z_t; W_r r_t; W_z z*; W_I I_t]`` (or ``[s_t; z_t; W_r r_t]`` when reactive).
+
+        ``W_r r_t`` is there when ``config.policy_observation``: ``observation`` is
+        :meth:`~cortex_sdk.models.encoder.ObservationEncoder.direct_observation`, read by the
+        embodiment's own linear map.
+        """
         cfg = self.config
         b = z_t.shape[0]
         if z_t.shape != (b, cfg.latent_dim) or s_t.shape != (b, cfg.context_dim):
             raise ModelError(f"policy takes z_t (B, {cfg.latent_dim}) and s_t (B, {cfg.context_dim}); "
                              f"got {tuple(z_t.shape)} and {tuple(s_t.shape)}")
+        parts = [s_t, z_t]
+        if cfg.direct_dim:
+            if observation is None or observation.shape != (b, cfg.direct_dim):
+                raise ModelError(f"this policy reads the observation vector (B, {cfg.direct_dim}) beside z_t "
+                                 f"(model.policy_observation); got "
+                                 f"{None if observation is None else tuple(observation.shape)}: pass "
+                                 "observation=model.encoder.direct_observation(obs)")
+            parts.append(self.observation_proj(observation.to(z_t.dtype), self.embodiment_ids(embodiment, b)))
         if self.reactive:
             if goal is not None or indicator is not None:
                 raise ModelError("a reactive policy is conditioned on s_t and z_t only; pass no rollout or indicator")
-            return torch.cat([s_t, z_t], -1)
+            return torch.cat(parts, -1)
         if goal is None or indicator is None:
             raise ModelError("a planning policy needs the rollout token z* (B, d_z) and the indicator I_t; "
                              "use a model with reactive=True for the reactive ablation")
@@ -154,12 +171,17 @@ class FlowPolicy(nn.Module):
             raise ModelError(f"rollout token z* must be ({b}, {cfg.latent_dim}), got {tuple(goal.shape)}")
         ind = torch.as_tensor(indicator, dtype=z_t.dtype, device=z_t.device)
         ind = ind.expand(b).reshape(b, 1) if ind.dim() == 0 else ind.reshape(b, 1)
-        return torch.cat([s_t, z_t, self.goal_proj(goal), self.indicator_proj(ind)], -1)
+        return torch.cat([*parts, self.goal_proj(goal), self.indicator_proj(ind)], -1)
 
     def loss(self, z_t: Tensor, s_t: Tensor, actions: Tensor, embodiment: str | Sequence[str], *,
              goal: Tensor | None = None, indicator: Tensor | float | None = None, noise: Tensor | None = None,
-             flow_time: Tensor | None = None, generator: torch.Generator | None = None) -> Tensor:
-        """``L_FM`` for ground-truth chunks ``actions`` ``(B, H_act, ACTION_DIM)`` (masked to the embodiment's arms)."""
+             flow_time: Tensor | None = None, generator: torch.Generator | None = None,
+             observation: Tensor | None = None, weight: Tensor | None = None) -> Tensor:
+        """``L_FM`` for ground-truth chunks ``actions`` ``(B, H_act, ACTION_DIM)`` (masked to the embodiment's arms).
+
+        ``weight`` ``(B,)`` in [0, 1] weighs samples (0 leaves a sample out: e.g. frames of a failed
+        demonstration that a behaviour-cloning head must not imitate).
+        """
         b = z_t.shape[0]
         shape = (b, self.config.action_horizon, ACTION_DIM)
         if tuple(actions.shape) != shape:
@@ -169,9 +191,10 @@ class FlowPolicy(nn.Module):
         # z* is a target-space latent (the encoded real future here, a world-model sample at inference):
         # always detached, like the world model's targets.
         goal = goal.detach() if goal is not None else None
-        cond = self.conditioning(z_t, s_t, goal, indicator)
+        cond = self.conditioning(z_t, s_t, goal, indicator, observation, embodiment)
         ids = self.embodiment_ids(embodiment, b)
         mask = self.action_masks[ids][:, None, :]
+        loss_mask = mask if weight is None else mask * weight.to(mask).reshape(b, 1, 1)
         x = actions.to(z_t.dtype)
         if noise is None:
             gen_dev = generator.device if generator is not None else x.device
@@ -181,8 +204,8 @@ class FlowPolicy(nn.Module):
         x_nu = flow.interpolate(x, noise, flow_time)
         out = self.velocity(x_nu, flow_time, cond, ids, mask)
         if self.config.action_parameterization == "data":
-            return flow.velocity_loss(out, x * mask, mask)  # ||x_hat - x||^2
-        return flow.velocity_loss(out, flow.target_velocity(x, noise), mask)
+            return flow.velocity_loss(out, x * mask, loss_mask)  # ||x_hat - x||^2
+        return flow.velocity_loss(out, flow.target_velocity(x, noise), loss_mask)
 
     def flow_velocity(self, x: Tensor, t: Tensor, cond: Tensor, ids: Tensor, mask: Tensor) -> Tensor:
         """``v(x_t, t)`` for integration: the network's velocity, or ``(x_hat - x_t) / max(1 - t, gap)``."""
@@ -193,11 +216,13 @@ class FlowPolicy(nn.Module):
 
     def sample(self, z_t: Tensor, s_t: Tensor, embodiment: str | Sequence[str], *, goal: Tensor | None = None,
                indicator: Tensor | float | None = None, steps: int | None = None, noise: Tensor | None = None,
-               generator: torch.Generator | None = None) -> Tensor:
-        """An action chunk ``(B, H_act, ACTION_DIM)`` by Euler integration from noise (absent arms exactly 0)."""
+               generator: torch.Generator | None = None, observation: Tensor | None = None) -> Tensor:
+        """An action chunk ``(B, H_act, ACTION_DIM)`` by Euler integration from noise (absent arms exactly 0).
+
+        ``noise`` may be all zeros: the deterministic sample from the mean of the noise distribution."""
         b = z_t.shape[0]
         shape = (b, self.config.action_horizon, ACTION_DIM)
-        cond = self.conditioning(z_t, s_t, goal, indicator)
+        cond = self.conditioning(z_t, s_t, goal, indicator, observation, embodiment)
         ids = self.embodiment_ids(embodiment, b)
         mask = self.action_masks[ids][:, None, :].to(z_t.dtype)
         if noise is None:
@@ -211,8 +236,9 @@ class FlowPolicy(nn.Module):
     def copy_adapter(self, source: str, target: str) -> None:
         """Initialise ``target``'s adapter from ``source``'s (onboarding a new robot from a trained one)."""
         src, dst = self.embodiment_ids([source, target], 2).tolist()
+        modules = [*self.velocity.adapter.modules(), *([self.observation_proj] if self.config.direct_dim else [])]
         with torch.no_grad():
-            for module in self.velocity.adapter.modules():
+            for module in modules:
                 if isinstance(module, PerEmbodimentLinear):
                     module.weight[dst] = module.weight[src]
                     module.bias[dst] = module.bias[src]

@@ -17,6 +17,7 @@ this module through :mod:`cortex_sdk.models.backbone` (``text_backbone_dir``).
 
 from __future__ import annotations
 
+import functools
 import re
 import zlib
 from collections.abc import Sequence
@@ -45,11 +46,17 @@ def tokenize(texts: Sequence[str], vocab: int, max_tokens: int) -> Tensor:
     for text in texts:
         if not isinstance(text, str):
             raise ModelError(f"instruction {text!r} is not a string; pass one string per sample")
-        words = _WORD.findall(text.lower())
-        tokens = words + [f"{a} {b}" for a, b in zip(words, words[1:])]
-        ids = [_bucket(tok, vocab) for tok in tokens][:max_tokens]
-        rows.append(ids + [0] * (max_tokens - len(ids)))
+        rows.append(_token_ids(text, vocab, max_tokens))
     return torch.tensor(rows, dtype=torch.long).reshape(len(rows), max_tokens)
+
+
+@functools.lru_cache(maxsize=4096)
+def _token_ids(text: str, vocab: int, max_tokens: int) -> list[int]:
+    """One instruction's padded ids (cached: a training batch repeats a task's few prompts hundreds of times)."""
+    words = _WORD.findall(text.lower())
+    tokens = words + [f"{a} {b}" for a, b in zip(words, words[1:])]
+    ids = [_bucket(tok, vocab) for tok in tokens][:max_tokens]
+    return ids + [0] * (max_tokens - len(ids))
 
 
 class TextEncoder(nn.Module):

@@ -76,8 +76,9 @@ class SimBackend:
         self.embodiment = embodiment
         self.task = task
         # Policy frames are rendered on demand (once per decision), not every tick.
+        # The object poses ride along in every observation (cheap); only a state-mode checkpoint reads them.
         self.sim = Simulation(embodiment, task, SimConfig(render=False, camera_width=camera_size,
-                                                           camera_height=camera_size))
+                                                           camera_height=camera_size, observation_mode="state"))
         self.control_dt = self.sim.config.control_dt
         self.mapper = self.sim.mapper
 

@@ -27,11 +27,25 @@ thread, while the robot keeps executing; control never waits on the model.
 * The chunk's actions are time-indexed from ``obs_tick`` (row ``i`` targets
   the end of tick ``obs_tick + i``), so a chunk loaded at ``start_tick``
   executes from row ``d = start_tick - obs_tick``; its targets are made
-  absolute at the observation's end-effector poses and relative again at the
-  poses at ``start_tick`` (:mod:`cortex_sdk.control.actions`), and the backend
+  absolute at the observation's end-effector poses (but see *At rest*) and
+  relative again at the poses at ``start_tick``
+  (:mod:`cortex_sdk.control.actions`), and the backend
   gets the whole chunk with ``skip = d`` (its IK continues the running plan,
   or follows the skipped rows from rest: :meth:`SimBackend.command`). A chunk with
   ``d >= H`` is stale: the robot holds and replans.
+* **At rest**: a chunk planned while the robot rested (no deadline: the first
+  decision, the first after a hold or an intervention) that arrives with
+  nothing moved starts at its row 0: its observation still holds. Skipping the
+  rows of the ticks it took to plan would start the stream behind the
+  demonstrations' timing, and every later chunk, made absolute at the measured
+  (lagging) pose, inherits that lag and adds to it: recorded expert actions
+  replayed so drifted by 4 to 9 cm and missed the item in 9 of 20 pick_place
+  episodes; starting at row 0 they succeed in 20 of 20. (Anchoring each chunk
+  at the running plan's target instead of the measured pose also replays 20 of
+  20, but a learned policy then loses its feedback through row 0: 2 of 8
+  against 5 of 8 validation trials of a state-mode policy, so it is not done.)
+* **Blend**: over the ticks both cover, the new chunk's targets are crossfaded
+  from the running chunk's (``DeployConfig.blend``).
 * **Invalid chunk**: wrong shape, NaN/inf, a degenerate rotation, or a
   translation beyond the mapper's ``max_translation``: it is not executed;
   the robot holds and replans. The mapper's own clamps and clips on a valid
@@ -60,7 +74,7 @@ import numpy as np
 
 from cortex_sdk.config import Config, require
 from cortex_sdk.contract import ARM_ACTION_DIM
-from cortex_sdk.control.actions import to_absolute, to_relative
+from cortex_sdk.control.actions import crossfade, to_absolute, to_relative
 from cortex_sdk.control.rotations import DEGENERATE_EPS, rot6d_degeneracy
 from cortex_sdk.errors import CortexError
 from cortex_sdk.runtime.backends import Backend
@@ -87,6 +101,13 @@ class DeployConfig(Config):
     """Robot seconds to run (None: the task's time limit); the run also ends at task success."""
     lead_ticks: int = 6
     """Request the next chunk when the current one has this many ticks left (its planning budget)."""
+    start_at_rest: bool = True
+    """A chunk planned while the robot rested, and arriving with nothing moved, starts at its row 0
+    (its observation still holds) instead of skipping the rows of the ticks it took to plan."""
+    blend: str = "crossfade"
+    """How a new chunk takes over the rows it shares with the running one: ``crossfade`` hands over
+    linearly over the overlap (:func:`~cortex_sdk.control.actions.crossfade`, in the spirit of ACT's
+    temporal ensembling); ``none`` replaces them at once."""
     real_time: bool = False
     """Pace ticks to the wall clock (30 Hz); otherwise run as fast as the simulation allows."""
     stop_on_success: bool = True
@@ -102,6 +123,7 @@ class DeployConfig(Config):
         require(isinstance(self.lead_ticks, int) and self.lead_ticks >= 1,
                 f"deploy.lead_ticks = {self.lead_ticks!r} must be an integer >= 1")
         require(self.max_planner_errors >= 1, "deploy.max_planner_errors must be >= 1")
+        require(self.blend in ("crossfade", "none"), f"deploy.blend = {self.blend!r} must be 'crossfade' or 'none'")
 
 
 @dataclasses.dataclass
@@ -181,6 +203,8 @@ class Deployment:
         self.tick = 0
         self.decisions = 0
         self.chunk_end: int | None = None
+        self.running: tuple[int, np.ndarray] | None = None
+        """The running chunk as (tick of its row 0, absolute targets), for the blend of the next one."""
         self.pending: _Pending | None = None
         self.errors_in_row = 0
         self.last_problem: str | None = None
@@ -216,7 +240,7 @@ class Deployment:
 
     def _hold(self, why: str, detail: str) -> None:
         traj = self.backend.hold()
-        self.chunk_end = None
+        self.chunk_end = self.running = None
         self.log.write({"type": "event", "kind": "hold", "why": why, "tick": self.tick, "detail": detail,
                         "safety": sorted(traj.kinds())})
 
@@ -253,14 +277,42 @@ class Deployment:
             return
         self.errors_in_row = 0
         chunk = np.asarray(result.chunk, dtype=float)
+        skip, row0_tick = offset, p.obs_tick
+        if p.due_tick is None and self.config.start_at_rest and self._still(p.ee_poses):
+            # Nothing moved while the robot waited for this chunk: its observation still holds, so it starts
+            # at its row 0 now. Skipping the rows of the waiting ticks would start the stream behind the
+            # demonstrations' timing, a lag every later chunk inherits.
+            skip, row0_tick = 0, self.tick
         absolute = to_absolute(chunk, p.ee_poses)
-        traj = self.backend.command(to_relative(absolute, self.backend.ee_poses()), skip=offset)
+        blended = self._blend(row0_tick, absolute)
+        traj = self.backend.command(to_relative(absolute, self.backend.ee_poses()), skip=skip)
         self.chunk_end = self.tick + traj.horizon
-        record.update(outcome="loaded", start_tick=self.tick, offset=offset,
+        self.running = (row0_tick, absolute)
+        if blended:
+            record["blended"] = blended
+        record.update(outcome="loaded", start_tick=self.tick, offset=offset, skip=skip,
                       e2e_ms=round(offset * self.dt * 1e3, 3), safety=sorted(traj.kinds()))
         if self.config.real_time:
             record["e2e_wall_ms"] = round((time.perf_counter() - p.wall_obs) * 1e3, 3)
         self.log.write(record)
+
+    def _still(self, poses: np.ndarray, tolerance: float = 1e-3) -> bool:
+        """Whether every end-effector is within ``tolerance`` m of ``poses`` (nothing moved since)."""
+        now = np.asarray(self.backend.ee_poses())
+        return bool(np.max(np.abs(now[:, :3, 3] - np.asarray(poses)[:, :3, 3])) < tolerance)
+
+    def _blend(self, obs_tick: int, absolute: np.ndarray) -> int:
+        """Crossfade ``absolute`` (rows from ``obs_tick``) in place with the running chunk over the ticks
+        both still cover, from now to the running chunk's end; returns the number of rows blended."""
+        if self.config.blend == "none" or self.running is None or self.chunk_end is None:
+            return 0
+        old_start, old = self.running
+        first, last = self.tick, min(self.chunk_end, old_start + len(old), obs_tick + len(absolute))
+        if last <= first:
+            return 0
+        rows = slice(first - obs_tick, last - obs_tick)
+        absolute[rows] = crossfade(old[first - old_start:last - old_start], absolute[rows], self.n_arms)
+        return last - first
 
     def _max_translation(self) -> float:
         return float(getattr(self.backend, "max_translation", math.inf))
@@ -300,7 +352,7 @@ class Deployment:
                     raise CortexError(f"{self.errors_in_row} decisions in a row failed (last: {self.last_problem}); "
                                       "check the planner or server and rerun")
                 if self.chunk_end is not None and self.tick >= self.chunk_end:
-                    self.chunk_end = None
+                    self.chunk_end = self.running = None
                     if self.pending is not None:
                         self._hold("late", f"chunk ran out at tick {self.tick}; decision {self.pending.index} "
                                            f"(due tick {self.pending.due_tick}) not ready")
@@ -312,7 +364,7 @@ class Deployment:
                     iv = step.intervention
                     self.log.write({"type": "event", "kind": "intervention", "tick": self.tick,
                                     "cause": iv.cause.value, "detail": iv.detail, "remedy": iv.remedy})
-                    self.chunk_end = None
+                    self.chunk_end = self.running = None
                     if self.pending is not None:
                         self.pending.discarded = True
                 if video is not None:

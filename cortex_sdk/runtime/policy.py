@@ -8,6 +8,8 @@ as plain NumPy (locally) or JSON (over ``cortex serve``)::
     state        (S,) float               Observation.state_vector() (raw, unnormalised)
     force        (6 n_arms,) float | None wrist force/torque (raw)
     images       {camera: (H, W, 3) uint8} one frame per camera
+    environment_state  (9 n_objects,) float | None   privileged object poses (simulation only;
+                                          read by a ``state``-mode checkpoint, ignored otherwise)
 
 :meth:`LocalPolicy.plan` normalises state and force with the checkpoint's
 dataset statistics (``x_n = (x - shift) / scale``, exactly as training read
@@ -45,6 +47,7 @@ from cortex_sdk.training.data import ActionNormalizer, observation_batch
 
 STATE_KEY = "observation.state"
 FORCE_KEY = "observation.force"
+ENV_STATE_KEY = "observation.environment_state"
 
 
 @dataclasses.dataclass
@@ -129,7 +132,7 @@ class LocalPolicy:
         actions = load_action_normalizer(ckpt)
         features = ckpt.record.get("dataset", {}).get("normalization", {}).get("features", {})
         inputs = {k: (np.asarray(v["shift"]), np.asarray(v["scale"])) for k, v in features.items()
-                  if k in (STATE_KEY, FORCE_KEY)}
+                  if k in (STATE_KEY, FORCE_KEY, ENV_STATE_KEY)}
         overrides = {k: v for k, v in planner_overrides.items() if v is not None}
         config = (PlannerConfig.from_thresholds(task.thresholds, task.subtasks, **overrides) if task is not None
                   else PlannerConfig(**overrides))
@@ -172,6 +175,14 @@ class LocalPolicy:
                                   "embodiment": [packet["embodiment"]], "task": [packet["instruction"]]}
         if packet.get("force") is not None:
             fields[FORCE_KEY] = self._normalise(FORCE_KEY, packet["force"])
+        if self.model.config.object_state_dim:
+            if packet.get("environment_state") is None:
+                raise ModelError("this checkpoint reads the object state (observation_mode "
+                                 f"{self.model.config.observation_mode!r}), but the packet has no environment_state; "
+                                 "deploy it in the simulation, or train a vision checkpoint for this robot")
+            fields[ENV_STATE_KEY] = self._normalise(ENV_STATE_KEY, packet["environment_state"])
+        if self.model.config.observation_mode == "state":
+            packet = {**packet, "images": {}}
         known = set(self.model.config.cameras)
         for name, image in packet["images"].items():
             if name in known:
@@ -212,9 +223,9 @@ def check_packet(packet: Any) -> None:
         if not isinstance(packet.get(key), kind):
             raise ModelError(f"observation packet field {key!r} must be a {kind.__name__}, "
                              f"got {type(packet.get(key)).__name__}")
-    for key in ("state", "force"):
+    for key in ("state", "force", "environment_state"):
         value = packet.get(key)
-        if value is None and key == "force":
+        if value is None and key != "state":
             continue
         try:
             arr = np.asarray(value, dtype=np.float64)
@@ -234,6 +245,8 @@ def check_packet(packet: Any) -> None:
 def observation_packet(obs: Any, embodiment: str, cameras: tuple[str, ...] | None = None) -> dict[str, Any]:
     """The packet of a simulated (or real) :class:`~cortex_sdk.sim.env.Observation`."""
     images = {k: v for k, v in obs.images.items() if cameras is None or k in cameras}
+    env = obs.environment_vector() if hasattr(obs, "environment_vector") else None
     return {"embodiment": embodiment, "instruction": obs.instruction, "state": obs.state_vector(),
-            "force": np.asarray(obs.force_torque, dtype=np.float32).reshape(-1), "images": images}
+            "force": np.asarray(obs.force_torque, dtype=np.float32).reshape(-1), "images": images,
+            "environment_state": None if env is None or not env.size else env}
 

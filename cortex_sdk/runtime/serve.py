@@ -49,10 +49,11 @@ def encode_packet(packet: dict[str, Any]) -> dict[str, Any]:
     for name, img in packet["images"].items():
         arr = np.ascontiguousarray(img, dtype=np.uint8)
         images[name] = {"shape": list(arr.shape), "dtype": "uint8", "data": base64.b64encode(arr.tobytes()).decode()}
-    force = packet.get("force")
+    force, env = packet.get("force"), packet.get("environment_state")
     return {"embodiment": packet["embodiment"], "instruction": packet["instruction"],
             "state": np.asarray(packet["state"], dtype=float).tolist(),
-            "force": None if force is None else np.asarray(force, dtype=float).tolist(), "images": images}
+            "force": None if force is None else np.asarray(force, dtype=float).tolist(), "images": images,
+            "environment_state": None if env is None else np.asarray(env, dtype=float).tolist()}
 
 
 def decode_packet(data: Any) -> dict[str, Any]:
@@ -77,7 +78,7 @@ def decode_packet(data: Any) -> dict[str, Any]:
             raise ModelError(f"camera {name!r}: {len(raw)} bytes do not fill shape {shape}")
         images[name] = np.frombuffer(raw, dtype=np.uint8).reshape(shape)
     return {"embodiment": data.get("embodiment"), "instruction": data.get("instruction"), "state": data.get("state"),
-            "force": data.get("force"), "images": images}
+            "force": data.get("force"), "images": images, "environment_state": data.get("environment_state")}
 
 
 class PolicyServer:

@@ -27,7 +27,7 @@ import numpy as np
 from cortex_sdk.contract import ActionMapper, Embodiment, Intervention, InterventionCause, Task
 from cortex_sdk.control.actions import hold_chunk, to_absolute, to_relative
 from cortex_sdk.control.mapper import IKActionMapper, JointTrajectory
-from cortex_sdk.control.rotations import matrix_to_quat, matrix_to_rot6d
+from cortex_sdk.control.rotations import matrix_to_quat, matrix_to_rot6d, quat_to_matrix
 from cortex_sdk.errors import SimulationError
 from cortex_sdk.sim.interventions import DeadlockDetector, InterventionConfig, collision_reason
 from cortex_sdk.sim.scene import SCENE_CAMERA, SceneIndex, SimConfig, build_scene
@@ -65,6 +65,15 @@ class Observation:
         return np.concatenate(
             [np.concatenate([T[:3, 3], matrix_to_rot6d(T[:3, :3])]) for T in self.ee_poses]
         )
+
+    def environment_vector(self) -> np.ndarray | None:
+        """Privileged scene state (LeRobot's ``observation.environment_state``), or None outside the ``state``
+        observation mode: per task object its position (3) and 6D rotation (6), flattened ``(n_objects * 9,)``.
+        Why 6D and not the quaternion: ``q`` and ``-q`` are one rotation, a jump a network would have to learn."""
+        if self.object_state is None:
+            return None
+        return np.concatenate([np.concatenate([o[:3], matrix_to_rot6d(quat_to_matrix(o[3:7]))])
+                               for o in self.object_state] or [np.zeros(0)]).astype(np.float32)
 
     def state_vector(self) -> np.ndarray:
         """The robot state r_t: joints, velocities, end-effector poses, gripper widths."""

@@ -71,7 +71,7 @@ def weights_digest(state: dict[str, torch.Tensor], prefixes: tuple[str, ...] = (
             t = state[name].detach().cpu().contiguous()
             h.update(name.encode())
             h.update(str(t.dtype).encode())
-            h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return h.hexdigest()[:16]
 
 
@@ -201,7 +201,7 @@ class Checkpoint:
 
 ENCODER_FIELDS = ("preset", "cameras", "image_size", "state_dim", "force_dim", "object_state_dim", "embodiments",
                   "text_vocab", "text_max_tokens", "text_dim", "text_backbone_dir", "vision_backbone_dir",
-                  "conv_channels", "latent_dim", "hidden_dim")
+                  "conv_channels", "latent_dim", "hidden_dim", "vision_features", "keypoints", "observation_mode")
 """Model settings that shape text + encoder: a checkpoint reused for them must agree on all of these."""
 
 

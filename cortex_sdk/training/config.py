@@ -87,11 +87,25 @@ class EncoderObjectiveConfig(Config):
 
     image_weight: float = 1.0
     state_weight: float = 0.1
+    object_weight: float = 1.0
+    """Weight of the object-pose term: the decoder predicts the (normalised) object poses of
+    ``observation.environment_state`` from ``z``. For a vision model this is privileged supervision
+    (training only: deployment never needs the poses); it makes the latent carry where the item is,
+    which reconstruction alone leaves at a small fraction of the latent's spread."""
+    object_dim: int = 0
+    """Width of that target (set from the dataset by pretraining; 0: no object term)."""
     decoder_channels: int = 0
     """Channels of the image decoder (0: the model's conv_channels)."""
+    shift_pixels: int = -1
+    """Random-shift augmentation: each training image is translated by up to this many pixels (edges
+    repeated), as in DrQ; -1 picks ``image_size // 48`` (2 px at 96 px, none at 32 px). It stops the
+    encoder from memorising each demonstration's frames instead of learning where things are."""
 
     def __post_init__(self) -> None:
-        require(self.image_weight > 0, f"encoder.image_weight = {self.image_weight} must be > 0")
+        require(self.shift_pixels >= -1, f"encoder.shift_pixels = {self.shift_pixels} must be >= -1")
+        require(self.image_weight >= 0, f"encoder.image_weight = {self.image_weight} must be >= 0")
+        require(self.object_weight >= 0, f"encoder.object_weight = {self.object_weight} must be >= 0")
+        require(self.object_dim >= 0, f"encoder.object_dim = {self.object_dim} must be >= 0")
         require(self.state_weight >= 0, f"encoder.state_weight = {self.state_weight} must be >= 0")
         require(self.decoder_channels >= 0, f"encoder.decoder_channels = {self.decoder_channels} must be >= 0")
 
@@ -133,6 +147,15 @@ class FinetuneConfig(Config):
     """Euler steps of the candidates scored for I_t (0: model.wm_steps)."""
     reactive: bool = False
     """Reactive ablation: no world model, no PRO, no rollout conditioning; same data, encoder, head, budget."""
+    imitate: Literal["success", "all"] = "success"
+    """Which episodes the reactive head clones: ``success`` leaves frames of failed episodes out of its
+    loss (they demonstrate the failure: pressing into the bin, grasping beside the item); ``all`` clones
+    every frame. The Cortex head sees failed episodes only with ``I_t = 0`` either way."""
+    indicator_labels: Literal["outcome", "pro"] = "outcome"
+    """Where the training ``I_t`` comes from. ``outcome``: 1 on frames of successful episodes, 0 on failed
+    ones (the RECAP convention for demonstrations; computed once per frame, no world-model sampling per
+    step). ``pro``: the paper's ``1[S(real) - mean_j S_j > eps]`` from the frozen PRO against
+    ``indicator_candidates`` world-model candidates, forced to 0 on failed episodes."""
     min_action_scale: float = 0.01
     """Floor of the per-dimension scale of relative actions (a near-constant dimension is not blown up)."""
 
@@ -146,6 +169,9 @@ class FinetuneConfig(Config):
         require(isinstance(self.indicator_candidates, int) and self.indicator_candidates >= 1,
                 f"finetune.indicator_candidates = {self.indicator_candidates!r} must be an integer >= 1")
         require(self.indicator_wm_steps >= 0, f"finetune.indicator_wm_steps = {self.indicator_wm_steps} must be >= 0")
+        require(self.imitate in ("success", "all"), f"finetune.imitate = {self.imitate!r} must be 'success' or 'all'")
+        require(self.indicator_labels in ("outcome", "pro"),
+                f"finetune.indicator_labels = {self.indicator_labels!r} must be 'outcome' or 'pro'")
         require(self.min_action_scale > 0, f"finetune.min_action_scale = {self.min_action_scale} must be > 0")
 
     def stage_at(self, step: int, total: int) -> int:

@@ -121,6 +121,8 @@ class TrainingData:
         self.reader = reader = DatasetReader(self.root, reader.feature_map, video_cache_episodes=cache)
         self.model = model
         self.fingerprint = dataset_fingerprint(reader)
+        if cameras is None and model.observation_mode == "state":
+            cameras = []  # the state mode reads no images: decode none
         self.loader_config = LoaderConfig(action_horizon=model.action_horizon, wm_horizon=model.wm_horizon,
                                           wm_stride=model.wm_stride, val_fraction=val_fraction, seed=seed,
                                           cameras=None if cameras is None else list(cameras))
@@ -219,8 +221,19 @@ class TrainingData:
 
 
 def observation_batch(batch: dict[str, Any], config: ModelConfig, prefix: str = "") -> ObservationBatch:
-    """An :class:`ObservationBatch` from a loader batch, images resized to ``config.image_size`` (area averaging)."""
+    """An :class:`ObservationBatch` from a loader batch, images resized to ``config.image_size`` (area averaging).
+
+    What the model reads and nothing else: no images in the ``state`` observation mode, no object state
+    for a model without ``object_state_dim`` (a vision model's pose supervision reads it from the batch).
+    """
     fields = observation_fields(batch, prefix)
+    if not config.object_state_dim:
+        fields["object_state"] = None
+    elif fields["object_state"] is None:
+        raise DatasetError("this model reads the object state (observation.environment_state) but the dataset "
+                           "does not record it; collect with this version of `cortex collect`")
+    if config.observation_mode == "state":
+        fields["images"] = {}
     size = config.image_size
     images = {}
     for name, img in fields["images"].items():
@@ -239,6 +252,8 @@ def latent_encoder(model: torch.nn.Module, config: ModelConfig):
                   "task": observation["instruction"]}
         if observation.get("force") is not None:
             fields["observation.force"] = observation["force"]
+        if observation.get("environment_state") is not None:
+            fields[fmt.ENV_STATE_KEY] = observation["environment_state"]
         for name, img in observation["images"].items():
             fields[fmt.CAMERA_PREFIX + name] = img
         obs = observation_batch(fields, config)

@@ -7,8 +7,16 @@ Encoder pretraining (:class:`EncoderObjective`): reconstruction. The
 encoder's latent must let a small decoder redraw every camera image and the
 robot state::
 
-    z = f_enc(o_t, l_t)
+    z = f_enc(shift(o_t), l_t)
     L = w_img * mean_c || D_img(z, c) - I_c ||^2 + w_state * || D_state(z) - r_t ||^2
+        + w_obj * || D_obj(z) - o^obj_t ||^2
+
+``o^obj_t`` are the task objects' poses (``observation.environment_state``,
+normalised) where the dataset records them: privileged supervision, used in
+training only, that makes the latent carry where the item is (reconstruction
+alone left it at a small fraction of the latent's spread, and the action head
+ignored it). ``shift`` is DrQ's random-shift augmentation of every image by a
+few pixels, which stops the encoder from memorising the demonstrations' frames.
 
 Why reconstruction: it cannot collapse (a constant latent cannot redraw
 different frames), it needs neither negatives nor augmentations (a few
@@ -57,6 +65,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from cortex_sdk.data.format import ENV_STATE_KEY
 from cortex_sdk.errors import ModelError
 from cortex_sdk.models.config import ModelConfig
 from cortex_sdk.models.encoder import ObservationBatch
@@ -75,7 +84,7 @@ class ObservationDecoder(nn.Module):
     linear map to ``state_dim``.
     """
 
-    def __init__(self, config: ModelConfig, channels: int = 0) -> None:
+    def __init__(self, config: ModelConfig, channels: int = 0, object_dim: int = 0) -> None:
         super().__init__()
         c = channels or config.conv_channels
         self.image_size = config.image_size
@@ -91,6 +100,9 @@ class ObservationDecoder(nn.Module):
         )
         self.channels = c
         self.state_out = nn.Linear(config.latent_dim, config.state_dim)
+        # Object poses through a small MLP: where the item is is a non-linear read-out of image features.
+        self.object_out = nn.Sequential(nn.Linear(config.latent_dim, config.hidden_dim), nn.Mish(),
+                                        nn.Linear(config.hidden_dim, object_dim)) if object_dim else None
 
     def images(self, z: Tensor, camera: str) -> Tensor:
         """``(B, d_z)`` -> ``(B, 3, S, S)`` in [0, 1] as camera ``camera`` would see it."""
@@ -106,6 +118,12 @@ class ObservationDecoder(nn.Module):
     def state(self, z: Tensor) -> Tensor:
         return self.state_out(z)
 
+    def objects(self, z: Tensor) -> Tensor:
+        """``(B, d_z)`` -> the normalised object poses (``observation.environment_state``)."""
+        if self.object_out is None:
+            raise ModelError("this decoder has no object head (it was pretrained without object poses)")
+        return self.object_out(z)
+
 
 class EncoderObjective(nn.Module):
     """Reconstruction pretraining of text + encoder (see the module docstring)."""
@@ -116,12 +134,37 @@ class EncoderObjective(nn.Module):
 
     def forward(self, batch: dict[str, Any]) -> dict[str, Tensor]:
         obs = observation_batch(batch, self.model.config).to(self.model.encoder.camera_embedding.weight.device)
+        shift = self.config.shift_pixels if self.config.shift_pixels >= 0 else self.model.config.image_size // 48
+        if self.training and shift > 0:
+            obs.images = {name: random_shift(img, shift) for name, img in obs.images.items()}
         z, _ = self.model.encode(obs)
-        image = torch.stack([F.mse_loss(self.decoder.images(z, name), img) for name, img in obs.images.items()]).mean()
+        if obs.images:
+            image = torch.stack([F.mse_loss(self.decoder.images(z, name), img) for name, img in obs.images.items()]).mean()
+        else:  # the state observation mode: nothing to redraw
+            image = z.sum() * 0.0
         width = obs.state.shape[1]
         state = F.mse_loss(self.decoder.state(z)[:, :width], obs.state.float())
         total = self.config.image_weight * image + self.config.state_weight * state
-        return {"loss": total, "image": image.detach(), "state": state.detach()}
+        out = {"image": image.detach(), "state": state.detach()}
+        if self.decoder.object_out is not None:
+            target = batch[ENV_STATE_KEY].to(z.device).float()
+            objects = F.mse_loss(self.decoder.objects(z)[:, :target.shape[1]], target)
+            total = total + self.config.object_weight * objects
+            out["objects"] = objects.detach()
+        out["loss"] = total
+        return out
+
+
+def random_shift(images: Tensor, pixels: int) -> Tensor:
+    """Each image of ``(N, 3, S, S)`` translated by its own random integer offset in ``[-pixels, pixels]``
+    (both axes; border pixels repeated)."""
+    n, _, h, w = images.shape
+    offsets = torch.randint(-pixels, pixels + 1, (n, 2), device=images.device).to(images.dtype)
+    theta = torch.zeros(n, 2, 3, device=images.device, dtype=images.dtype)
+    theta[:, 0, 0] = theta[:, 1, 1] = 1.0
+    theta[:, 0, 2], theta[:, 1, 2] = 2.0 * offsets[:, 0] / w, 2.0 * offsets[:, 1] / h
+    grid = F.affine_grid(theta, list(images.shape), align_corners=False)
+    return F.grid_sample(images, grid, mode="nearest", padding_mode="border", align_corners=False)
 
 
 def _masked_bce(logits: Tensor, labels: Tensor) -> Tensor:
@@ -213,6 +256,7 @@ class FinetuneObjective(nn.Module):
         mcfg = model.config
         device = self.eps.device
         z_anchor = batch["anchor.latent"].to(device).float()
+        obs = None
         if self.stage == 1:
             # Encoder and text are frozen copies of the anchor: reuse its cached latent.
             with torch.no_grad():
@@ -230,19 +274,32 @@ class FinetuneObjective(nn.Module):
             sub_loss = subtask_logits.sum() * 0.0
         actions = batch["actions"].to(device)
         embodiment = list(batch["embodiment"])
+        direct = None
+        if mcfg.direct_dim:  # stage 1 batches hold latents, not images: the state columns suffice
+            direct = model.encoder.direct_observation(obs if obs is not None else observation_batch(batch, mcfg))
+        # Episodes of unknown outcome (NaN) count as demonstrations.
+        succeeded = (batch["success"].to(device).float() != 0).float()
         out: dict[str, Tensor] = {"subtask": sub_loss.detach()}
         if mcfg.reactive:
-            fm = model.policy.loss(z_t, s_t, actions, embodiment, generator=self.generator)
+            weight = succeeded if cfg.imitate == "success" else None
+            fm = model.policy.loss(z_t, s_t, actions, embodiment, generator=self.generator, observation=direct,
+                                   weight=weight)
             total = fm + cfg.lambda_subtask * sub_loss
         else:
             assert model.world_model is not None and model.pro is not None
             future = batch["anchor.future"].to(device).float()
             wm = model.world_model.loss(z_t, s_t, future, generator=self.generator)
-            ind, adv = self.indicator(z_t, s_t, z_anchor, future, labels)
+            if cfg.indicator_labels == "pro":
+                ind, adv = self.indicator(z_t, s_t, z_anchor, future, labels)
+                ind = ind * succeeded
+                out["advantage"] = adv.mean().detach()
+            else:
+                ind = succeeded
             goal = future[:, mcfg.goal_step - 1]
-            fm = model.policy.loss(z_t, s_t, actions, embodiment, goal=goal, indicator=ind, generator=self.generator)
+            fm = model.policy.loss(z_t, s_t, actions, embodiment, goal=goal, indicator=ind, generator=self.generator,
+                                   observation=direct)
             total = fm + cfg.lambda_wm * wm + cfg.lambda_subtask * sub_loss
-            out.update(wm=wm.detach(), indicator=ind.mean().detach(), advantage=adv.mean().detach())
+            out.update(wm=wm.detach(), indicator=ind.mean().detach())
         out.update(loss=total, fm=fm.detach())
         return out
 

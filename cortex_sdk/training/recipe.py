@@ -36,9 +36,14 @@ class RecipeConfig(Config):
     embodiment: str
     out: str
     preset: str = "small"
+    observation: str = "vision"
+    """``vision`` (cameras) or ``state`` (robot state plus the simulation's object poses: the
+    pipeline's upper bound, `cortex train --obs state`)."""
     episodes: int = 40
     failure_rate: float = 0.4
     workers: int = 2
+    action_noise: float = 0.0
+    """m: DART noise injection during collection (:class:`~cortex_sdk.data.collect.CollectConfig`)."""
     camera_size: int = 96
     time_limit_s: float | None = 20.0
     """Seconds per episode: caps failed episodes, which otherwise run to the task's limit (40 s for pick_place)."""
@@ -46,6 +51,12 @@ class RecipeConfig(Config):
     pro_steps: int = 600
     finetune_steps: int = 1000
     batch_size: int = 32
+    """Batch of encoder and PRO pretraining."""
+    finetune_batch_size: int = 32
+    """Batch of the finetune runs (head training on cached latents affords large ones)."""
+    finetune_stage: str = "both"
+    """Knowledge-insulation stages of the finetune runs: ``1`` keeps the pretrained encoder frozen and
+    trains every head on its cached latents (fast: no image pass); ``both`` adds stage 2 end to end."""
     lr: float = 3e-4
     reactive: bool = True
     """Also train the reactive baseline (same budget) for the ablation."""
@@ -56,12 +67,18 @@ class RecipeConfig(Config):
     ``force_dim`` are widened to the dataset's by themselves."""
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "encoder_steps", "pro_steps", "finetune_steps", "batch_size", "workers"):
+        for name in ("episodes", "encoder_steps", "pro_steps", "finetune_steps", "batch_size", "finetune_batch_size",
+                     "workers"):
             require(getattr(self, name) >= 1, f"recipe.{name} = {getattr(self, name)} must be >= 1")
+        require(self.observation in ("vision", "state"),
+                f"recipe.observation = {self.observation!r} must be 'vision' or 'state'")
+        self.finetune_stage = str(self.finetune_stage)
+        require(self.finetune_stage in ("1", "2", "both"),
+                f"recipe.finetune_stage = {self.finetune_stage!r} must be 1, 2 or both")
 
 
-def _train(config: RecipeConfig, steps: int) -> TrainConfig:
-    return TrainConfig(steps=steps, batch_size=config.batch_size, lr=config.lr, seed=config.seed,
+def _train(config: RecipeConfig, steps: int, batch_size: int | None = None) -> TrainConfig:
+    return TrainConfig(steps=steps, batch_size=batch_size or config.batch_size, lr=config.lr, seed=config.seed,
                        save_every=max(50, steps // 10), val_every=max(50, steps // 10), progress=config.progress,
                        warmup_steps=min(100, steps // 10))
 
@@ -97,8 +114,9 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
         part("data", lambda out, _: collect(CollectConfig(
             task=config.task, embodiment=config.embodiment, episodes=config.episodes, out=str(out),
             failure_rate=config.failure_rate, workers=config.workers, seed=config.seed,
-            time_limit_s=config.time_limit_s, camera_size=config.camera_size), progress=config.progress).to_dict())
-    model = [*fitting_overrides(data, config.preset), *config.model]  # explicit overrides win
+            time_limit_s=config.time_limit_s, camera_size=config.camera_size, action_noise=config.action_noise),
+            progress=config.progress).to_dict())
+    model = [*fitting_overrides(data, config.preset, config.observation), *config.model]  # explicit overrides win
     enc = part("encoder", lambda out, resume: pretrain_encoder(
         data, out, preset_name=config.preset, model_overrides=model, train=_train(config, config.encoder_steps),
         resume=resume), config.encoder_steps)
@@ -106,7 +124,8 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
         data, run / "encoder", out, train=_train(config, config.pro_steps), resume=resume), config.pro_steps)
     cortex = part("cortex", lambda out, resume: finetune(
         data, config.task, out, encoder=run / "encoder", pro=run / "pro", embodiment=config.embodiment,
-        train=_train(config, config.finetune_steps), objective=FinetuneConfig(stage="both"), resume=resume),
+        train=_train(config, config.finetune_steps, config.finetune_batch_size),
+        objective=FinetuneConfig(stage=config.finetune_stage), resume=resume),
         config.finetune_steps)
     summary["results"] = {"encoder": enc.get("final_val"), "pro_heldout": pro.get("pro_heldout"),
                           "cortex_val": cortex.get("final_val"),
@@ -114,7 +133,8 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
     if config.reactive:
         reactive = part("reactive", lambda out, resume: finetune(
             data, config.task, out, encoder=run / "encoder", embodiment=config.embodiment,
-            train=_train(config, config.finetune_steps), objective=FinetuneConfig(stage="both", reactive=True),
+            train=_train(config, config.finetune_steps, config.finetune_batch_size),
+            objective=FinetuneConfig(stage=config.finetune_stage, reactive=True),
             resume=resume), config.finetune_steps)
         summary["results"]["reactive_val"] = reactive.get("final_val")
     summary["total_seconds"] = round(sum(seconds.values()), 1)

@@ -109,7 +109,8 @@ def load_decoder(path: str | Path, ema: bool = True) -> ObservationDecoder:
     """The image/state decoder of an encoder checkpoint (to look at latents, e.g. imagined rollouts)."""
     c = ckpt.Checkpoint.open(path, "encoder")
     mcfg = ModelConfig.from_dict(c.record["model"])
-    decoder = ObservationDecoder(mcfg, c.record["objective"].get("decoder_channels", 0))
+    decoder = ObservationDecoder(mcfg, c.record["objective"].get("decoder_channels", 0),
+                                 c.record["objective"].get("object_dim", 0))
     state = {k[len("decoder."):]: v for k, v in c.tensors("model").items() if k.startswith("decoder.")}
     if ema and c.has("ema"):
         for key, value in c.tensors("ema").items():
@@ -134,14 +135,31 @@ def _widths(reader) -> tuple[int, int]:
     return state, force
 
 
-def fitting_overrides(data: str | Path, preset_name: str) -> list[str]:
+def environment_width(reader) -> int:
+    """Entries of the dataset's ``observation.environment_state`` (0 when it records none)."""
+    key = reader.feature_map.environment_state
+    return int(np.prod(reader.features[key]["shape"])) if key else 0
+
+
+def fitting_overrides(data: str | Path, preset_name: str, observation: str = "vision") -> list[str]:
     """``ModelConfig`` overrides that widen the preset's ``state_dim`` / ``force_dim`` to what the
-    dataset at ``data`` records (never narrower): a two-arm robot's state does not fit ``tiny``."""
+    dataset at ``data`` records (never narrower): a two-arm robot's state does not fit ``tiny``.
+    ``observation = "state"`` selects the state mode, its object-state width read from the data."""
     from cortex_sdk.data.reader import DatasetReader
 
-    (width, fwidth), base = _widths(DatasetReader(data)), preset(preset_name)
-    return ([f"state_dim={width}"] if width > base.state_dim else []) + (
+    reader = DatasetReader(data)
+    (width, fwidth), base = _widths(reader), preset(preset_name)
+    out = ([f"state_dim={width}"] if width > base.state_dim else []) + (
         [f"force_dim={fwidth}"] if fwidth > base.force_dim else [])
+    if observation == "state":
+        env = environment_width(reader)
+        if not env:
+            raise DatasetError(f"dataset {data} records no observation.environment_state, which the state "
+                               "observation mode reads; collect it again with `cortex collect`")
+        out += ["observation_mode=state", f"object_state_dim={env}"]
+    elif observation != "vision":
+        raise ConfigError(f"observation mode {observation!r} unknown; use 'vision' or 'state'")
+    return out
 
 
 def _check_widths(data: TrainingData, cfg: ModelConfig) -> None:
@@ -250,13 +268,16 @@ def pretrain_encoder(data: str | Path, out: str | Path, *, preset_name: str = "t
     out = Path(out)
     try:
         require_fresh_or_resume(out, resume, info.is_main)
-        td = TrainingData(data, preset(preset_name), train.val_fraction, train.seed)
+        cfg = _model_config(preset_name, (), model_overrides)
+        td = TrainingData(data, cfg, train.val_fraction, train.seed)
         cfg = _model_config(preset_name, td.cameras, model_overrides)
         td.model = cfg
         _check_widths(td, cfg)
+        if objective.object_weight > 0 and not objective.object_dim:
+            objective = dataclasses.replace(objective, object_dim=environment_width(td.reader))
         torch.manual_seed(train.seed)
         model = CortexModel(cfg).to(info.device)
-        decoder = ObservationDecoder(cfg, objective.decoder_channels).to(info.device)
+        decoder = ObservationDecoder(cfg, objective.decoder_channels, objective.object_dim).to(info.device)
         obj = EncoderObjective(model, decoder, objective)
         groups = [ParamGroup("encoder", _named(("text.", model.text), ("encoder.", model.encoder), ("decoder.", decoder)))]
 
@@ -295,6 +316,8 @@ def _reconstruction_preview(model: CortexModel, decoder: ObservationDecoder, td:
     pos = np.linspace(0, len(windows) - 1, min(4, len(windows))).round().astype(int).tolist()
     device = model.encoder.camera_embedding.weight.device
     obs = observation_batch(windows.__getitems__(pos), model.config).to(device)
+    if not obs.images:  # the state observation mode: no pictures to show
+        return None
     z, _ = model.encode(obs)
     cams = list(obs.images)
     fig, axes = plt.subplots(2 * len(cams), len(pos), figsize=(1.8 * len(pos), 1.8 * 2 * len(cams)), squeeze=False)

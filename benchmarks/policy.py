@@ -1,0 +1,217 @@
+"""Learned-policy diagnostics of a trained run: does the observation reach the action, and can the deploy path execute it?
+
+    MUJOCO_GL=egl .venv/bin/python benchmarks/policy.py --run runs/pp [--method reactive] [--seeds 20] [--replay 20]
+
+For ``RUN/<method>`` (a finetune checkpoint of ``cortex train``) on its task and embodiment:
+
+- ``item_probe_cm``: a ridge probe from the frozen encoder's latent ``z_t`` to the first task object's
+  xy, fitted on the training episodes' frames, RMS error on the held-out episodes' frames (cm).
+- ``home_endpoint``: over ``--seeds`` validation seeds (``--seed-start``, disjoint from training and
+  evaluation seeds) at the home pose, the correlation per axis of the first chunk's endpoint with the
+  scripted expert's, and both spreads (cm). A head that ignores where the item is shows r ~ 0.
+- ``chunk_error_cm``: mean position error of the deterministic chunk (temperature 0) against the
+  recorded chunk on held-out successful episodes, over all frames and over the grasp subtask's frames.
+- ``replay``: recorded expert actions of ``--replay`` clean episodes replayed through the deploy loop
+  (no learning): the fraction that succeeds. What it cannot reproduce, no policy will.
+- ``head_samples_per_s``: the reactive head's training rate on cached latents (batch 256).
+
+Writes ``benchmarks/results/policy.json`` (with the machine's load: the 2 shared cores are noisy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+RESULTS = Path(__file__).parent / "results" / "policy.json"
+
+
+def _corr(a: np.ndarray, b: np.ndarray) -> float | None:
+    return None if a.std() < 1e-9 or b.std() < 1e-9 else round(float(np.corrcoef(a, b)[0, 1]), 3)
+
+
+def item_probe(run: Path, method: str) -> dict:
+    """Ridge probe z_t -> first object's xy, train episodes -> held-out episodes."""
+    from cortex_sdk.data.loaders import LatentCache
+    from cortex_sdk.training.data import TrainingData
+    from cortex_sdk.training.objectives import FrozenEncoder
+    from cortex_sdk.training.stages import _latent_cache, encoder_digest, load_model
+    from cortex_sdk.training.distributed import Distributed
+
+    model, c = load_model(run / method)
+    data = TrainingData(c.record["dataset"]["root"], model.config, 0.1, 0)
+    if data.reader.feature_map.environment_state is None or not data.val_episodes:
+        return {"skipped": "no observation.environment_state or no held-out episodes"}
+    cache = _latent_cache(data, FrozenEncoder(model), encoder_digest(model), Distributed(0, 1, 0, torch.device("cpu"), None))
+    assert isinstance(cache, LatentCache)
+    xy = np.asarray(data.reader.column(data.reader.feature_map.environment_state), dtype=np.float64)[:, :2]
+
+    def rows(episodes):
+        return np.concatenate([np.arange(*data.reader.bounds[e]) for e in episodes])
+
+    tr, va = rows(data.train_episodes), rows(data.val_episodes)
+    z = cache.latents.double().numpy()
+    feats = lambda idx: np.hstack([z[idx], np.ones((len(idx), 1))])  # noqa: E731
+    A = feats(tr)
+    w = np.linalg.solve(A.T @ A + 1e-3 * np.eye(A.shape[1]), A.T @ xy[tr])
+    err = feats(va) @ w - xy[va]
+    return {"rms_cm": round(float(np.sqrt((err ** 2).sum(1).mean())) * 100, 3),
+            "item_xy_std_cm": round(float(xy[va].std(0).mean()) * 100, 3), "frames": int(len(va))}
+
+
+def home_endpoint(run: Path, method: str, seeds: list[int]) -> dict:
+    from cortex_sdk import registry
+    from cortex_sdk.data.collect import camera_names
+    from cortex_sdk.runtime import LocalPolicy, SimBackend
+    from cortex_sdk.runtime.policy import observation_packet
+    from cortex_sdk.training import Checkpoint
+
+    record = Checkpoint.open(run / method).record
+    task = registry.load_task(record["task"])
+    embodiment = registry.load_embodiment(record["embodiments"][0])
+    policy = LocalPolicy.from_checkpoint(run / method, task, action_temperature=0.0)
+    backend = SimBackend(embodiment, task)
+    ours, expert = [], []
+    try:
+        for seed in seeds:
+            obs = backend.reset(seed)
+            ours.append(policy.plan(observation_packet(obs, embodiment.name, camera_names(embodiment))).chunk[-1, :3])
+            sim = backend.sim
+            expert.append(np.asarray(task.expert(sim, sim.rng, None)(obs))[-1, :3])
+    finally:
+        backend.close()
+    ours, expert = np.array(ours), np.array(expert)
+    return {"seeds": [seeds[0], seeds[-1]],
+            "corr": {a: _corr(ours[:, i], expert[:, i]) for i, a in enumerate("xyz")},
+            "policy_std_cm": {a: round(float(ours[:, i].std()) * 100, 3) for i, a in enumerate("xyz")},
+            "expert_std_cm": {a: round(float(expert[:, i].std()) * 100, 3) for i, a in enumerate("xyz")},
+            "mean_error_cm": round(float(np.linalg.norm(ours - expert, axis=1).mean()) * 100, 3)}
+
+
+def chunk_error(run: Path, method: str) -> dict:
+    from cortex_sdk.planning import Planner, PlannerConfig
+    from cortex_sdk.training import load_action_normalizer, load_model
+    from cortex_sdk.training.data import TrainingData, observation_batch
+
+    model, c = load_model(run / method)
+    actions = load_action_normalizer(c)
+    data = TrainingData(c.record["dataset"]["root"], model.config, 0.1, 0)
+    planner = Planner(model, PlannerConfig(device="cpu", action_temperature=0.0))
+    windows = data.val if data.val is not None else data.train
+    clean = [e for e in windows.episodes if data.reader.episodes[e].get("success")]
+    starts = np.concatenate([np.arange(*data.reader.bounds[e]) for e in clean])
+    pos = np.searchsorted(windows.index, starts)
+    errors, grasp = [], []
+    with torch.no_grad():
+        for i in range(0, len(pos), 256):
+            batch = windows.__getitems__(pos[i:i + 256].tolist())
+            chunk = actions.unnormalize(planner.decide(observation_batch(batch, model.config)).chunk)
+            truth = data.relative_actions(batch["index"])
+            err = torch.linalg.norm(chunk[..., :3] - truth[..., :3], dim=-1).mean(-1)
+            errors.append(err)
+            grasp.append(batch["subtask_index"] == 0)
+    err, grasp_mask = torch.cat(errors), torch.cat(grasp)
+    return {"episodes": len(clean), "frames": int(len(err)), "all_cm": round(float(err.mean()) * 100, 3),
+            "grasp_cm": round(float(err[grasp_mask].mean()) * 100, 3) if bool(grasp_mask.any()) else None}
+
+
+def replay(task_name: str, embodiment_name: str, seeds: list[int], work: Path) -> dict:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from test_runtime_replay import _Replay, _TickedDeployment
+
+    from cortex_sdk import registry
+    from cortex_sdk.data.collect import CollectConfig, collect
+    from cortex_sdk.models.config import preset
+    from cortex_sdk.runtime import DeployConfig, SimBackend
+    from cortex_sdk.runtime.log import DecisionLog
+    from cortex_sdk.training.data import TrainingData
+
+    out = work / "replay"
+    episodes = []
+    for seed in seeds:
+        episodes += collect(CollectConfig(task=task_name, embodiment=embodiment_name, episodes=1, out=str(out),
+                                          failure_rate=0.0, seed=seed, time_limit_s=20.0), progress=False).episodes
+    data = TrainingData(out, preset("tiny"), 0.0, 0)
+    backend = SimBackend(registry.load_embodiment(embodiment_name), registry.load_task(task_name))
+    ok = []
+    try:
+        for index, expert in enumerate(episodes):
+            if not expert.success:
+                continue
+            log = DecisionLog()
+            _TickedDeployment(backend, _Replay(data, index), DeployConfig(seed=expert.seed, seconds=20.0), log).run()
+            ok.append(bool(next(r for r in log.records if r["type"] == "end")["success"]))
+    finally:
+        backend.close()
+    return {"clean_episodes": len(ok), "success": round(sum(ok) / max(1, len(ok)), 3),
+            "failed_seeds": [e.seed for e, s in zip([e for e in episodes if e.success], ok) if not s]}
+
+
+def head_rate(run: Path, work: Path) -> float:
+    from cortex_sdk.training import Checkpoint, FinetuneConfig, TrainConfig, finetune
+    from cortex_sdk.training.metrics import MetricsLog
+
+    record = Checkpoint.open(run / "encoder").record
+    out = work / "head"
+    finetune(record["dataset"]["root"], Checkpoint.open(run / "reactive").record["task"], out, encoder=run / "encoder",
+             train=TrainConfig(steps=60, batch_size=256, warmup_steps=2, save_every=60, val_batches=0, log_every=10,
+                               progress=False), objective=FinetuneConfig(stage="1", reactive=True))
+    rates = [r["samples_per_s"] for r in MetricsLog(out).read() if r["split"] == "train"][1:]
+    return round(float(np.median(rates)), 1)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--run", type=Path, required=True, help="a `cortex train` run directory")
+    parser.add_argument("--method", default="reactive", help="checkpoint under RUN to diagnose (reactive or cortex)")
+    parser.add_argument("--seeds", type=int, default=20, help="validation seeds for the home-pose endpoint")
+    parser.add_argument("--seed-start", type=int, default=50000, help="first validation seed")
+    parser.add_argument("--replay", type=int, default=20, help="clean episodes to replay (0: skip)")
+    parser.add_argument("--replay-seed-start", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    from cortex_sdk.training import Checkpoint
+
+    record = Checkpoint.open(args.run / args.method).record
+    task, embodiment = record["task"], record["embodiments"][0]
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    results: dict = {"run": str(args.run), "method": args.method, "task": task, "embodiment": embodiment,
+                     "observation": record["model"].get("observation_mode", "vision"), "code": commit,
+                     "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
+                                 "torch": torch.__version__, "load_avg": list(os.getloadavg())}}
+    timings = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        for name, fn in (("item_probe_cm", lambda: item_probe(args.run, args.method)),
+                         ("home_endpoint", lambda: home_endpoint(
+                             args.run, args.method, list(range(args.seed_start, args.seed_start + args.seeds)))),
+                         ("chunk_error_cm", lambda: chunk_error(args.run, args.method)),
+                         ("replay", lambda: replay(task, embodiment, list(range(
+                             args.replay_seed_start, args.replay_seed_start + args.replay)), work)
+                          if args.replay else {"skipped": True}),
+                         ("head_samples_per_s", lambda: head_rate(args.run, work))):
+            start = time.perf_counter()
+            results[name] = fn()
+            timings[name] = round(time.perf_counter() - start, 1)
+            print(f"{name}: {json.dumps(results[name])}", flush=True)
+    results["seconds"] = timings
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
