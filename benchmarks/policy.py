@@ -5,7 +5,8 @@
 For ``RUN/<method>`` (a finetune checkpoint of ``cortex train``) on its task and embodiment:
 
 - ``item_probe_cm``: a ridge probe from the frozen encoder's latent ``z_t`` to the first task object's
-  xy, fitted on the training episodes' frames, RMS error on the held-out episodes' frames (cm).
+  xy, fitted on the successful training episodes' frames, RMS error on the successful held-out
+  episodes' frames (cm).
 - ``home_endpoint``: over ``--seeds`` validation seeds (``--seed-start``, disjoint from training and
   evaluation seeds) at the home pose, the correlation per axis of the first chunk's endpoint with the
   scripted expert's, and both spreads (cm). A head that ignores where the item is shows r ~ 0.
@@ -61,7 +62,10 @@ def item_probe(run: Path, method: str) -> dict:
     def rows(episodes):
         return np.concatenate([np.arange(*data.reader.bounds[e]) for e in episodes])
 
-    tr, va = rows(data.train_episodes), rows(data.val_episodes)
+    # Successful episodes only: an item knocked off the table lies metres from anywhere a grasp happens,
+    # and a few such frames would dominate the error.
+    clean = lambda eps: [e for e in eps if data.reader.episodes[e].get("success")]  # noqa: E731
+    tr, va = rows(clean(data.train_episodes)), rows(clean(data.val_episodes))
     z = cache.latents.double().numpy()
     feats = lambda idx: np.hstack([z[idx], np.ones((len(idx), 1))])  # noqa: E731
     A = feats(tr)
@@ -86,7 +90,8 @@ def home_endpoint(run: Path, method: str, seeds: list[int]) -> dict:
     ours, expert = [], []
     try:
         for seed in seeds:
-            obs = backend.reset(seed)
+            backend.reset(seed)
+            obs = backend.observe(render=True)
             ours.append(policy.plan(observation_packet(obs, embodiment.name, camera_names(embodiment))).chunk[-1, :3])
             sim = backend.sim
             expert.append(np.asarray(task.expert(sim, sim.rng, None)(obs))[-1, :3])

@@ -1,14 +1,20 @@
 """`make demo`: plan-and-act deployment in simulation with a trained checkpoint, a video and a short report.
 
-1. The checkpoint: ``scripts/demo_checkpoint/pick_place_single_ur_tiny`` (tiny preset, 4.1 MB,
-   shipped), made by the project's own recipe (``--retrain`` reruns it, about 12 minutes on 2 cores)::
+1. The checkpoint: ``scripts/demo_checkpoint/pick_place_single_ur_state`` (tiny preset, state
+   observation mode: robot state plus the simulation's object poses; shipped), made by the project's
+   own recipe (``--retrain`` reruns it, about 25 minutes on 2 cores)::
 
-       cortex train --task pick_place --embodiment single_ur --preset tiny --episodes 30 \
-           --encoder-steps 1200 --pro-steps 600 --finetune-steps 1500 --no-reactive --out runs/demo
+       cortex train --task pick_place --embodiment single_ur --obs state --preset tiny --episodes 100 \
+           --encoder-steps 600 --pro-steps 300 --finetune-steps 6000 --no-reactive \
+           --set failure_rate=0.1 --set action_noise=0.01 --set finetune_batch_size=256 \
+           --set finetune_stage=1 --out runs/demo
 
-2. ``cortex deploy`` on pick_place / single_ur for three seeds: seed 0 paced in real time (30 Hz on
-   the wall clock) with a video, seeds 1 and 2 as fast as the simulation runs (deadlines still counted
-   in robot time, see docs/deploy.md).
+   Why the state mode: it is the pipeline's upper bound, and the vision policies of this recipe do
+   not yet do the task reliably (docs/results/pick_place.md).
+2. ``cortex deploy`` on pick_place / single_ur for three held-out seeds (100000-100002, seeds no
+   demonstration was recorded with): the first paced in real time (30 Hz on the wall clock) with a
+   video, the others as fast as the simulation runs (deadlines still counted in robot time, see
+   docs/deploy.md).
 3. The same checkpoint behind ``cortex serve``'s server on loopback, driven for 5 s with ``--remote``.
 4. ``outputs/demo/report.md`` and ``report.json``: success, completion time, interventions, decision
    latency, deadline misses per run, whatever the policy achieves.
@@ -24,18 +30,21 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-CHECKPOINT = ROOT / "scripts" / "demo_checkpoint" / "pick_place_single_ur_tiny"
+CHECKPOINT = ROOT / "scripts" / "demo_checkpoint" / "pick_place_single_ur_state"
 OUT = ROOT / "outputs" / "demo"
 TASK, EMBODIMENT = "pick_place", "single_ur"
-RECIPE = dict(task=TASK, embodiment=EMBODIMENT, preset="tiny", episodes=30, encoder_steps=1200, pro_steps=600,
-              finetune_steps=1500, reactive=False)
+RECIPE = dict(task=TASK, embodiment=EMBODIMENT, preset="tiny", observation="state", episodes=100, failure_rate=0.1,
+              action_noise=0.01, encoder_steps=600, pro_steps=300, finetune_steps=6000, finetune_batch_size=256,
+              finetune_stage="1", reactive=False)
+SEEDS = (100000, 100001, 100002)
+"""Held-out seeds: no demonstration of the recipe (seeds 0-99) was recorded with them."""
 
 
 def _retrain() -> Path:
     from cortex_sdk.training.recipe import RecipeConfig, run_recipe
 
     out = ROOT / "runs" / "demo"
-    print(f"$ cortex train ... --out {out}  (the demo recipe; about 12 minutes on 2 cores)", flush=True)
+    print(f"$ cortex train ... --out {out}  (the demo recipe; about 25 minutes on 2 cores)", flush=True)
     run_recipe(RecipeConfig(out=str(out), progress=False, **RECIPE))
     return out / "cortex"
 
@@ -66,7 +75,7 @@ def _row(r: dict) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--retrain", action="store_true", help="retrain the checkpoint with the demo recipe first")
-    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--seeds", type=int, default=3, choices=(1, 2, 3))
     args = parser.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
     start = time.perf_counter()
@@ -78,8 +87,9 @@ def main() -> int:
     print(f"checkpoint: {checkpoint.relative_to(ROOT) if checkpoint.is_relative_to(ROOT) else checkpoint} "
           f"({record['kind']}, preset {record['model']['preset']}, step {record['state']['step']}, "
           f"task {record.get('task')})")
-    runs = [_deploy(checkpoint, 0, "--real-time", "--video", str(OUT / "deploy_seed0.mp4"))]
-    runs += [_deploy(checkpoint, seed) for seed in range(1, args.seeds)]
+    seeds = SEEDS[: args.seeds]
+    runs = [_deploy(checkpoint, seeds[0], "--real-time", "--video", str(OUT / f"deploy_seed{seeds[0]}.mp4"))]
+    runs += [_deploy(checkpoint, seed) for seed in seeds[1:]]
 
     import torch
 
@@ -91,18 +101,19 @@ def main() -> int:
     policy = LocalPolicy.from_checkpoint(checkpoint, registry.load_task(TASK), seed=0)
     with PolicyServer(policy, "127.0.0.1", 0) as server:
         print(f"\n(policy server on {server.url}, as `cortex serve --checkpoint {checkpoint.name}` runs it)")
-        runs.append(_deploy(checkpoint, 0, "--remote", server.url, "--seconds", "5"))
+        runs.append(_deploy(checkpoint, seeds[0], "--remote", server.url, "--seconds", "5"))
 
-    successes = sum(bool(r.get("success")) for r in runs[: args.seeds])
+    successes = sum(bool(r.get("success")) for r in runs[: len(seeds)])
     lines = [
         "# Cortex demo: plan-and-act deployment in simulation", "",
         f"Checkpoint `{checkpoint.name}` ({record['model']['preset']} preset, {record['state']['step']} finetune "
-        f"steps) on {TASK} / {EMBODIMENT}, k = {runs[0]['k']}. Video of seed 0: `deploy_seed0.mp4`.", "",
+        f"steps, {record['model'].get('observation_mode', 'vision')} observations) on {TASK} / {EMBODIMENT}, "
+        f"k = {runs[0]['k']}. Video of seed {seeds[0]}: `deploy_seed{seeds[0]}.mp4`.", "",
         "| seed | pacing | success | credit | completion time (s) | interventions | decisions | "
         "decision latency p50 / max (ms) | obs -> first action p50 (ms) | deadline misses |",
         "|---|---|---|---|---|---|---|---|---|---|",
         *[_row(r) for r in runs], "",
-        f"Success in {successes} of {args.seeds} trials. Completion time is the time to success, or the time "
+        f"Success in {successes} of {len(seeds)} trials. Completion time is the time to success, or the time "
         "limit. Latencies are planner wall time (packet to chunk); obs -> first action is counted in robot "
         "ticks (docs/deploy.md).",
     ]
@@ -110,7 +121,7 @@ def main() -> int:
     (OUT / "report.json").write_text(json.dumps({"checkpoint": str(checkpoint), "runs": runs,
                                                   "wall_s": round(time.perf_counter() - start, 1)}, indent=2) + "\n")
     print("\n" + "\n".join(lines))
-    print(f"\nreport: {OUT / 'report.md'}\nvideo:  {OUT / 'deploy_seed0.mp4'}\n"
+    print(f"\nreport: {OUT / 'report.md'}\nvideo:  {OUT / f'deploy_seed{seeds[0]}.mp4'}\n"
           f"demo wall time {time.perf_counter() - start:.0f} s")
     return 0
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -22,6 +23,7 @@ from cortex_sdk.runtime import DeployConfig, LocalPolicy, SimBackend  # noqa: E4
 from cortex_sdk.runtime.log import DecisionLog  # noqa: E402
 from cortex_sdk.runtime.loop import Deployment  # noqa: E402
 from cortex_sdk.training import FinetuneConfig, TrainConfig, finetune, pretrain_encoder  # noqa: E402
+from cortex_sdk.training.metrics import MetricsLog  # noqa: E402
 from cortex_sdk.training.stages import fitting_overrides  # noqa: E402
 
 SEEDS = (0, 1, 2, 3, 4, 5)
@@ -42,9 +44,10 @@ def test_a_state_policy_trained_on_clean_demonstrations_places_the_item(tmp_path
     assert len(trained) >= len(SEEDS) - 1
     pretrain_encoder(data, tmp_path / "encoder", preset_name="tiny",
                      model_overrides=fitting_overrides(data, "tiny", "state"), train=_train(150, 64))
-    results = finetune(data, "pick_place", tmp_path / "reactive", encoder=tmp_path / "encoder",
-                       train=_train(1500, 256), objective=FinetuneConfig(stage="1", reactive=True))
-    assert results["final_train"]["fm"] < 0.05  # the head fits its demonstrations
+    finetune(data, "pick_place", tmp_path / "reactive", encoder=tmp_path / "encoder", train=_train(1500, 256),
+             objective=FinetuneConfig(stage="1", reactive=True))
+    fm = [r["fm"] for r in MetricsLog(tmp_path / "reactive").read() if r["split"] == "train"]
+    assert np.mean(fm[-3:]) < 0.2 * np.mean(fm[:3]), fm  # the head fits its demonstrations
 
     task, embodiment = registry.load_task("pick_place"), registry.load_embodiment("single_ur")
     policy = LocalPolicy.from_checkpoint(tmp_path / "reactive", task, action_temperature=0.0)

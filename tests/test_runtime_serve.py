@@ -102,7 +102,7 @@ def test_cortex_serve_command_serves_the_shipped_checkpoint(world):
     from pathlib import Path
 
     _, _, _, packet = world
-    checkpoint = Path(__file__).resolve().parent.parent / "scripts" / "demo_checkpoint" / "pick_place_single_ur_tiny"
+    checkpoint = Path(__file__).resolve().parent.parent / "scripts" / "demo_checkpoint" / "pick_place_single_ur_state"
     proc = subprocess.Popen([sys.executable, "-m", "cortex_cli.main", "serve", "--checkpoint", str(checkpoint),
                              "--port", "0"], stderr=subprocess.PIPE, text=True)
     try:

@@ -218,7 +218,7 @@ def test_recipe_runs_every_part_and_a_rerun_skips_them(runs, tmp_path):
     run = tmp_path / "recipe"
     shutil.copytree(runs["data"], run / "data")  # the recipe collects only when RUN/data is empty
     config = RecipeConfig(task="pick_place", embodiment="single_ur", out=str(run), preset="tiny", encoder_steps=6,
-                          pro_steps=6, finetune_steps=6, batch_size=8, progress=False)
+                          pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8, progress=False)
     summary = run_recipe(config)
     assert set(summary["seconds"]) == {"encoder", "pro", "cortex", "reactive"}
     for part in ("encoder", "pro", "cortex", "reactive"):
@@ -244,3 +244,22 @@ def test_recipe_widens_the_state_to_a_two_arm_dataset(tmp_path):
     record = pretrain_encoder(data, tmp_path / "enc", preset_name="tiny", model_overrides=overrides,
                               train=TrainConfig(steps=2, batch_size=4, progress=False))
     assert Checkpoint.open(tmp_path / "enc").record["model"]["state_dim"] == 44, record
+
+
+def test_later_stages_read_inputs_with_the_encoders_statistics(runs):
+    """Normalisation is fixed at encoder pretraining: PRO and finetune reuse it, whatever the dataset's own stats."""
+    import copy
+
+    from cortex_sdk.models.config import preset
+    from cortex_sdk.training.data import TrainingData
+
+    encoder = Checkpoint.open(runs["encoder"]).record["dataset"]["normalization"]
+    assert Checkpoint.open(runs["both"]).record["dataset"]["normalization"] == encoder
+    assert Checkpoint.open(runs["pro"]).record["dataset"]["normalization"] == encoder
+    moved = copy.deepcopy(encoder)
+    state = moved["features"]["observation.state"]
+    state["shift"] = [v + 1.0 for v in state["shift"]]  # as if the dataset had grown since pretraining
+    td = TrainingData(runs["data"], preset("tiny"), 0.25, 2, normalization=moved)
+    raw = np.asarray(td.reader.column("observation.state"), dtype=np.float32)
+    expected = (raw - np.asarray(state["shift"], np.float32)) / np.asarray(state["scale"], np.float32)
+    assert np.allclose(td.train.obs.state.numpy(), expected, atol=1e-5)

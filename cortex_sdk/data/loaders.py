@@ -125,16 +125,20 @@ class LatentCache:
 
     @classmethod
     def build(cls, reader: DatasetReader, encoder: Encoder, encoder_id: str | None = None,
-              config: LoaderConfig | None = None, batch_size: int = 128) -> "LatentCache":
-        """Load the cache for ``(reader, encoder)`` if it exists, else encode every frame once and store it."""
+              config: LoaderConfig | None = None, batch_size: int = 128,
+              normalizer: Normalizer | None = None) -> "LatentCache":
+        """Load the cache for ``(reader, encoder)`` if it exists, else encode every frame once and store it.
+
+        ``normalizer`` fixes the input statistics (default: the dataset's, as :class:`WindowDataset`)."""
         config = config or LoaderConfig()
         encoder_id = encoder_id or cls.encoder_identity(encoder)
         if not all(c.isalnum() or c in "-_." for c in encoder_id):
             raise DatasetError(f"encoder_id {encoder_id!r} must use letters, digits, '-', '_' or '.' only")
-        obs = _Observations(reader, config)
+        obs = _Observations(reader, config, normalizer)
+        stats = {k: [obs.normalizer.shift[k].tolist(), obs.normalizer.scale[k].tolist()] for k in sorted(obs.normalizer.shift)}
         fingerprint = hashlib.sha256(json.dumps({
             "episodes": [e.get("cortex/uid") or [e["dataset_from_index"], e["dataset_to_index"]] for e in reader.episodes],
-            "cameras": obs.camera_names, "normalization": config.normalization,
+            "cameras": obs.camera_names, "normalization": config.normalization, "statistics": stats,
         }).encode()).hexdigest()[:16]
         path = reader.root / fmt.LATENT_DIR / f"{encoder_id}-{fingerprint}.safetensors"
         if path.exists():
@@ -167,7 +171,7 @@ class LatentCache:
 class _Observations:
     """Normalised numeric columns and camera access shared by the loader and the latent cache."""
 
-    def __init__(self, reader: DatasetReader, config: LoaderConfig) -> None:
+    def __init__(self, reader: DatasetReader, config: LoaderConfig, normalizer: Normalizer | None = None) -> None:
         fm = reader.feature_map
         self.reader = reader
         names = list(fm.cameras) if config.cameras is None else list(config.cameras)
@@ -177,24 +181,17 @@ class _Observations:
         self.camera_names = names
         self.camera_keys = {c: fm.cameras[c] for c in names}
         keys = [k for k in (fm.state, fm.action, fm.force, fm.environment_state) if k is not None]
-        stats = reader.stats or {}
-        self.normalizer = Normalizer.from_stats(stats, keys, config.normalization)
-        if fm.environment_state is not None:
-            # An object's tilt entries barely vary in demonstrations (std ~1e-3); without a floor a
-            # few degrees of tilt at deploy time would read as tens of standard deviations.
-            key = fm.environment_state
-            self.normalizer.scale[key] = np.maximum(self.normalizer.scale[key], ENV_STATE_MIN_SCALE)
-        for key in (fm.state, fm.environment_state):
-            # Positions: items travel 0.4 m between bins, so their std is ~0.17 m and an item's place inside
-            # its bin (+-4.5 cm, what the grasp depends on) would span only +-0.27 normalised units, too
-            # little for the head to resolve (measured: the first chunk's y correlated 0.2 with the expert's,
-            # x, whose std is 1 cm, 0.998). A cap on the scale keeps a centimetre at >= 0.2 units.
-            names = reader.features.get(key, {}).get("names") if key else None
-            if names:
-                cap = np.array([POSITION_MAX_SCALE if n.endswith((".x", ".y", ".z")) else np.inf for n in names])
-                self.normalizer.scale[key] = np.minimum(self.normalizer.scale[key], cap).astype(np.float32)
+        if normalizer is not None:  # fixed earlier (at encoder pretraining): every later stage reads the same
+            missing = [k for k in keys if k not in normalizer.shift and k != fm.action]
+            if missing:
+                raise DatasetError(f"the given normalisation has no statistics for {missing}; the dataset differs "
+                                   "from the one the encoder was pretrained on")
+            self.normalizer = normalizer
+        else:
+            self.normalizer = self._fit(reader, keys, config)
         self.state = self._norm(fm.state)
-        self.action = self._norm(fm.action)
+        self.action = self._norm(fm.action) if fm.action in self.normalizer.shift else \
+            torch.from_numpy(np.ascontiguousarray(reader.column(fm.action), dtype=np.float32))
         self.force = self._norm(fm.force) if fm.force else None
         self.environment_state = self._norm(fm.environment_state) if fm.environment_state else None
         n = reader.num_frames
@@ -203,6 +200,27 @@ class _Observations:
         episode_of = reader.episode_of(np.arange(n))
         self.episode_of = torch.from_numpy(episode_of.astype(np.int64))
         self.embodiment = [e.get("embodiment") or reader.info.get("robot_type") or "" for e in reader.episodes]
+
+    @staticmethod
+    def _fit(reader: DatasetReader, keys: list[str], config: LoaderConfig) -> Normalizer:
+        """Normalisation from the dataset's statistics, with the floors and caps below."""
+        fm = reader.feature_map
+        normalizer = Normalizer.from_stats(reader.stats or {}, keys, config.normalization)
+        if fm.environment_state is not None:
+            # An object's tilt entries barely vary in demonstrations (std ~1e-3); without a floor a
+            # few degrees of tilt at deploy time would read as tens of standard deviations.
+            key = fm.environment_state
+            normalizer.scale[key] = np.maximum(normalizer.scale[key], ENV_STATE_MIN_SCALE)
+        for key in (fm.state, fm.environment_state):
+            # Positions: items travel 0.4 m between bins, so their std is ~0.17 m and an item's place inside
+            # its bin (+-4.5 cm, what the grasp depends on) would span only +-0.27 normalised units, too
+            # little for the head to resolve (measured: the first chunk's y correlated 0.2 with the expert's,
+            # x, whose std is 1 cm, 0.998). A cap on the scale keeps a centimetre at >= 0.2 units.
+            names = reader.features.get(key, {}).get("names") if key else None
+            if names:
+                cap = np.array([POSITION_MAX_SCALE if n.endswith((".x", ".y", ".z")) else np.inf for n in names])
+                normalizer.scale[key] = np.minimum(normalizer.scale[key], cap).astype(np.float32)
+        return normalizer
 
     def _norm(self, key: str) -> torch.Tensor:
         x = torch.from_numpy(np.ascontiguousarray(self.reader.column(key), dtype=np.float32))
@@ -243,7 +261,7 @@ class WindowDataset(torch.utils.data.Dataset):
 
     def __init__(self, reader: DatasetReader, config: LoaderConfig | None = None,
                  split: Literal["train", "val"] | None = None, episodes: Sequence[int] | None = None,
-                 latents: LatentCache | None = None) -> None:
+                 latents: LatentCache | None = None, normalizer: Normalizer | None = None) -> None:
         self.reader = reader
         self.config = config = config or LoaderConfig()
         if split is not None and episodes is not None:
@@ -258,7 +276,7 @@ class WindowDataset(torch.utils.data.Dataset):
         if latents is not None and len(latents) != reader.num_frames:
             raise DatasetError(f"latent cache has {len(latents)} rows, the dataset {reader.num_frames} frames; rebuild it")
         self.latents = latents
-        self.obs = _Observations(reader, config)
+        self.obs = _Observations(reader, config, normalizer)
         self.normalizer = self.obs.normalizer
         self.action_offsets, self.future_offsets = _window_offsets(config)
         reach = max(int(self.action_offsets[-1]), int(self.future_offsets[-1]) if len(self.future_offsets) else 0)

@@ -235,7 +235,9 @@ def results_twin(sources: dict[str, str | Path], train_seeds: list[int] | None =
     """The machine-readable twin of a report, ``docs/results/<task>.json`` (DESIGN.md section 9).
 
     ``sources`` maps a method name of :data:`RESULT_METHODS` to an evaluation directory (``cortex eval --out``);
-    success is counted on the strict check, and success without intervention beside it.
+    success is counted on the strict check, and success without intervention beside it. ``train_seeds``
+    spans every method's training seeds (each method also records its own); the evaluation seeds must
+    lie outside it, which ``cortex eval`` enforces per checkpoint.
     """
     unknown = sorted(set(sources) - set(RESULT_METHODS))
     if unknown:
@@ -248,7 +250,9 @@ def results_twin(sources: dict[str, str | Path], train_seeds: list[int] | None =
     methods, codes, eval_seeds = {}, set(), set()
     for name, run in runs.items():
         trials = [TrialRecord.from_dict(t) for t in run["trials"]]
-        codes.add(run.get("code"))
+        code = run.get("code") or {}
+        codes.add(code.get("commit", "")[:7] + ("+uncommitted" if code.get("uncommitted") else "")
+                  if isinstance(code, dict) else str(code))
         eval_seeds.update(t.seed for t in trials)
         clean = sum(1 for t in trials if t.success and not t.interventions)
         ms = [t.ms_per_decision for t in trials if t.ms_per_decision is not None]
@@ -261,8 +265,11 @@ def results_twin(sources: dict[str, str | Path], train_seeds: list[int] | None =
             "ms_per_decision": round(float(np.mean(ms)), 2) if ms else None,
             "source": str(sources[name]), "seeds": [min(t.seed for t in trials), max(t.seed for t in trials) + 1],
             "checkpoint": run.get("checkpoint"),
+            "train_seeds": ([run["training_seeds"]["start"], run["training_seeds"]["stop"]]
+                            if run.get("training_seeds") else None),
         }
-        if train_seeds is None and run.get("training_seeds"):
-            train_seeds = [run["training_seeds"]["start"], run["training_seeds"]["stop"]]
+    if train_seeds is None:  # every method's training seeds, [start, stop) ranges
+        ranges = sorted({tuple(m["train_seeds"]) for m in methods.values() if m["train_seeds"]})
+        train_seeds = [min(r[0] for r in ranges), max(r[1] for r in ranges)] if ranges else None
     return {"task": task, "embodiment": embodiment, "code": sorted(c for c in codes if c),
             "train_seeds": train_seeds, "eval_seeds": [min(eval_seeds), max(eval_seeds) + 1], "methods": methods}

@@ -38,6 +38,7 @@ from cortex_sdk.data import format as fmt
 from cortex_sdk.data.collect import ee_poses_from_state
 from cortex_sdk.data.loaders import LoaderConfig, WindowDataset, observation_fields, split_episodes
 from cortex_sdk.data.reader import DatasetReader, open_dataset
+from cortex_sdk.data.stats import Normalizer
 from cortex_sdk.errors import ConfigError, DatasetError
 from cortex_sdk.models.config import ModelConfig
 from cortex_sdk.models.encoder import ObservationBatch
@@ -105,11 +106,14 @@ class TrainingData:
     """A dataset opened for training: reader, train/val windows, raw actions and end-effector poses.
 
     ``embodiment`` keeps only that embodiment's episodes (an error if there are none).
+    ``normalization`` (a checkpoint record's ``dataset.normalization``) fixes the input statistics
+    instead of deriving them from this dataset: PRO and the finetunes read inputs exactly as the
+    encoder was pretrained on them, even on a dataset appended to since.
     """
 
     def __init__(self, root: str | Path, model: ModelConfig, val_fraction: float, seed: int,
                  embodiment: str | None = None, cameras: Sequence[str] | None = None,
-                 frame_cache_mb: int = 4096) -> None:
+                 frame_cache_mb: int = 4096, normalization: dict[str, Any] | None = None) -> None:
         self.root = Path(root)
         reader = open_dataset(self.root)
         # Training revisits every frame each epoch: keep decoded episodes in memory up to the budget
@@ -142,8 +146,15 @@ class TrainingData:
         train, val = split_episodes(len(keep), val_fraction, seed)
         self.train_episodes = [keep[i] for i in train]
         self.val_episodes = [keep[i] for i in val]
-        self.train = WindowDataset(reader, self.loader_config, episodes=self.train_episodes)
-        self.val = WindowDataset(reader, self.loader_config, episodes=self.val_episodes) if self.val_episodes else None
+        fixed = None
+        if normalization is not None:  # a checkpoint's record: the statistics its encoder was pretrained with
+            feats = normalization["features"]
+            fixed = Normalizer(shift={k: np.asarray(v["shift"], np.float32) for k, v in feats.items()},
+                               scale={k: np.asarray(v["scale"], np.float32) for k, v in feats.items()},
+                               mode=normalization.get("mode", "mean_std"))
+        self.train = WindowDataset(reader, self.loader_config, episodes=self.train_episodes, normalizer=fixed)
+        self.val = WindowDataset(reader, self.loader_config, episodes=self.val_episodes,
+                                 normalizer=self.train.normalizer) if self.val_episodes else None
         if len(self.train) == 0:
             raise DatasetError(f"dataset {self.root} yields no training windows; record longer or more episodes")
         self.cameras = list(self.train.obs.camera_names)

@@ -138,9 +138,9 @@ class EncoderObjective(nn.Module):
         if self.training and shift > 0:
             obs.images = {name: random_shift(img, shift) for name, img in obs.images.items()}
         z, _ = self.model.encode(obs)
-        if obs.images:
+        if obs.images and self.config.image_weight > 0:
             image = torch.stack([F.mse_loss(self.decoder.images(z, name), img) for name, img in obs.images.items()]).mean()
-        else:  # the state observation mode: nothing to redraw
+        else:  # the state observation mode (nothing to redraw), or pose supervision alone
             image = z.sum() * 0.0
         width = obs.state.shape[1]
         state = F.mse_loss(self.decoder.state(z)[:, :width], obs.state.float())

@@ -2,7 +2,7 @@
 
 ``cortex train --task T --embodiment E --out RUN`` lays out::
 
-    RUN/data        scripted-expert episodes with injected failures (cortex collect)
+    RUN/data        scripted-expert episodes, some with injected failures, DART noise (cortex collect)
     RUN/encoder     pretrain-encoder checkpoint
     RUN/pro         pretrain-pro checkpoint (PRO frozen from here on)
     RUN/cortex      finetune checkpoint, stage 1 then stage 2 (the plan-and-act model)
@@ -29,8 +29,7 @@ from cortex_sdk.training.stages import finetune, fitting_overrides, pretrain_enc
 
 @dataclasses.dataclass
 class RecipeConfig(Config):
-    """Sizes of the recipe: the ``small`` preset, sized from the measured throughput of
-    ``benchmarks/training.py`` on a 2-core CPU (see docs/training.md for the estimate)."""
+    """Sizes of the recipe (docs/training.md says what each measured run used and cost on 2 CPU cores)."""
 
     task: str
     embodiment: str
@@ -39,22 +38,24 @@ class RecipeConfig(Config):
     observation: str = "vision"
     """``vision`` (cameras) or ``state`` (robot state plus the simulation's object poses: the
     pipeline's upper bound, `cortex train --obs state`)."""
-    episodes: int = 40
-    failure_rate: float = 0.4
+    episodes: int = 100
+    failure_rate: float = 0.1
+    """Failures teach PRO and the world model; the reactive head clones the successful episodes only."""
     workers: int = 2
-    action_noise: float = 0.0
+    action_noise: float = 0.01
     """m: DART noise injection during collection (:class:`~cortex_sdk.data.collect.CollectConfig`)."""
     camera_size: int = 96
     time_limit_s: float | None = 20.0
     """Seconds per episode: caps failed episodes, which otherwise run to the task's limit (40 s for pick_place)."""
-    encoder_steps: int = 800
-    pro_steps: int = 600
-    finetune_steps: int = 1000
+    encoder_steps: int = 1500
+    pro_steps: int = 400
+    finetune_steps: int = 6000
+    """Head training on cached latents: 6000 x 256 samples are about 60 epochs of 100 episodes."""
     batch_size: int = 32
     """Batch of encoder and PRO pretraining."""
-    finetune_batch_size: int = 32
+    finetune_batch_size: int = 256
     """Batch of the finetune runs (head training on cached latents affords large ones)."""
-    finetune_stage: str = "both"
+    finetune_stage: str = "1"
     """Knowledge-insulation stages of the finetune runs: ``1`` keeps the pretrained encoder frozen and
     trains every head on its cached latents (fast: no image pass); ``both`` adds stage 2 end to end."""
     lr: float = 3e-4

@@ -180,10 +180,10 @@ def _latent_cache(data: TrainingData, encoder: FrozenEncoder, digest: str, info:
     """Frozen-encoder latents of every frame (rank 0 encodes, the others then read the file)."""
     encode = latent_encoder(encoder, encoder.config)
     if info.is_main:
-        cache = LatentCache.build(data.reader, encode, f"enc-{digest}", data.loader_config)
+        cache = LatentCache.build(data.reader, encode, f"enc-{digest}", data.loader_config, normalizer=data.normalizer)
     info.barrier()
     if not info.is_main:
-        cache = LatentCache.build(data.reader, encode, f"enc-{digest}", data.loader_config)
+        cache = LatentCache.build(data.reader, encode, f"enc-{digest}", data.loader_config, normalizer=data.normalizer)
     return cache
 
 
@@ -191,7 +191,13 @@ def _latent_windows(data: TrainingData, cache: LatentCache, split: str) -> Windo
     episodes = data.train_episodes if split == "train" else data.val_episodes
     if not episodes:
         return None
-    return WindowDataset(data.reader, data.loader_config, episodes=episodes, latents=cache)
+    return WindowDataset(data.reader, data.loader_config, episodes=episodes, latents=cache, normalizer=data.normalizer)
+
+
+def _normalization(encoder: ckpt.Checkpoint) -> dict[str, Any] | None:
+    """The input statistics the encoder checkpoint was pretrained with (None for records that predate them)."""
+    norm = encoder.record.get("dataset", {}).get("normalization")
+    return norm if norm and norm.get("features") else None
 
 
 def _parent(c: ckpt.Checkpoint, digest: str) -> dict[str, Any]:
@@ -231,7 +237,7 @@ def evaluate_pro(pro: PRO, latents: torch.Tensor, data: TrainingData, episodes: 
     if not episodes:
         return {"windows": 0}
     windows = WindowDataset(data.reader, data.loader_config, episodes=episodes,
-                            latents=LatentCache(latents, Path("."), "eval"))
+                            latents=LatentCache(latents, Path("."), "eval"), normalizer=data.normalizer)
     pos = np.unique(np.linspace(0, len(windows) - 1, min(len(windows), max_windows)).round().astype(np.int64))
     risk, term, value, labels_r, labels_s, progress = [], [], [], [], [], []
     device = pro.risk_head.weight.device
@@ -360,7 +366,7 @@ def pretrain_pro(data: str | Path, encoder: str | Path, out: str | Path, *, trai
         require_fresh_or_resume(out, resume, info.is_main)
         model, enc, digest = _encoder_model(encoder)
         cfg = model.config
-        td = TrainingData(data, cfg, train.val_fraction, train.seed)
+        td = TrainingData(data, cfg, train.val_fraction, train.seed, normalization=_normalization(enc))
         _check_widths(td, cfg)
         model.to(info.device)
         frozen = FrozenEncoder(model)
@@ -431,7 +437,8 @@ def finetune(data: str | Path, task: str, out: str | Path, *, encoder: str | Pat
         cfg = dataclasses.replace(enc_cfg, reactive=objective.reactive,
                                   action_parameterization=ModelConfig.action_parameterization)
         task_plugin = registry.load_task(task)
-        td = TrainingData(data, cfg, train.val_fraction, train.seed, embodiment=embodiment)
+        td = TrainingData(data, cfg, train.val_fraction, train.seed, embodiment=embodiment,
+                          normalization=_normalization(enc))
         _check_widths(td, cfg)
         unsupported = [e for e in td.embodiments if e not in task_plugin.embodiments]
         if unsupported:
