@@ -2,7 +2,7 @@
 
 1. The checkpoint: ``scripts/demo_checkpoint/pick_place_single_ur_state`` (tiny preset, state
    observation mode: robot state plus the simulation's object poses; shipped), made by the project's
-   own recipe (``--retrain`` reruns it, about 25 minutes on 2 cores)::
+   own recipe (``--retrain`` reruns it, about 40 minutes on 2 cores)::
 
        cortex train --task pick_place --embodiment single_ur --obs state --preset tiny --episodes 100 \
            --encoder-steps 600 --pro-steps 300 --finetune-steps 6000 --no-reactive \
@@ -33,18 +33,18 @@ ROOT = Path(__file__).resolve().parent.parent
 CHECKPOINT = ROOT / "scripts" / "demo_checkpoint" / "pick_place_single_ur_state"
 OUT = ROOT / "outputs" / "demo"
 TASK, EMBODIMENT = "pick_place", "single_ur"
-RECIPE = dict(task=TASK, embodiment=EMBODIMENT, preset="tiny", observation="state", episodes=100, failure_rate=0.1,
-              action_noise=0.01, encoder_steps=600, pro_steps=300, finetune_steps=6000, finetune_batch_size=256,
+RECIPE = dict(task=TASK, embodiment=EMBODIMENT, preset="tiny", observation="state", episodes=200, failure_rate=0.1,
+              action_noise=0.01, encoder_steps=600, pro_steps=400, finetune_steps=10000, finetune_batch_size=256,
               finetune_stage="1", reactive=False)
 SEEDS = (100000, 100001, 100002)
-"""Held-out seeds: no demonstration of the recipe (seeds 0-99) was recorded with them."""
+"""Held-out seeds: no demonstration of the recipe (seeds 0-199) was recorded with them."""
 
 
 def _retrain() -> Path:
     from cortex_sdk.training.recipe import RecipeConfig, run_recipe
 
     out = ROOT / "runs" / "demo"
-    print(f"$ cortex train ... --out {out}  (the demo recipe; about 25 minutes on 2 cores)", flush=True)
+    print(f"$ cortex train ... --out {out}  (the demo recipe; about 40 minutes on 2 cores)", flush=True)
     run_recipe(RecipeConfig(out=str(out), progress=False, **RECIPE))
     return out / "cortex"
 

@@ -143,10 +143,10 @@ def test_an_intervention_is_counted_under_its_cause():
 
 def test_eval_seeds_must_be_disjoint_from_training_seeds(tmp_path):
     train = training_seeds(DEMO)
-    assert train["start"] == 0 and train["stop"] == 100  # the demo dataset: 100 episodes from seed 0
+    assert train["start"] == 0 and train["stop"] == 200  # the demo dataset: 200 episodes from seed 0
     config = EvalConfig(task="pick_place", embodiment="single_ur", out=str(tmp_path), checkpoint=str(DEMO),
-                        trials=4, seed_start=98)
-    with pytest.raises(ConfigError, match=r"overlap the training episodes' seeds \[0, 100\).*--seed-start >= 100"):
+                        trials=4, seed_start=198)
+    with pytest.raises(ConfigError, match=r"overlap the training episodes' seeds \[0, 200\).*--seed-start >= 200"):
         run_evaluation(config, progress=False)
 
 
