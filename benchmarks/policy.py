@@ -45,7 +45,6 @@ def _corr(a: np.ndarray, b: np.ndarray) -> float | None:
 
 def item_probe(run: Path, method: str) -> dict:
     """Ridge probe z_t -> first object's xy, train episodes -> held-out episodes."""
-    from cortex_sdk.data.loaders import LatentCache
     from cortex_sdk.training.data import TrainingData
     from cortex_sdk.training.objectives import FrozenEncoder
     from cortex_sdk.training.stages import _latent_cache, encoder_digest, load_model
@@ -56,7 +55,6 @@ def item_probe(run: Path, method: str) -> dict:
     if data.reader.feature_map.environment_state is None or not data.val_episodes:
         return {"skipped": "no observation.environment_state or no held-out episodes"}
     cache = _latent_cache(data, FrozenEncoder(model), encoder_digest(model), Distributed(0, 1, 0, torch.device("cpu"), None))
-    assert isinstance(cache, LatentCache)
     xy = np.asarray(data.reader.column(data.reader.feature_map.environment_state), dtype=np.float64)[:, :2]
 
     def rows(episodes):

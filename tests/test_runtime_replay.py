@@ -11,8 +11,10 @@ position for orientation and the arm moved the wrong way (back and forth above
 the table, never reaching the item). A second cause (11 of 20 seeds replayed
 before it was fixed): each chunk was made absolute at the measured pose, which
 lags the running plan's targets by centimetres while moving, so every chunk
-boundary stepped the target by the lag difference and the lag grew; now a
-chunk continues the running plan's target (runtime/loop.py, *Continuity*).
+boundary stepped the target by the lag difference and the lag grew. It started
+with the first chunk, which skipped the rows of the ticks it took to plan while
+the robot rested; now a chunk planned at rest starts at its row 0
+(runtime/loop.py, *At rest*).
 """
 
 from __future__ import annotations
@@ -35,7 +37,10 @@ from cortex_sdk.runtime.loop import Deployment  # noqa: E402
 from cortex_sdk.runtime.policy import PlanResult  # noqa: E402
 from cortex_sdk.training.data import TrainingData  # noqa: E402
 
-SEED = 3  # a clean pick_place episode (the expert places the item in about 6 s)
+SEED = 3
+"""A clean pick_place episode (the expert places the item in about 6 s). One seed is enough for the
+mid-plan test below: it checks that a chunk loaded again continues the same IK path, a deterministic
+property of the mapper that no seed can pass by luck."""
 
 
 @pytest.fixture(scope="module")
@@ -92,14 +97,14 @@ class _TickedDeployment(Deployment):
 
 
 REPLAY_SEEDS = (0, 1, 3, 4, 7, 10)
-"""Seeds 1, 4, 7 and 10 failed the replay before chunks continued the running plan's targets."""
+"""Seeds 1, 4, 7 and 10 failed the replay before a chunk planned at rest started at its row 0."""
 
 
 @pytest.mark.slow
 def test_recorded_actions_through_the_deploy_path_reproduce_the_expert(tmp_path, backend):
     out = tmp_path / "ds"
     collected = []
-    for i, seed in enumerate(REPLAY_SEEDS):
+    for seed in REPLAY_SEEDS:
         result = collect(CollectConfig(task="pick_place", embodiment="single_ur", episodes=1, out=str(out),
                                        failure_rate=0.0, seed=seed, time_limit_s=15.0), progress=False)
         collected.append(result.episodes[0])
@@ -114,5 +119,6 @@ def test_recorded_actions_through_the_deploy_path_reproduce_the_expert(tmp_path,
         loaded = [r for r in log.records if r["type"] == "decision" and r.get("outcome") == "loaded"]
         assert loaded and all(r["offset"] >= 1 for r in loaded)
         reproduced.append(end["success"] and end["completion_time_s"] < 1.2 * expert.sim_time_s + 1.0)
-    # Measured 20 of 20 over seeds 0-19 (11 of 20 before): a rate, so one unlucky seed cannot hide a regression.
+    # Measured 19 of 20 over seeds 0-19 (11 of 20 before; `benchmarks/policy.py`, seed 5 fails): a rate, so
+    # one unlucky seed cannot hide a regression.
     assert sum(reproduced) >= len(REPLAY_SEEDS) - 1, reproduced

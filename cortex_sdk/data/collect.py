@@ -419,7 +419,6 @@ def record_episode(sim: Any, writer: Any, plan: EpisodePlan, time_limit_s: float
             if perturb:  # the label is what the expert asked for, not the shifted chunk that ran
                 width = n_arms * ARM_ACTION_DIM
                 intended = to_absolute(np.asarray(chunk, dtype=float)[:, :width], obs.ee_poses)
-                actions = actions.copy()
                 rows = min(len(actions), len(intended))
                 actions[:rows, :width] = intended[:rows]
             for t, record in enumerate(result.steps):

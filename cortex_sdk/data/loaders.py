@@ -182,7 +182,7 @@ class _Observations:
         self.camera_keys = {c: fm.cameras[c] for c in names}
         keys = [k for k in (fm.state, fm.action, fm.force, fm.environment_state) if k is not None]
         if normalizer is not None:  # fixed earlier (at encoder pretraining): every later stage reads the same
-            missing = [k for k in keys if k not in normalizer.shift and k != fm.action]
+            missing = [k for k in keys if k not in normalizer.shift]
             if missing:
                 raise DatasetError(f"the given normalisation has no statistics for {missing}; the dataset differs "
                                    "from the one the encoder was pretrained on")
@@ -190,8 +190,7 @@ class _Observations:
         else:
             self.normalizer = self._fit(reader, keys, config)
         self.state = self._norm(fm.state)
-        self.action = self._norm(fm.action) if fm.action in self.normalizer.shift else \
-            torch.from_numpy(np.ascontiguousarray(reader.column(fm.action), dtype=np.float32))
+        self.action = self._norm(fm.action)
         self.force = self._norm(fm.force) if fm.force else None
         self.environment_state = self._norm(fm.environment_state) if fm.environment_state else None
         n = reader.num_frames

@@ -176,9 +176,10 @@ def count_causes(interventions: list[dict[str, Any]]) -> dict[str, int]:
 def training_seeds(checkpoint: str | Path) -> dict[str, Any]:
     """The reset seeds of a checkpoint's training episodes: ``{"start", "stop", "source"}`` (stop exclusive).
 
-    Read from the dataset's per-episode ``cortex/seed`` where it records them; older datasets
-    record only their episode count, and the seeds follow from the collection's first seed: ``RUN/recipe.json`` (``cortex train``) when it
-    sits beside the dataset, else ``cortex collect``'s default first seed, 0.
+    Read from the dataset's per-episode ``cortex/seed`` where it records them. Older datasets
+    record only their episode count, and the seeds follow from the collection's first seed:
+    ``RUN/recipe.json`` (``cortex train``) when it sits beside the dataset, else ``cortex
+    collect``'s default first seed, 0.
     """
     from cortex_sdk.training import Checkpoint
 

@@ -122,10 +122,11 @@ class KeypointTrunk(nn.Module):
         (x_k, y_k) = sum_ij softmax_ij(F_k / T) (u_j, v_i),   u, v in [-1, 1]
 
     then a linear map of the ``2K`` coordinates and LayerNorm. Why: where the item is is a
-    coordinate, and a keypoint carries it at the scale of the image (a flattened conv map carries
-    it as a pattern the next layer has to learn to decode, which a few dozen demonstrations do not
-    teach: measured, the flattened trunk's latent located the item no better than chance on
-    held-out episodes while fitting the training ones).
+    coordinate, and a keypoint carries it at the scale of the image; a flattened conv map carries it
+    as a pattern the next layer has to learn to decode (measured with object-pose supervision, 60
+    demonstrations: the flattened trunk's held-out pose loss stayed over 20x its training loss).
+    Neither trunk located the item to a centimetre on held-out episodes at the budgets tried
+    (docs/results/pick_place.md).
     """
 
     def __init__(self, image_size: int, channels: int, dim: int, keypoints: int = 32) -> None:

@@ -40,14 +40,11 @@ import torch
 
 from cortex_sdk.contract import ACTION_DIM, ARM_ACTION_DIM, MAX_ARMS, Task
 from cortex_sdk.control.actions import IDENTITY_ROT6D
+from cortex_sdk.data.format import ENV_STATE_KEY, FORCE_KEY, STATE_KEY
 from cortex_sdk.errors import ModelError
 from cortex_sdk.models.model import CortexModel
 from cortex_sdk.planning import Planner, PlannerConfig
 from cortex_sdk.training.data import ActionNormalizer, observation_batch
-
-STATE_KEY = "observation.state"
-FORCE_KEY = "observation.force"
-ENV_STATE_KEY = "observation.environment_state"
 
 
 @dataclasses.dataclass
