@@ -5,7 +5,8 @@ r"""MuJoCo models of robots, built with :class:`mujoco.MjSpec` from assembled UR
   ``fusestatic="false"`` keeps fixed frames (``tool0``, the TCP) as bodies;
   ``strippath="false"`` keeps the absolute mesh paths written by
   :func:`cortex_sdk.robots.urdf.assemble_urdf`; visuals are discarded (the
-  collision meshes are drawn).
+  collision meshes are drawn), and meshes over :data:`MAX_MESH_FACES` triangles
+  are decimated (:func:`simplify_meshes`).
 * :func:`add_position_actuators` gives every arm joint a position servo
   (``kp``, ``kv``, torque bound from the URDF effort) and
   :func:`enable_gravity_compensation` sets ``gravcomp = 1`` on the robot's
@@ -22,8 +23,10 @@ between the finger pads, ``tcp_offset`` along ``+z`` from the mount.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import xml.etree.ElementTree as ET
 from collections.abc import Iterable, Mapping
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -41,8 +44,19 @@ COMPILER_OPTIONS = {
 }
 
 
-def spec_from_urdf(urdf_text: str) -> mujoco.MjSpec:
-    """An MjSpec of URDF text, with :data:`COMPILER_OPTIONS` injected into the URDF."""
+MAX_MESH_FACES = 1200
+"""Triangles a robot mesh keeps (a cap above the UR arms' largest mesh, 1176, so their models are
+unchanged). Why: MuJoCo draws every triangle on the CPU rasteriser (Mesa llvmpipe); the
+humanoid's meshes hold 170 000 triangles (17 000 to 19 000 in the large ones) and rendering was
+80 % of its collection time. Decimated to 60 000 a 96 px frame of the robot costs 27.6 ms
+against 105.7 ms (3.8x; `python benchmarks/meshes.py`, interleaved in one process on 2 shared
+cores at load 7). Collisions use each mesh's convex hull, which decimation barely moves
+(tests/test_robots_meshes.py)."""
+
+
+def spec_from_urdf(urdf_text: str, max_mesh_faces: int | None = MAX_MESH_FACES) -> mujoco.MjSpec:
+    """An MjSpec of URDF text, with :data:`COMPILER_OPTIONS` injected into the URDF and its
+    meshes capped at ``max_mesh_faces`` triangles (None keeps them as they are)."""
     root = ET.fromstring(urdf_text)
     for old in root.findall("mujoco"):
         root.remove(old)
@@ -50,9 +64,73 @@ def spec_from_urdf(urdf_text: str) -> mujoco.MjSpec:
     ET.SubElement(block, "compiler", COMPILER_OPTIONS)
     root.insert(0, block)
     try:
-        return mujoco.MjSpec.from_string(ET.tostring(root, encoding="unicode"))
+        spec = mujoco.MjSpec.from_string(ET.tostring(root, encoding="unicode"))
     except ValueError as exc:
         raise SimulationError(f"MuJoCo could not read the robot URDF ({exc})") from None
+    if max_mesh_faces is not None:
+        simplify_meshes(spec, max_mesh_faces)
+    return spec
+
+
+def read_stl(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """``(vertices (V, 3) float64, faces (F, 3) int64)`` of a binary or ASCII STL file, shared
+    vertices merged (STL stores three corners per triangle)."""
+    raw = Path(path).read_bytes()
+    count = int(np.frombuffer(raw, np.uint32, 1, 80)[0]) if len(raw) >= 84 else -1
+    if len(raw) == 84 + 50 * count:
+        record = np.dtype([("normal", "<f4", 3), ("corners", "<f4", (3, 3)), ("attribute", "<u2")])
+        corners = np.frombuffer(raw, record, count, 84)["corners"].reshape(-1, 3)
+    else:
+        words = raw.decode("ascii", errors="replace").split()
+        at = [i for i, w in enumerate(words) if w == "vertex"]
+        if not at:
+            raise SimulationError(f"mesh {path} is neither a binary nor an ASCII STL file; re-export it as STL")
+        corners = np.array([[float(words[i + k]) for k in (1, 2, 3)] for i in at])
+    vertices, index = np.unique(corners.astype(np.float64), axis=0, return_inverse=True)
+    return vertices, index.reshape(-1, 3).astype(np.int64)
+
+
+MESH_EXTENT_TOLERANCE = 0.01
+"""A decimation is kept only if no face of the mesh's bounding box moves by more than this
+fraction of its largest side (quadric decimation can shave thin rims: 12 mm off a 36 cm link)."""
+
+
+@functools.lru_cache(maxsize=64)
+def _decimated(path: str, mtime: float, max_faces: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """The coarsest of ``max_faces``, 2x, 4x, 8x that keeps the mesh's extent; None keeps the file."""
+    import fast_simplification  # quadric edge-collapse decimation (the pyvista project's)
+
+    vertices, faces = read_stl(path)
+    box = np.stack([vertices.min(0), vertices.max(0)])
+    tolerance = MESH_EXTENT_TOLERANCE * float((box[1] - box[0]).max())
+    for target in (max_faces, 2 * max_faces, 4 * max_faces, 8 * max_faces):
+        if len(faces) <= target:
+            return None
+        small_vertices, small_faces = fast_simplification.simplify(vertices, faces, target_count=target)
+        moved = np.abs(np.stack([small_vertices.min(0), small_vertices.max(0)]) - box).max()
+        if moved <= tolerance:
+            return small_vertices, small_faces
+    return None
+
+
+def simplify_meshes(spec: mujoco.MjSpec, max_faces: int = MAX_MESH_FACES) -> int:
+    """Replace every STL mesh of ``spec`` with more than ``max_faces`` triangles by its quadric
+    decimation to ``max_faces`` (or the least multiple of it that keeps the mesh's extent within
+    :data:`MESH_EXTENT_TOLERANCE`), vertices given inline, the mesh's scale kept; returns how many
+    were replaced. Decimations are cached per file for the process."""
+    replaced = 0
+    for mesh in spec.meshes:
+        if not mesh.file or Path(mesh.file).suffix.lower() != ".stl" or not Path(mesh.file).is_file():
+            continue
+        small = _decimated(mesh.file, Path(mesh.file).stat().st_mtime, max_faces)
+        if small is None:
+            continue
+        vertices, faces = small
+        mesh.file = ""
+        mesh.uservert = vertices.astype(np.float32).reshape(-1).tolist()
+        mesh.userface = faces.astype(np.int32).reshape(-1).tolist()
+        replaced += 1
+    return replaced
 
 
 @dataclasses.dataclass
@@ -275,6 +353,10 @@ def enable_gravity_compensation(spec: mujoco.MjSpec, bodies: Iterable[str] | Non
 __all__ = [
     "COMPILER_OPTIONS",
     "spec_from_urdf",
+    "simplify_meshes",
+    "read_stl",
+    "MAX_MESH_FACES",
+    "MESH_EXTENT_TOLERANCE",
     "GripperConfig",
     "add_parallel_gripper",
     "add_gripper_proxy",
