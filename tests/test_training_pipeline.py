@@ -221,6 +221,8 @@ def test_recipe_runs_every_part_and_a_rerun_skips_them(runs, tmp_path):
                           pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8, progress=False)
     summary = run_recipe(config)
     assert set(summary["seconds"]) == {"encoder", "pro", "cortex", "reactive"}
+    peaks = [summary["peak_rss_mb"][p] for p in ("encoder", "pro", "cortex", "reactive")]
+    assert peaks == sorted(peaks) and 50 < peaks[0] < 24_000  # a process's peak, in MB, never falls
     for part in ("encoder", "pro", "cortex", "reactive"):
         assert Checkpoint.open(run / part).step == 6
     assert Checkpoint.open(run / "reactive").record["model"]["reactive"] is True

@@ -7,7 +7,7 @@
     RUN/pro         pretrain-pro checkpoint (PRO frozen from here on)
     RUN/cortex      finetune checkpoint, stage 1 then stage 2 (the plan-and-act model)
     RUN/reactive    the reactive ablation: same data, encoder, head and budget, no world model / PRO
-    RUN/recipe.json what ran, how long each part took, and the headline results
+    RUN/recipe.json what ran, how long each part took, peak memory, and the headline results
 
 Every part resumes: a part whose checkpoint is complete is skipped, a cut
 one continues from its last save, so rerunning the same command after a
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import resource
 import time
 from pathlib import Path
 from typing import Any
@@ -84,6 +85,13 @@ def _train(config: RecipeConfig, steps: int, batch_size: int | None = None) -> T
                        warmup_steps=min(100, steps // 10))
 
 
+def peak_rss_mb() -> float:
+    """Peak resident memory so far (MB) of this process or of its largest finished child (the
+    collection workers), whichever is larger: Linux reports ``ru_maxrss`` in kB."""
+    peaks = (resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+    return round(max(peaks) / 1024, 1)
+
+
 def _done(out: Path, steps: int) -> bool:
     record = out / "record.json"
     return record.is_file() and json.loads(record.read_text())["state"]["step"] >= steps
@@ -99,6 +107,7 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
     summary: dict[str, Any] = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
     summary["config"] = config.to_dict()
     seconds: dict[str, float] = summary.setdefault("seconds", {})
+    peak: dict[str, float] = summary.setdefault("peak_rss_mb", {})
 
     def part(name: str, fn, steps: int | None = None) -> Any:
         out = run / name
@@ -107,6 +116,7 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
         start = time.perf_counter()
         result = fn(out, (out / "record.json").is_file())
         seconds[name] = round(seconds.get(name, 0.0) + time.perf_counter() - start, 1)
+        peak[name] = peak_rss_mb()  # cumulative: the process's peak up to the end of this part
         summary_path.write_text(json.dumps(summary, indent=2, default=str) + "\n")
         return result
 
