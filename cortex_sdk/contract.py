@@ -32,6 +32,7 @@ from __future__ import annotations
 import abc
 import dataclasses
 import enum
+import math
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -55,6 +56,17 @@ ACTION_DIM = ARM_ACTION_DIM * MAX_ARMS
 
 NAME_PATTERN = re.compile(r"^[a-z][a-z0-9_]*$")
 
+MAX_JOINT_POSITION = 4 * math.pi
+"""Largest ``|position limit|`` an embodiment may declare: two turns either way (rad; m for a
+prismatic joint). Real arm joints turn at most about two turns (UR: +-2 pi); a larger bound is a
+placeholder for "unlimited" (URDFs write 1e16) that makes home search, IK and sampling meaningless.
+A joint that really turns without end is ``continuous``, not a revolute joint with a huge range."""
+MAX_JOINT_VELOCITY = 60.0
+"""Largest velocity limit an embodiment may declare (rad/s; m/s for a prismatic joint): tens of
+rad/s. The fastest real joints in example-robot-data are about 52 rad/s (a Laikago hip); values of
+100, 1000 or 1e4 are placeholders for "unlimited", and a jerk-limited stream planned with them
+would command whatever the IK asks."""
+
 
 def check_name(name: object, what: str) -> str:
     """A plugin name: lower-case identifier, the same in registry, CLI and module."""
@@ -63,6 +75,28 @@ def check_name(name: object, what: str) -> str:
             f"{what} name {name!r} is not a lower-case identifier (letters, digits, _); rename it"
         )
     return name
+
+
+def implausible_limits(name: str, lower: float | None, upper: float | None, velocity: float | None) -> str | None:
+    """What is wrong with one joint's position and velocity limits, or None when they are plausible.
+
+    Non-finite values and values beyond :data:`MAX_JOINT_POSITION` / :data:`MAX_JOINT_VELOCITY`
+    are refused where a limit enters (URDF analysis, :class:`JointLimits`); None means "not given".
+    """
+    wrong = []
+    if any(v is not None and not abs(v) <= MAX_JOINT_POSITION for v in (lower, upper)):
+        wrong.append(f"position [{lower:.6g}, {upper:.6g}]" if None not in (lower, upper)
+                     else f"position {lower if upper is None else upper:.6g}")
+    if velocity is not None and not 0 < velocity <= MAX_JOINT_VELOCITY:
+        wrong.append(f"velocity {velocity:.6g}")
+    return f"{name!r}: {', '.join(wrong)}" if wrong else None
+
+
+def describe_implausible(problems: Sequence[str], shown: int = 3) -> str:
+    """One sentence listing (the first few) implausible limits and the bounds they break."""
+    listed = "; ".join(problems[:shown]) + (f" (and {len(problems) - shown} more)" if len(problems) > shown else "")
+    return (f"implausible joint limits {listed}: positions must lie within +-{MAX_JOINT_POSITION:.2f} (two turns) "
+            f"and velocities in (0, {MAX_JOINT_VELOCITY:g}] per second")
 
 
 def _array(values: Any, what: str, shape: tuple[int, ...] | None = None) -> np.ndarray:
@@ -109,6 +143,13 @@ class JointLimits:
             bad = [nm for nm, v in zip(self.names, values) if not v > 0]
             if bad:
                 raise EmbodimentError(f"joint {field} limits must be positive; not for {bad}")
+        found = [implausible_limits(*args) for args in zip(self.names, self.lower, self.upper, self.velocity)]
+        problems = [p for p in found if p]
+        if problems:
+            raise EmbodimentError(
+                f"{describe_implausible(problems)}. Give the real limits in the URDF, or override them "
+                "(URDFEmbodimentConfig.position, .velocity or .max_velocity)"
+            )
 
     @property
     def size(self) -> int:

@@ -147,3 +147,92 @@ def test_fingers_on_the_last_arm_link_are_dropped_alone(tmp_path):
     a = analyze_urdf(_write(tmp_path, _chain("", "base") + fingers))
     assert set(a.dropped_links) == {"finger_a", "finger_b"} and a.arms[0].flange_link == "tool0"
     assert a.arms[0].joints == tuple(f"joint{i}" for i in range(1, 7))
+
+
+# --------------------------------------------------------------------------- bad input is refused where it enters
+
+LOOP_BACK = ('<joint name="back" type="revolute"><parent link="tool0"/><child link="link1"/><axis xyz="0 0 1"/>'
+             '<limit lower="-1" upper="1" velocity="1" effort="1"/></joint>')
+
+
+def _refused(tmp_path, capsys, path, needle: str) -> str:
+    """The CLI answers one `error:` line naming ``needle``, exit 2, writes nothing; returns the line."""
+    assert main(["add-embodiment", "bad", "--urdf", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err and needle in err, err
+    assert not (tmp_path / "out" / "bad").exists()
+    return err
+
+
+def test_a_joint_loop_is_refused_naming_the_joint(tmp_path, capsys):
+    # An extra joint from the flange back to the shoulder used to hang add-embodiment (memory past 2 GB).
+    path = _write(tmp_path, _chain("", "base") + LOOP_BACK)
+    with pytest.raises(URDFError, match=r"'link1' is the child of two joints, 'joint1' and 'back'.*form a loop"):
+        analyze_urdf(path)
+    _refused(tmp_path, capsys, path, "'back'")
+
+
+def test_a_loop_without_a_second_parent_is_refused(tmp_path):
+    # a -> b -> a hangs below nothing: every link has one parent, the root is elsewhere.
+    loop = ('<link name="a"/><link name="b"/>'
+            '<joint name="ab" type="fixed"><parent link="a"/><child link="b"/></joint>'
+            '<joint name="ba" type="fixed"><parent link="b"/><child link="a"/></joint>')
+    with pytest.raises(URDFError, match=r"joints (ab -> ba|ba -> ab) form a loop"):
+        analyze_urdf(_write(tmp_path, _chain("", "base") + loop))
+
+
+def test_duplicate_joint_and_link_names_are_refused(tmp_path, capsys):
+    dup_joint = '<link name="x"/><joint name="joint2" type="fixed"><parent link="tool0"/><child link="x"/></joint>'
+    path = _write(tmp_path, _chain("", "base") + dup_joint, "dup_joint.urdf")
+    with pytest.raises(URDFError, match="two <joint> elements are named 'joint2'"):
+        analyze_urdf(path)
+    _refused(tmp_path, capsys, path, "'joint2'")
+    dup_link = '<link name="link3"/>'
+    with pytest.raises(URDFError, match="two <link> elements are named 'link3'"):
+        analyze_urdf(_write(tmp_path, _chain("", "base") + dup_link, "dup_link.urdf"))
+
+
+def test_a_zero_joint_axis_is_refused(tmp_path, capsys):
+    text = _chain("", "base").replace('<axis xyz="0 1 0"/>', '<axis xyz="0 0 0"/>', 1)
+    path = _write(tmp_path, text)
+    with pytest.raises(URDFError, match="joint 'joint1' has axis xyz='0 0 0'"):
+        analyze_urdf(path)
+    _refused(tmp_path, capsys, path, "joint 'joint1'")
+
+
+@pytest.mark.parametrize("mesh, content", [("meshfile", b"solid x\nendsolid x\n"), ("link.stl", b"\x00\x01junk" * 20)])
+def test_an_unreadable_collision_mesh_is_named(tmp_path, capsys, mesh, content):
+    (tmp_path / mesh).write_bytes(content)
+    path = _write(tmp_path, _chain("", "base", mesh=mesh))
+    with pytest.raises(URDFError, match=rf"collision mesh '{mesh}' of link 'link\d'.*cannot be read by MuJoCo"):
+        analyze_urdf(path)
+    _refused(tmp_path, capsys, path, mesh)
+
+
+@pytest.mark.parametrize("limit", ['lower="-1e300" upper="1e300" velocity="2"', 'lower="-3" upper="3" velocity="1e30"',
+                                   'lower="nan" upper="3" velocity="2"', 'lower="-3" upper="inf" velocity="2"',
+                                   'lower="-3" upper="3" velocity="nan"'])
+def test_implausible_joint_limits_are_refused(tmp_path, capsys, limit):
+    path = _write(tmp_path, _chain("", "base").replace('lower="-3" upper="3" velocity="2"', limit))
+    with pytest.raises(URDFError, match=r"implausible joint limits 'joint1'.*within \+-12\.57 \(two turns\)"):
+        analyze_urdf(path)
+    _refused(tmp_path, capsys, path, "implausible joint limits")
+
+
+def test_plausible_limits_at_the_bounds_pass(tmp_path):
+    # Two turns either way and 60 rad/s are the documented bounds; a velocity of 0 means "not given".
+    text = _chain("", "base").replace('lower="-3" upper="3" velocity="2"', 'lower="-12.566" upper="12.566" velocity="60"')
+    assert len(analyze_urdf(_write(tmp_path, text)).arms[0].joints) == 6
+    text = _chain("", "base").replace('velocity="2"', 'velocity="0"')
+    assert len(analyze_urdf(_write(tmp_path, text, "v0.urdf")).arms[0].joints) == 6
+
+
+def test_contract_joint_limits_refuse_implausible_values():
+    from cortex_sdk.contract import JointLimits
+    from cortex_sdk.errors import EmbodimentError
+
+    ok = dict(names=("a",), lower=[-1.0], upper=[1.0], velocity=[2.0], acceleration=[10.0], jerk=[100.0])
+    JointLimits(**ok)
+    for field, value in (("lower", [-1e300]), ("upper", [1e300]), ("velocity", [1e30])):
+        with pytest.raises(EmbodimentError, match="implausible joint limits 'a'"):
+            JointLimits(**{**ok, field: value})

@@ -101,6 +101,130 @@ def resolve_mesh(filename: str, urdf_path: Path) -> Path | None:
     return path if path.is_file() else None
 
 
+JOINT_TYPES = ("revolute", "continuous", "prismatic", "fixed", "floating", "planar")
+AXIS_JOINTS = ("revolute", "continuous", "prismatic", "planar")
+"""Joint types whose ``<axis>`` matters (URDF default ``1 0 0``)."""
+
+
+def _named(root: ET.Element, tag: str, path: Path | str) -> list[ET.Element]:
+    """The ``<tag>`` children of ``root``, each with a name no other ``<tag>`` has.
+
+    A repeated name is refused rather than merged: every name-keyed lookup
+    (the analysis, Pinocchio, MuJoCo) would otherwise keep one of the two.
+    """
+    elements = root.findall(tag)
+    seen: set[str] = set()
+    for el in elements:
+        name = el.get("name")
+        if not name:
+            raise URDFError(f"URDF {path}: a <{tag}> has no name; give every <{tag}> a unique name")
+        if name in seen:
+            raise URDFError(f"URDF {path}: two <{tag}> elements are named {name!r}; rename one (names must be unique)")
+        seen.add(name)
+    return elements
+
+
+def _axis(el: ET.Element, path: Path | str) -> None:
+    """Refuse a joint axis that is not three finite numbers of non-zero length (MuJoCo: "axis too small")."""
+    axis = el.find("axis")
+    if axis is None or el.get("type") not in AXIS_JOINTS:
+        return
+    text = axis.get("xyz", "1 0 0")
+    try:
+        values = [float(v) for v in text.split()]
+    except ValueError:
+        values = []
+    if len(values) != 3 or not all(np.isfinite(values)) or float(np.linalg.norm(values)) < 1e-6:
+        raise URDFError(
+            f"URDF {path}: joint {el.get('name')!r} has axis xyz={text!r}; give a direction of non-zero length, "
+            "e.g. xyz=\"0 0 1\""
+        )
+
+
+def _loop_through(parent_of: dict[str, tuple[str, str]], link: str, known: set[str]) -> tuple[list[str], set[str]]:
+    """Walk up from ``link`` (parent_of: child -> (joint, parent)) until a root, a link in ``known``
+    (known to reach a root) or a repeat. Returns the joints of the loop found (parent to child order;
+    [] when none) and the links walked."""
+    seen: dict[str, int] = {}
+    joints: list[str] = []
+    while link in parent_of and link not in known and link not in seen:
+        seen[link] = len(joints)
+        joint, link = parent_of[link]
+        joints.append(joint)
+    return (joints[seen[link]:][::-1] if link in seen else []), set(seen)
+
+
+def check_tree(root: ET.Element, path: Path | str) -> str:
+    """Check that a parsed URDF is one kinematic tree and return its root link.
+
+    A URDF must be a tree: unique link and joint names, every joint naming a
+    defined parent and child, every link the child of at most one joint, no
+    loops, exactly one root, and a usable axis on every joint that moves.
+    Everything after this check walks the tree (subtrees, paths to the root)
+    and would merge duplicates silently, or never return on a loop.
+    """
+    links = [el.get("name") for el in _named(root, "link", path)]
+    if not links:
+        raise URDFError(f"URDF {path} has no <link>; it describes no robot")
+    defined = set(links)
+    parent_of: dict[str, tuple[str, str]] = {}
+    for el in _named(root, "joint", path):
+        name, kind = el.get("name"), el.get("type")
+        if kind not in JOINT_TYPES:
+            raise URDFError(f"URDF {path}: joint {name!r} has type {kind!r}; use one of {', '.join(JOINT_TYPES)}")
+        parent, child = el.find("parent"), el.find("child")
+        if parent is None or child is None:
+            raise URDFError(f"URDF {path}: joint {name!r} lacks <parent> or <child>; fix the file")
+        for end in (parent.get("link"), child.get("link")):
+            if end not in defined:
+                raise URDFError(f"URDF {path}: joint {name!r} refers to link {end!r}, which is not defined")
+        child_link = child.get("link")
+        if child_link in parent_of:
+            first = parent_of[child_link][0]
+            parent_of_new = {**parent_of, child_link: (name, parent.get("link"))}
+            loop, _ = _loop_through(parent_of_new, child_link, set())
+            how = f"; joints {' -> '.join(loop)} form a loop" if loop else ""
+            raise URDFError(
+                f"URDF {path}: link {child_link!r} is the child of two joints, {first!r} and {name!r}{how}. "
+                "A URDF is a tree (closed chains are not supported): "
+                f"remove joint {name!r} or give it its own child link"
+            )
+        parent_of[child_link] = (name, parent.get("link"))
+        _axis(el, path)
+    reaches_root: set[str] = set()
+    for link in links:
+        loop, walked = _loop_through(parent_of, link, reaches_root)
+        if loop:
+            raise URDFError(
+                f"URDF {path}: joints {' -> '.join(loop)} form a loop; a URDF is a tree: remove one of them"
+            )
+        reaches_root |= walked
+    roots = [n for n in links if n not in parent_of]
+    if len(roots) != 1:
+        raise URDFError(f"URDF {path} has {len(roots)} root links {roots}; a robot needs exactly one")
+    return roots[0]
+
+
+def check_mesh(path: Path, what: str) -> None:
+    """Refuse a mesh file MuJoCo cannot decode (no or unknown extension, garbage content), naming it.
+
+    MuJoCo reads meshes only when a model compiles, deep inside building an
+    embodiment; decoding each one alone here turns "no decoder found" or
+    "number of faces should be between ..." into an error about that file.
+    """
+    import mujoco
+
+    spec = mujoco.MjSpec()
+    spec.add_mesh(name="probe", file=str(path))
+    try:
+        spec.compile()
+    except ValueError as exc:
+        reason = " ".join(str(exc).replace("Error: ", "").split("Element name")[0].split())
+        raise URDFError(
+            f"{what} ({path}) cannot be read by MuJoCo ({reason}); give an STL or OBJ mesh file with its extension"
+        ) from None
+
+
 @dataclasses.dataclass(frozen=True)
 class FixedFrame:
     """A massless fixed link attached to link ``parent`` at ``xyz``/``rpy`` (URDF convention).
@@ -146,6 +270,7 @@ def _part_tree(part: URDFPart) -> tuple[list[ET.Element], str]:
         raise URDFError(f"URDF {path} is not well-formed XML ({exc}); fix or replace the file") from None
     if root.tag != "robot":
         raise URDFError(f"URDF {path} has root <{root.tag}>, expected <robot>")
+    check_tree(root, path)  # the walks below assume one tree with unique names
     p = part.prefix
     links = {el.get("name"): el for el in root.findall("link")}
     joints = {el.get("name"): el for el in root.findall("joint")}
@@ -304,6 +429,8 @@ __all__ = [
     "robots_dir",
     "find_urdf",
     "resolve_mesh",
+    "check_tree",
+    "check_mesh",
     "assemble_urdf",
     "load_pinocchio",
     "urdf_joint_limits",

@@ -5,7 +5,11 @@ r"""URDF analysis for plugin generation: arm chains, end-effector frames, the UR
 
 Tree
     Links and joints; *movable* joints are ``revolute`` and ``prismatic``
-    (``continuous`` joints are reported: give them limits). Exactly one root link.
+    (``continuous`` joints are reported: give them limits). The links and joints
+    must form one tree (:func:`cortex_sdk.robots.urdf.check_tree`): unique names,
+    one parent joint per link, no loops, exactly one root link, and a joint axis
+    of non-zero length; anything else is refused naming the joint, before any
+    walk of the tree (a loop used to make that walk run forever).
 
 Hand (the URDF's own gripper)
     A joint is a *hand joint* when its name contains ``finger``, ``gripper``,
@@ -41,7 +45,15 @@ Meshes
     relative to the URDF) with :func:`cortex_sdk.robots.urdf.resolve_mesh`,
     then against ``package_dirs`` (``--package-dir NAME=DIR``) and the URDF's
     ancestor folders named like the package. Missing collision meshes are an
-    error; missing visuals are reported (visuals are not simulated).
+    error, and so is one MuJoCo cannot decode (no extension, garbage content:
+    :func:`cortex_sdk.robots.urdf.check_mesh`); missing visuals are reported
+    (visuals are not simulated).
+
+Limits
+    Every arm joint needs ``<limit lower upper>`` with ``lower < upper``, both
+    within two turns (:data:`cortex_sdk.contract.MAX_JOINT_POSITION`), and a
+    velocity, when given, up to :data:`cortex_sdk.contract.MAX_JOINT_VELOCITY`
+    (60 rad/s); NaN, infinity and placeholders such as 1e300 are refused.
 
 Every failure is a :class:`~cortex_sdk.errors.URDFError`; an ambiguous choice
 is an :class:`~cortex_sdk.errors.AmbiguousURDFError` listing the candidates
@@ -51,13 +63,15 @@ and the flag that picks one.
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from cortex_sdk.contract import describe_implausible, implausible_limits
 from cortex_sdk.errors import AmbiguousURDFError, URDFError
-from cortex_sdk.robots.urdf import resolve_mesh, robots_dir
+from cortex_sdk.robots.urdf import check_mesh, check_tree, resolve_mesh, robots_dir
 
 MOVABLE = ("revolute", "prismatic")
 ARM_DOFS = (6, 7)
@@ -150,6 +164,23 @@ def _float(el: ET.Element | None, key: str) -> float | None:
         raise URDFError(f"URDF attribute {key}={el.get(key)!r} is not a number; fix the file") from None
 
 
+def _check_limits(path: Path, chain: Sequence[Joint]) -> None:
+    """Refuse arm joints whose limits are inverted, not finite or implausible (beyond two turns,
+    faster than :data:`~cortex_sdk.contract.MAX_JOINT_VELOCITY`): they would pass into the plugin
+    and every planner, IK and simulation step after it."""
+    inverted = [j.name for j in chain if not j.lower < j.upper and not (math.isnan(j.lower) or math.isnan(j.upper))]
+    if inverted:
+        raise URDFError(f"URDF {path}: arm joints {inverted} have lower >= upper; swap or fix their <limit>")
+    # A velocity <= 0 means "not given" (the plan's 1 rad/s default); NaN and huge values are refused.
+    given = {j.name: None if j.velocity is not None and j.velocity <= 0 else j.velocity for j in chain}
+    problems = [p for j in chain if (p := implausible_limits(j.name, j.lower, j.upper, given[j.name]))]
+    if problems:
+        raise URDFError(
+            f"URDF {path}: {describe_implausible(problems)}. Give each arm joint its real <limit> "
+            "(omit velocity to get the 1 rad/s default)"
+        )
+
+
 def _parse(path: Path) -> ET.Element:
     if not path.is_file():
         raise URDFError(f"URDF {path} does not exist; check the --urdf path")
@@ -207,29 +238,17 @@ def analyze_urdf(
     if arms not in (1, 2):
         raise URDFError(f"--arms {arms}: an embodiment has 1 or 2 arms")
 
+    root = check_tree(root_el, path)  # one tree: no duplicate names, no loops, usable axes
     links = [el.get("name") for el in root_el.findall("link")]
-    if not links:
-        raise URDFError(f"URDF {path} has no <link>; it describes no robot")
     joints: dict[str, Joint] = {}
     for el in root_el.findall("joint"):
-        parent, child = el.find("parent"), el.find("child")
-        if parent is None or child is None:
-            raise URDFError(f"URDF {path}: joint {el.get('name')!r} lacks <parent> or <child>; fix the file")
         lim = el.find("limit")
         joints[el.get("name")] = Joint(
-            el.get("name"), el.get("type", ""), parent.get("link"), child.get("link"),
+            el.get("name"), el.get("type", ""), el.find("parent").get("link"), el.find("child").get("link"),
             _float(lim, "lower"), _float(lim, "upper"), _float(lim, "velocity"), _float(lim, "effort"),
         )
     link_set = set(links)
-    for j in joints.values():
-        for end in (j.parent, j.child):
-            if end not in link_set:
-                raise URDFError(f"URDF {path}: joint {j.name!r} refers to link {end!r}, which is not defined")
     parent_joint = {j.child: j for j in joints.values()}
-    roots = [n for n in links if n not in parent_joint]
-    if len(roots) != 1:
-        raise URDFError(f"URDF {path} has {len(roots)} root links {roots}; a robot needs exactly one")
-    root = roots[0]
     children: dict[str, list[Joint]] = {n: [] for n in links}
     for j in joints.values():
         children[j.parent].append(j)
@@ -406,12 +425,13 @@ def analyze_urdf(
         bad_type = [j.name for j in chain if j.type not in MOVABLE]
         if bad_type:
             raise URDFError(f"arm joints {bad_type} are not revolute or prismatic")
-        no_limits = [j.name for j in chain if j.lower is None or j.upper is None or not j.lower < j.upper]
+        no_limits = [j.name for j in chain if j.lower is None or j.upper is None]
         if no_limits:
             raise URDFError(
                 f"URDF {path}: arm joints {no_limits} have no position limits; add <limit lower=... upper=...> "
                 "to each (continuous joints: make them revolute with limits, e.g. +-6.28)"
             )
+        _check_limits(path, chain)
         flange = ee[i] if ee else choose_flange(tip)
         moved = [n for j in chain for n in subtree(j.child)]
         chains.append(ArmChain(base, tip, flange, tuple(j.name for j in chain), tuple(dict.fromkeys(moved))))
@@ -447,6 +467,8 @@ def analyze_urdf(
             + ("; MuJoCo cannot read COLLADA (.dae): put an .stl of the same name beside each"
                if any(m.filename.lower().endswith(".dae") for m in missing) else "")
         )
+    for m in {m.resolved: m for m in kept if m.kind == "collision"}.values():
+        check_mesh(m.resolved, f"URDF {path}: collision mesh {m.filename!r} of link {m.link!r}")
     try:
         in_data = path.is_relative_to(robots_dir().resolve())
     except URDFError:
