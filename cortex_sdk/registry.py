@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import re
 import traceback
 import xml.etree.ElementTree as ET
 from collections.abc import Callable, Iterable
@@ -91,13 +92,22 @@ class PluginRecord:
 # --------------------------------------------------------------------------- checks
 
 
+def _reason(exc: BaseException) -> str:
+    """A plugin's exception as one line; ``sys.exit`` in a plugin is named as such."""
+    if isinstance(exc, SystemExit):
+        return f"SystemExit({exc.code!r}): the plugin called sys.exit(); a plugin must raise an exception instead"
+    return f"{type(exc).__name__}: {exc}"
+
+
 def _run(name: str, fn: Callable[[], str | None]) -> Check:
     try:
         detail = fn()
     except CortexError as exc:
         return Check(name, False, str(exc))
-    except Exception as exc:  # a plugin bug must be reported, not raised
-        return Check(name, False, f"{type(exc).__name__}: {exc}")
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:  # a plugin bug, sys.exit() included, is reported, never raised
+        return Check(name, False, _reason(exc))
     return Check(name, True, detail or "")
 
 
@@ -210,6 +220,8 @@ def task_checks(task: Task, full: bool = False) -> list[Check]:
             raise PluginValidationError("embodiments must be a non-empty tuple of embodiment names")
         for name in e:
             check_name(name, "embodiment")
+        if full:
+            _check_installed(e)
         return ", ".join(e)
 
     def subtasks() -> str:
@@ -237,6 +249,25 @@ def task_checks(task: Task, full: bool = False) -> list[Check]:
     return checks
 
 
+def _check_installed(embodiments: tuple[str, ...]) -> None:
+    """Refuse a task whose supported embodiments are not installed, or are broken.
+
+    Only ``plugins check`` (``full``) asks: at discovery a task may name an
+    optional robot that is not installed here, but a check that passes while
+    the task's robot does not exist (a typo in ``--embodiment``) says nothing.
+    """
+    known = {r.name: r for r in _discover("embodiment")}
+    unknown = [n for n in embodiments if n not in known]
+    if unknown:
+        raise PluginValidationError(
+            f"embodiment(s) {unknown} are not installed (installed: {', '.join(sorted(known)) or 'none'}); "
+            "install the plugin that provides each, or fix the name in the task's `embodiments`"
+        )
+    broken = [n for n in embodiments if not known[n].ok]
+    if broken:
+        raise PluginValidationError(f"embodiment(s) {broken} are installed but broken; see `cortex plugins list`")
+
+
 CHECKS: dict[Kind, Callable[..., list[Check]]] = {"embodiment": embodiment_checks, "task": task_checks}
 
 
@@ -248,16 +279,23 @@ def _entry_points(group: str) -> Iterable[metadata.EntryPoint]:
 
 
 def _load(record: PluginRecord, ep: metadata.EntryPoint) -> None:
+    """Import, construct and check one plugin. Whatever its code raises at import or construction,
+    ``SystemExit`` and other ``BaseException`` included (only Ctrl-C passes), marks this record broken:
+    one plugin must not take the SDK, or the other plugins, down with it."""
     base = BASES[record.kind]
     try:
         target = ep.load()
-    except Exception as exc:
-        record.error = f"import failed: {type(exc).__name__}: {exc}"
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:
+        record.error = f"import failed: {_reason(exc)}"
         return
     try:
         plugin = target() if isinstance(target, type) or callable(target) else target
-    except Exception as exc:
-        record.error = f"construction failed: {type(exc).__name__}: {exc}"
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:
+        record.error = f"construction failed: {_reason(exc)}"
         record.traceback = traceback.format_exc()  # type: ignore[attr-defined]
         return
     if not isinstance(plugin, base):
@@ -280,6 +318,67 @@ def _load(record: PluginRecord, ep: metadata.EntryPoint) -> None:
         record.ok = True
 
 
+def _normalise(dist: str) -> str:
+    return re.sub(r"[-_.]+", "-", dist).lower()
+
+
+def _top_level_modules(dist: metadata.Distribution) -> set[str]:
+    """Top-level modules a distribution installs: its ``top_level.txt``, else the first parts of its RECORD."""
+    text = dist.read_text("top_level.txt")
+    if text:
+        return {line.strip() for line in text.splitlines() if line.strip()}
+    modules = set()
+    for file in dist.files or ():
+        top = file.parts[0] if file.parts else ""
+        metadata_or_cache = top in ("..", "__pycache__") or top.endswith((".dist-info", ".egg-info"))
+        if not top or metadata_or_cache or top.startswith("__editable__"):
+            continue
+        modules.add(top[:-3] if top.endswith(".py") else top)
+    return modules
+
+
+@functools.cache
+def module_owners() -> dict[str, tuple[str, ...]]:
+    """Top-level module -> the plugin distributions (of either kind) that install it.
+
+    Two distributions installing one module (a generated ``cortex_single_ur``
+    beside the built-in one) shadow each other: which copy Python imports
+    depends on ``sys.path`` order. Only plugin distributions are scanned (all
+    installed ones would cost most of a second on every verb).
+    """
+    owners: dict[str, set[str]] = {}
+    seen: set[str] = set()
+    for group in GROUPS.values():
+        for ep in _entry_points(group):
+            dist = ep.dist
+            if dist is None or _normalise(dist.name) in seen:
+                continue
+            seen.add(_normalise(dist.name))
+            for module in _top_level_modules(dist):
+                owners.setdefault(module, set()).add(dist.name)
+    return {m: tuple(sorted(d)) for m, d in owners.items()}
+
+
+def _conflict(records: list[PluginRecord]) -> str | None:
+    """Why a plugin must not load because another distribution claims its name or its module, or None.
+
+    Neither side wins silently (a third-party ``sorting`` must not replace
+    the built-in one, nor the built-in hide it): both are reported, and using
+    the name is a :class:`DuplicatePluginError` naming both distributions.
+    """
+    rec = records[0]
+    if len(records) > 1:
+        claims = ", ".join(f"{r.distribution} {r.version} ({r.entry_point})" for r in records)
+        return (f"conflict: the {rec.kind} name {rec.name!r} is registered by several distributions: {claims}; "
+                "uninstall one or rename its entry point")
+    module = rec.entry_point.split(":")[0].split(".")[0].strip()
+    owners = module_owners().get(module, ())
+    if len(owners) > 1:
+        return (f"conflict: module {module!r} is installed by several distributions {list(owners)}, so which one "
+                "Python imports depends on sys.path order; uninstall one, or rename the other's module")
+    return None
+
+
 @functools.cache
 def _discover(kind: Kind) -> tuple[PluginRecord, ...]:
     records: list[PluginRecord] = []
@@ -298,14 +397,11 @@ def _discover(kind: Kind) -> tuple[PluginRecord, ...]:
     by_name: dict[str, list[PluginRecord]] = {}
     for rec in records:
         by_name.setdefault(rec.name, []).append(rec)
-    for name, group in by_name.items():
-        dists = sorted({r.distribution for r in group})
-        if len(group) > 1:
+    for group in by_name.values():
+        reason = _conflict(group)
+        if reason:
             for rec in group:
-                rec.error = (
-                    f"the name {name!r} is registered by several distributions {dists}; "
-                    "uninstall one or rename its entry point"
-                )
+                rec.error = reason
         else:
             _load(group[0], group[0]._ep)  # type: ignore[attr-defined]
     return tuple(sorted(records, key=lambda r: (r.name, r.distribution)))
@@ -322,6 +418,7 @@ def refresh() -> None:
     import importlib
 
     _discover.cache_clear()
+    module_owners.cache_clear()
     importlib.invalidate_caches()
 
 
@@ -340,7 +437,7 @@ def find(name: str, kind: Kind | None = None) -> PluginRecord:
 
 def _get(name: str, kind: Kind) -> Any:
     record = find(name, kind)
-    if record.error and "several distributions" in record.error:
+    if record.error and record.error.startswith("conflict:"):
         raise DuplicatePluginError(record.describe_failure())
     if not record.ok:
         raise (PluginImportError if record.plugin is None else PluginValidationError)(record.describe_failure())

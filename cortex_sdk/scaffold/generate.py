@@ -55,6 +55,54 @@ def _target(out: Path, name: str) -> Path:
     return folder
 
 
+def _claims(name: str, dist: str, module: str) -> list[str]:
+    """What already owns the plugin name, the distribution or the module a new package would use."""
+    import importlib.util
+    from importlib import metadata
+
+    from cortex_sdk import registry
+
+    found = [f"the {r.kind} plugin {r.name!r} of distribution {r.distribution!r}" for r in registry.discover()
+             if r.name == name]
+    try:
+        found.append(f"the installed distribution {metadata.distribution(dist).name!r}")
+    except metadata.PackageNotFoundError:
+        pass
+    try:
+        spec = importlib.util.find_spec(module)
+    except (ImportError, ValueError):
+        spec = None
+    if spec is not None:
+        owners = registry.module_owners().get(module)
+        where = spec.origin or ", ".join(spec.submodule_search_locations or ())
+        found.append(f"the module {module!r} ({', '.join(owners) if owners else where})")
+    return found
+
+
+def package_names(name: str, kind: str) -> tuple[str, str]:
+    """The distribution and module a generated ``kind`` package named ``name`` gets."""
+    prefix = "cortex-embodiment-" if kind == "embodiment" else "cortex-task-"
+    return prefix + name.replace("_", "-"), f"cortex_{name}"
+
+
+def _check_unclaimed(name: str, kind: str) -> None:
+    """Refuse a name whose plugin name, distribution or module is already installed.
+
+    ``pip install`` of such a package would replace the built-in (same
+    distribution) or shadow it (same module, picked by ``sys.path`` order),
+    and break every plugin built on it (dual_ur imports single_ur's module).
+    """
+    found = _claims(name, *package_names(name, kind))
+    if not found:
+        return
+    free = next((c for c in (f"my_{name}", f"{name}_2", f"{name}_3") if not _claims(c, *package_names(c, kind))), None)
+    dist, module = package_names(name, kind)
+    raise ConfigError(
+        f"{kind} name {name!r} is taken ({'; '.join(found)}): installing the generated package ({dist}, module "
+        f"{module}) would replace or shadow it. Choose a different name" + (f", e.g. {free}" if free else "")
+    )
+
+
 def _fmt(value) -> str:
     """Python source of a literal, floats rounded for reading."""
     if isinstance(value, float):
@@ -110,9 +158,9 @@ def generate_embodiment(
     """
     check_name(name, "embodiment")
     folder = _target(Path(out), name)
+    dist, module = package_names(name, "embodiment")
+    _check_unclaimed(name, "embodiment")
     analysis = analyze_urdf(urdf, arms, base_frames, ee_frames, gripper, package_dirs)
-    module = f"cortex_{name}"
-    dist = f"cortex-embodiment-{name.replace('_', '-')}"
     # Plan against the analysed file; the package may then carry its own copy (same content).
     plan = plan_embodiment(name, analysis, arms=arms)
     folder.mkdir(parents=True)
@@ -240,8 +288,8 @@ def generate_task(name: str, out: str | Path = ".", embodiments: Sequence[str] =
     for emb in embodiments:
         check_name(emb, "embodiment")
     folder = _target(Path(out), name)
-    module = f"cortex_{name}"
-    dist = f"cortex-task-{name.replace('_', '-')}"
+    dist, module = package_names(name, "task")
+    _check_unclaimed(name, "task")
     cls = class_name(name)
     (folder / module).mkdir(parents=True)
     (folder / "tests").mkdir()
@@ -262,7 +310,16 @@ def generate_task(name: str, out: str | Path = ".", embodiments: Sequence[str] =
     }
     for path, text in files.items():
         path.write_text(text)
-    return Generated(folder, name, dist, module, tuple(files))
+    return Generated(folder, name, dist, module, tuple(files), _unknown_embodiments(name, embodiments))
+
+
+def _unknown_embodiments(task: str, embodiments: Sequence[str]) -> tuple[str, ...]:
+    """Notes for supported embodiments that are not installed (a robot generated later is fine; a typo is not)."""
+    from cortex_sdk import registry
+
+    known = {r.name for r in registry.discover("embodiment")}
+    return tuple(f"embodiment {e!r} is not installed here; `cortex plugins check {task}` fails until it is"
+                 for e in embodiments if e not in known)
 
 
 __all__ = ["Generated", "generate_embodiment", "generate_task", "class_name"]
