@@ -236,3 +236,13 @@ def test_contract_joint_limits_refuse_implausible_values():
     for field, value in (("lower", [-1e300]), ("upper", [1e300]), ("velocity", [1e30])):
         with pytest.raises(EmbodimentError, match="implausible joint limits 'a'"):
             JointLimits(**{**ok, field: value})
+
+
+def test_a_non_numeric_limit_names_the_joint(tmp_path):
+    from cortex_sdk.robots.urdf import urdf_joint_limits
+
+    text = _chain("", "base").replace('velocity="2"', 'velocity="fast"', 1)
+    with pytest.raises(URDFError, match="joint 'joint1': attribute velocity='fast' is not a number"):
+        analyze_urdf(_write(tmp_path, text))
+    with pytest.raises(URDFError, match="joint 'joint1': <limit velocity='fast'> is not a number"):
+        urdf_joint_limits(f'<robot name="x"><link name="base"/>{text}</robot>')

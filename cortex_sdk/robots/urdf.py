@@ -416,7 +416,15 @@ def urdf_joint_limits(urdf_text: str) -> dict[str, dict[str, float]]:
         if joint.get("type") in ("fixed", "floating", "planar"):
             continue
         lim = joint.find("limit")
-        values = {k: float(lim.get(k)) for k in ("lower", "upper", "velocity", "effort") if lim is not None and lim.get(k)}
+        values = {}
+        for key in ("lower", "upper", "velocity", "effort"):
+            text = lim.get(key) if lim is not None else None
+            if not text:
+                continue
+            try:
+                values[key] = float(text)
+            except ValueError:
+                raise URDFError(f"joint {joint.get('name')!r}: <limit {key}={text!r}> is not a number; fix the URDF") from None
         out[joint.get("name")] = values
     return out
 

@@ -155,13 +155,14 @@ class URDFAnalysis:
         return lines
 
 
-def _float(el: ET.Element | None, key: str) -> float | None:
+def _float(el: ET.Element | None, key: str, joint: str = "") -> float | None:
     if el is None or el.get(key) is None:
         return None
     try:
         return float(el.get(key))
     except ValueError:
-        raise URDFError(f"URDF attribute {key}={el.get(key)!r} is not a number; fix the file") from None
+        where = f"joint {joint!r}: " if joint else ""
+        raise URDFError(f"URDF {where}attribute {key}={el.get(key)!r} is not a number; fix the file") from None
 
 
 def _check_limits(path: Path, chain: Sequence[Joint]) -> None:
@@ -242,10 +243,10 @@ def analyze_urdf(
     links = [el.get("name") for el in root_el.findall("link")]
     joints: dict[str, Joint] = {}
     for el in root_el.findall("joint"):
-        lim = el.find("limit")
-        joints[el.get("name")] = Joint(
-            el.get("name"), el.get("type", ""), el.find("parent").get("link"), el.find("child").get("link"),
-            _float(lim, "lower"), _float(lim, "upper"), _float(lim, "velocity"), _float(lim, "effort"),
+        lim, name = el.find("limit"), el.get("name")
+        joints[name] = Joint(
+            name, el.get("type", ""), el.find("parent").get("link"), el.find("child").get("link"),
+            *(_float(lim, key, name) for key in ("lower", "upper", "velocity", "effort")),
         )
     link_set = set(links)
     parent_joint = {j.child: j for j in joints.values()}
