@@ -121,3 +121,153 @@ def test_cortex_serve_command_serves_the_shipped_checkpoint(world):
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+# --------------------------------------------------------------------------- bad values, strict JSON, bounds
+
+
+def _strict(reply: str) -> dict:
+    """A reply parsed as strict JSON: a bare NaN or Infinity fails the test."""
+    def refuse(name):
+        raise AssertionError(f"reply holds a bare {name}: {reply[:200]}")
+    return json.loads(reply, parse_constant=refuse)
+
+
+def test_values_beyond_float32_are_refused_and_replies_are_strict_json(world):
+    emb, task, _, packet = world
+    from cortex_sdk.runtime.serve import encode_packet
+
+    obs = encode_packet(packet)
+    with PolicyServer(_policy(emb, task), "127.0.0.1", 0) as server, connect(server.url) as raw:
+        for bad, needle in [
+            ({**obs, "state": [1e308] * len(obs["state"])}, "not finite in float32"),  # was a plan reply full of NaN
+            ({**obs, "force": [3.5e38] + [0.0] * 5}, "not finite in float32"),
+            ({**obs, "environment_state": [-1e39] * 9}, "not finite in float32"),
+        ]:
+            raw.send(json.dumps({"type": "plan", "id": 1, "observation": bad}))
+            reply = _strict(raw.recv(timeout=30))
+            assert reply["type"] == "error" and needle in reply["error"] and reply["id"] == 1, reply
+        for text, needle in [('{"type": "plan", "observation": {"state": [NaN]}}', "NaN, which JSON does not allow"),
+                             ('{"type": "plan", "observation": {"state": [-Infinity]}}', "-Infinity"),
+                             ('{"type": "plan", "observation": {"state": [1e400]}}', "not finite in float64"),
+                             (json.dumps({"type": "plan", "observation": {"state": list(range(70000))}}),
+                              "more than 65536 numbers"),
+                             (json.dumps({"type": "health", "id": {"nested": [1]}}), "'id' must be"),
+                             ("[" * 100000 + "]" * 100000, "nests too deeply")]:
+            raw.send(text)
+            reply = _strict(raw.recv(timeout=30))
+            assert reply["type"] == "error" and needle in reply["error"], (text[:60], reply)
+        raw.send(json.dumps({"type": "plan", "observation": obs}))
+        assert _strict(raw.recv(timeout=30))["type"] == "plan"  # the same connection still plans
+
+
+def test_a_non_finite_chunk_is_an_error_reply_never_nan(world):
+    emb, task, _, packet = world
+    policy = _policy(emb, task)
+    with torch.no_grad():
+        for p in policy.model.parameters():
+            p.fill_(float("nan"))
+    with PolicyServer(policy, "127.0.0.1", 0) as server:
+        client = RemotePolicy(server.url, timeout_s=30)
+        with pytest.raises(ModelError, match="non-finite chunk or score.*nothing was sent"):
+            client.plan(packet)
+        assert client.health()["served"] == 0
+        client.close()
+
+
+TOKEN = "s3cret-token-for-tests-0123"
+
+
+def test_a_wrong_or_missing_token_is_refused_before_any_model_work(world, monkeypatch):
+    from websockets.exceptions import InvalidStatus
+
+    emb, task, _, packet = world
+    policy = _policy(emb, task)
+    calls = []
+    plan = policy.plan
+    monkeypatch.setattr(policy, "plan", lambda p: calls.append(1) or plan(p))
+    with PolicyServer(policy, "127.0.0.1", 0, token=TOKEN) as server:
+        for headers in (None, {"Authorization": "Bearer wrong-token-of-enough-length"}, {"Authorization": TOKEN}):
+            with pytest.raises(InvalidStatus) as info:
+                connect(server.url, additional_headers=headers, open_timeout=10)
+            assert info.value.response.status_code == 401
+        with pytest.raises(ConfigError, match="refused the token sent.*--token"):
+            RemotePolicy(server.url, token="another-token-0123456789").plan(packet)
+        monkeypatch.delenv("CORTEX_SERVE_TOKEN", raising=False)
+        with pytest.raises(ConfigError, match="needs a token"):
+            RemotePolicy(server.url).health()
+        assert calls == [] and server.served == 0 and server.refused == 5
+        # The right token, given or from the environment, plans.
+        assert RemotePolicy(server.url, token=TOKEN, timeout_s=30).plan(packet).chunk.shape == (12, 20)
+        monkeypatch.setenv("CORTEX_SERVE_TOKEN", TOKEN)
+        assert RemotePolicy(server.url, timeout_s=30).health()["ok"]
+        assert calls == [1]
+
+
+def test_listening_beyond_loopback_needs_a_token_or_insecure(world):
+    emb, task, _, _ = world
+    policy = _policy(emb, task)
+    for host in ("0.0.0.0", "", "::"):
+        with pytest.raises(ConfigError, match="not loopback.*--token TOKEN.*--insecure"):
+            PolicyServer(policy, host, 0)
+    assert not PolicyServer(policy, "0.0.0.0", 0, token=TOKEN).loopback  # constructed, never started here
+    PolicyServer(policy, "0.0.0.0", 0, insecure=True)
+    assert PolicyServer(policy, "localhost", 0).loopback and PolicyServer(policy, "127.0.0.2", 0).loopback
+    with pytest.raises(ConfigError, match="at least 16"):
+        PolicyServer(policy, "0.0.0.0", 0, token="short")
+    for port in (-1, 70000):
+        with pytest.raises(ConfigError, match="not a TCP port"):
+            PolicyServer(policy, "127.0.0.1", port)
+    with pytest.raises(ConfigError, match="neither an IP address nor a name"):
+        PolicyServer(policy, "999.1.1.1", 0)
+
+
+def test_more_clients_than_the_bound_get_503(world):
+    from cortex_sdk.runtime.serve import MAX_CONNECTIONS
+
+    emb, task, _, _ = world
+    import contextlib
+    import time
+
+    with PolicyServer(_policy(emb, task), "127.0.0.1", 0) as server:
+        with contextlib.ExitStack() as held:
+            for _ in range(MAX_CONNECTIONS):
+                held.enter_context(connect(server.url))
+            with pytest.raises(ConfigError, match="HTTP 503"):
+                RemotePolicy(server.url).health()
+        deadline = time.monotonic() + 10
+        while server.connections and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert RemotePolicy(server.url).health()["ok"]
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--host", "0.0.0.0"], "not loopback"),
+    (["--port", "-1"], "not a TCP port"),
+    (["--port", "70000"], "not a TCP port"),
+    (["--host", "999.1.1.1"], "neither an IP address nor a name"),
+    (["--host", "0.0.0.0", "--token", "short"], "at least 16"),
+    (["--threads", "0"], "--threads 0"),
+])
+def test_cortex_serve_refuses_bad_settings_in_one_line(argv, needle, capsys):
+    from cortex_cli.main import main
+
+    assert main(["serve", "--checkpoint", "no/such/checkpoint", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err and needle in err, err
+
+
+def test_cortex_deploy_remote_sends_its_token(world, tmp_path, capsys, monkeypatch):
+    from cortex_cli.main import main
+
+    emb, task, _, _ = world
+    monkeypatch.delenv("CORTEX_SERVE_TOKEN", raising=False)
+    with PolicyServer(_policy(emb, task), "127.0.0.1", 0, token=TOKEN) as server:
+        base = ["deploy", "--embodiment", "single_ur", "--task", "pick_place", "--remote", server.url,
+                "--seconds", "0.5", "--log", str(tmp_path / "d.jsonl"), "--json"]
+        assert main([*base, "--token", "not-the-servers-token-000"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and "\n" not in err and "HTTP 401" in err and "--token" in err, err
+        assert server.served == 0
+        assert main([*base, "--token", TOKEN]) == 0
+        assert json.loads(capsys.readouterr().out)["decisions"] >= 1 and server.served >= 1

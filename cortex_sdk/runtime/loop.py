@@ -161,7 +161,8 @@ def chunk_problem(chunk: Any, n_arms: int, max_translation: float) -> str | None
         return "chunk holds a degenerate 6D rotation"
     worst = float(np.abs(arms[..., 0:3]).max())
     if worst > max_translation:
-        return f"chunk asks for a {worst:.3f} m translation, beyond the mapper's limit of {max_translation} m"
+        shown = f"{worst:.3f}" if worst < 1e3 else f"{worst:.3g}"  # 1e308 as 309 digits says nothing
+        return f"chunk asks for a {shown} m translation, beyond the mapper's limit of {max_translation} m"
     return None
 
 

@@ -155,6 +155,11 @@ class LocalPolicy:
         return cls(model, planner, None, None, seed, {"checkpoint": None, "untrained": True})
 
     # ------------------------------------------------------------------ one decision
+    @property
+    def dtype(self) -> np.dtype:
+        """The NumPy dtype the model reads its inputs in."""
+        return torch.empty((), dtype=next(self.model.parameters()).dtype).numpy().dtype
+
     def _normalise(self, key: str, x: np.ndarray) -> torch.Tensor:
         x = np.asarray(x, dtype=np.float32).reshape(1, -1)
         if key in self.inputs:
@@ -162,12 +167,16 @@ class LocalPolicy:
             if shift.shape[-1] != x.shape[1]:
                 raise ModelError(f"packet {key} has {x.shape[1]} values but the checkpoint was trained on "
                                  f"{shift.shape[-1]}; deploy on the embodiment it was trained for")
-            x = (x - shift) / scale
+            with np.errstate(over="ignore", invalid="ignore"):
+                x = (x - shift) / scale
+            if not np.all(np.isfinite(x)):
+                raise ModelError(f"packet {key} is not finite once normalised with the checkpoint's statistics "
+                                 "(values far outside the training data); send the robot's real readings")
         return torch.from_numpy(x)
 
     def batch(self, packet: dict[str, Any]):
         """The :class:`~cortex_sdk.models.encoder.ObservationBatch` of one packet (validated)."""
-        check_packet(packet)
+        check_packet(packet, self.dtype)
         fields: dict[str, Any] = {STATE_KEY: self._normalise(STATE_KEY, packet["state"]),
                                   "embodiment": [packet["embodiment"]], "task": [packet["instruction"]]}
         if packet.get("force") is not None:
@@ -212,8 +221,19 @@ class LocalPolicy:
         pass
 
 
-def check_packet(packet: Any) -> None:
-    """Raise :class:`~cortex_sdk.errors.ModelError` naming what is wrong with an observation packet."""
+def _finite_in(arr: np.ndarray, dtype: Any) -> np.ndarray:
+    """Which values of ``arr`` stay finite once cast to ``dtype`` (1e308 is finite in float64, inf in float32)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return np.isfinite(arr.astype(dtype))
+
+
+def check_packet(packet: Any, dtype: Any = np.float32) -> None:
+    """Raise :class:`~cortex_sdk.errors.ModelError` naming what is wrong with an observation packet.
+
+    Numbers are checked finite after the cast to ``dtype``, the dtype the model
+    reads them in (float32): checking in float64 and casting afterwards let
+    ``1e308`` through as infinity, and the model's reply came back NaN.
+    """
     if not isinstance(packet, dict):
         raise ModelError(f"an observation packet must be an object, got {type(packet).__name__}")
     for key, kind in (("embodiment", str), ("instruction", str), ("images", dict)):
@@ -228,9 +248,17 @@ def check_packet(packet: Any) -> None:
             arr = np.asarray(value, dtype=np.float64)
         except (TypeError, ValueError):
             raise ModelError(f"observation packet field {key!r} must be a list of numbers") from None
-        if arr.ndim != 1 or arr.size == 0 or not np.all(np.isfinite(arr)):
+        if arr.ndim != 1 or arr.size == 0:
             raise ModelError(f"observation packet field {key!r} must be a non-empty flat list of finite numbers, "
                              f"got shape {arr.shape}")
+        finite = _finite_in(arr, dtype)
+        if not np.all(finite):
+            bad = np.flatnonzero(~finite)
+            raise ModelError(
+                f"observation packet field {key!r} holds {bad.size} value(s) that are not finite in "
+                f"{np.dtype(dtype).name} (first at index {int(bad[0])}: {float(arr[bad[0]]):.3g}; "
+                f"|x| must stay below {float(np.finfo(dtype).max):.3g}); send finite numbers"
+            )
     for name, image in packet["images"].items():
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
             raise ModelError(f"camera {name!r}: expected an (H, W, 3) uint8 image, got "
