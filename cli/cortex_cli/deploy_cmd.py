@@ -27,6 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--preset", default="tiny",
                         help="without --checkpoint or --remote: a freshly initialised model of this preset (random motions)")
     parser.add_argument("--remote", metavar="URL", help="plan on a `cortex serve` server, e.g. ws://127.0.0.1:8765")
+    parser.add_argument("--token", default=None,
+                        help="the --remote server's shared token (default: $CORTEX_SERVE_TOKEN)")
     parser.add_argument("--k", type=int, default=None, help="candidate futures per decision (default: the task's k)")
     parser.add_argument("--wm-steps", type=int, default=None, help="Euler steps of world-model sampling")
     parser.add_argument("--backend", choices=("sim", "ur"), default="sim")
@@ -75,7 +77,7 @@ def _policy(args: argparse.Namespace, embodiment: Any, task: Any) -> Any:
     if args.remote:
         from cortex_sdk.runtime.serve import RemotePolicy
 
-        return RemotePolicy(args.remote)
+        return RemotePolicy(args.remote, token=args.token)
     import torch
 
     torch.set_num_threads(max(1, args.threads))

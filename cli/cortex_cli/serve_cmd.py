@@ -1,20 +1,32 @@
-"""``cortex serve``: remote inference over a websocket (loopback by default)."""
+"""``cortex serve``: remote inference over a websocket (loopback by default).
+
+Any other ``--host`` needs a shared token (``--token`` or the
+``CORTEX_SERVE_TOKEN`` environment variable, which keeps it out of ``ps``),
+or an explicit ``--insecure``; see docs/deploy.md.
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
 from cortex_sdk import registry
+from cortex_sdk.errors import ConfigError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("serve", help="serve a checkpoint's planner over a websocket (observation in, chunk out)")
     parser.add_argument("--checkpoint", type=Path, required=True, help="finetune checkpoint directory")
     parser.add_argument("--task", help="task plugin for the planner's lambda, beta, eps, k (default: the checkpoint's)")
-    parser.add_argument("--host", default="127.0.0.1", help="interface to listen on (default loopback only)")
-    parser.add_argument("--port", type=int, default=8765)
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="interface to listen on (default loopback only; any other needs --token or --insecure)")
+    parser.add_argument("--port", type=int, default=8765, help="TCP port, 1..65535 (0 picks a free one)")
+    parser.add_argument("--token", default=None,
+                        help="shared secret clients must send (default: $CORTEX_SERVE_TOKEN); at least 16 characters")
+    parser.add_argument("--insecure", action="store_true",
+                        help="allow a non-loopback --host without a token (anyone reaching the port can plan)")
     parser.add_argument("--k", type=int, default=None)
     parser.add_argument("--wm-steps", type=int, default=None)
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda[:N]")
@@ -27,17 +39,25 @@ def _serve(args: argparse.Namespace) -> int:
     import torch
 
     from cortex_sdk.runtime.policy import LocalPolicy
-    from cortex_sdk.runtime.serve import PolicyServer
+    from cortex_sdk.runtime.serve import TOKEN_ENV, PolicyServer, check_token
     from cortex_sdk.training import Checkpoint
 
-    torch.set_num_threads(max(1, args.threads))
+    if args.threads < 1:
+        raise ConfigError(f"--threads {args.threads}: give at least 1 torch thread")
+    token = check_token(args.token if args.token is not None else (os.environ.get(TOKEN_ENV) or None))
+    # Refuse a bad --host, --port or a missing token before the model loads (seconds), not after.
+    probe = PolicyServer(None, args.host, args.port, token=token, insecure=args.insecure)
+    torch.set_num_threads(args.threads)
     task_name = args.task or Checkpoint.open(args.checkpoint).record.get("task")
     task = registry.load_task(task_name) if task_name else None
     policy = LocalPolicy.from_checkpoint(args.checkpoint, task, seed=args.seed, k=args.k, wm_steps=args.wm_steps,
                                          device=args.device)
-    server = PolicyServer(policy, args.host, args.port).start()
+    probe.policy = policy
+    server = probe.start()
+    access = ("loopback only" if server.loopback else
+              "token required" if token else "NO TOKEN: anyone who reaches this port can plan (--insecure)")
     print(f"serving {args.checkpoint} (k = {policy.planner.config.k}, {policy.planner.device}) on {server.url}; "
-          "Ctrl-C stops", file=sys.stderr, flush=True)
+          f"{access}; Ctrl-C stops", file=sys.stderr, flush=True)
     try:
         server.serve_forever()
     finally:
