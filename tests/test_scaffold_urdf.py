@@ -246,3 +246,15 @@ def test_a_non_numeric_limit_names_the_joint(tmp_path):
         analyze_urdf(_write(tmp_path, text))
     with pytest.raises(URDFError, match="joint 'joint1': <limit velocity='fast'> is not a number"):
         urdf_joint_limits(f'<robot name="x"><link name="base"/>{text}</robot>')
+
+
+@pytest.mark.parametrize("verb", [["add-embodiment", "out_file", "--urdf", "ur_description/urdf/ur5_robot.urdf"],
+                                  ["add-task", "out_file"]])
+def test_out_pointing_at_a_file_is_one_error_line(tmp_path, capsys, verb):
+    target = tmp_path / "a_file"
+    target.write_text("keep me")
+    for out in (target, target / "below"):
+        assert main([*verb, "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and "\n" not in err and "is a file, not a folder" in err, err
+    assert target.read_text() == "keep me"

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import shutil
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
@@ -49,9 +50,17 @@ def class_name(name: str) -> str:
 
 
 def _target(out: Path, name: str) -> Path:
-    folder = Path(out) / name
+    """``out/name``, checked before anything is analysed or written: it must not exist, and ``out``
+    must be (or be creatable in) a writable folder, not a file."""
+    out = Path(out)
+    folder = out / name
     if folder.exists():
         raise ConfigError(f"{folder} already exists; remove it or choose another --out")
+    existing = next(p for p in (out, *out.parents) if p.exists())
+    if not existing.is_dir():
+        raise ConfigError(f"--out {out}: {existing} is a file, not a folder; give a folder to write {name}/ into")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ConfigError(f"--out {out}: cannot write into {existing} (permission denied); choose another --out")
     return folder
 
 
