@@ -12,7 +12,7 @@ Every input here is bad on purpose, and each must end in a clean answer within a
   request) or refuses the handshake, and it stays up: a health request on another connection
   answers after every example.
 
-Seeded (``derandomize``) and bounded (``max_examples``), so a red run reproduces; about 30 s in all.
+Seeded (``derandomize``) and bounded (``max_examples``), so a red run reproduces; about 20 s in all.
 """
 
 from __future__ import annotations
