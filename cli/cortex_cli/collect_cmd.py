@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from cortex_cli import args as types
 from cortex_cli.output import print_json
 
 
@@ -15,17 +16,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--task", required=True, help="task plugin name, e.g. pick_place")
     parser.add_argument("--embodiment", required=True, help="embodiment plugin name, e.g. single_ur")
-    parser.add_argument("--episodes", type=int, required=True, help="number of episodes to record")
-    parser.add_argument("--failure-rate", type=float, default=0.0,
+    parser.add_argument("--episodes", type=types.positive_int, required=True, help="number of episodes to record")
+    parser.add_argument("--failure-rate", type=types.fraction, default=0.0,
                         help="probability that an episode injects one of the task's failure modes (default 0)")
-    parser.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of episode 0 (default 0)")
-    parser.add_argument("--time-limit", type=float, default=None,
+    parser.add_argument("--workers", type=types.positive_int, default=1, help="parallel worker processes (default 1)")
+    parser.add_argument("--seed", type=types.seed, default=0, help="seed of episode 0 (default 0)")
+    parser.add_argument("--time-limit", type=types.positive_float, default=None,
                         help="seconds per episode (default: the task's time limit)")
-    parser.add_argument("--camera-size", type=int, default=96, help="square camera resolution (default 96)")
-    parser.add_argument("--action-noise", type=float, default=0.0, metavar="M",
+    parser.add_argument("--camera-size", type=types.positive_int, default=96, help="square camera resolution (default 96)")
+    parser.add_argument("--action-noise", type=types.nonneg_float, default=0.0, metavar="M",
                         help="DART noise: execute half the expert's chunks shifted by N(0, M^2) m, record the expert's")
-    parser.add_argument("--out", required=True, help="dataset directory (created, or appended to)")
+    parser.add_argument("--out", type=types.out_dir, required=True, help="dataset directory (created, or appended to)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     parser.add_argument("--json", action="store_true", help="print the run summary as JSON")
     parser.set_defaults(handler=_collect)
@@ -35,7 +36,7 @@ def _collect(args: argparse.Namespace) -> int:
     from cortex_sdk.data.collect import CollectConfig, collect
 
     config = CollectConfig(
-        task=args.task, embodiment=args.embodiment, episodes=args.episodes, out=args.out,
+        task=args.task, embodiment=args.embodiment, episodes=args.episodes, out=str(args.out),
         failure_rate=args.failure_rate, workers=args.workers, seed=args.seed, time_limit_s=args.time_limit,
         camera_size=args.camera_size, action_noise=args.action_noise,
     )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from cortex_cli import args as types
 from cortex_cli.output import print_json, print_table
 
 
@@ -21,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     imp = verbs.add_parser("import", help="copy a foreign LeRobot v3.0 dataset into a Cortex dataset")
     imp.add_argument("dir", help="source dataset root")
     imp.add_argument("--map", help='JSON feature map {"state": ..., "action": ..., "cameras": {...}} (inferred if omitted)')
-    imp.add_argument("--out", required=True, help="new dataset directory (must not exist or be empty)")
+    imp.add_argument("--out", type=types.out_dir, required=True, help="new dataset directory (must not exist or be empty)")
     imp.add_argument("--embodiment", help="embodiment name to record for every episode")
     imp.add_argument("--json", action="store_true", help="print the new info.json")
     imp.set_defaults(handler=_import)

@@ -11,6 +11,7 @@ from typing import Any
 from cortex_sdk import registry
 from cortex_sdk.errors import ConfigError
 
+from cortex_cli import args as types
 from cortex_cli.output import print_json, print_table
 
 
@@ -27,25 +28,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--preset", default="tiny",
                         help="without --checkpoint or --remote: a freshly initialised model of this preset (random motions)")
     parser.add_argument("--remote", metavar="URL", help="plan on a `cortex serve` server, e.g. ws://127.0.0.1:8765")
-    parser.add_argument("--k", type=int, default=None, help="candidate futures per decision (default: the task's k)")
-    parser.add_argument("--wm-steps", type=int, default=None, help="Euler steps of world-model sampling")
+    parser.add_argument("--k", type=types.positive_int, default=None, help="candidate futures per decision (default: the task's k)")
+    parser.add_argument("--wm-steps", type=types.positive_int, default=None, help="Euler steps of world-model sampling")
     parser.add_argument("--backend", choices=("sim", "ur"), default="sim")
     parser.add_argument("--ur-config", type=Path, help="JSON file of URConfig fields (backend ur)")
-    parser.add_argument("--seconds", type=float, default=None, help="robot seconds (default: the task's time limit)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seconds", type=types.positive_float, default=None, help="robot seconds (default: the task's time limit)")
+    parser.add_argument("--seed", type=types.seed, default=0)
     parser.add_argument("--real-time", action="store_true", help="pace ticks to the wall clock (30 Hz)")
-    parser.add_argument("--lead-ticks", type=int, default=6, help="request the next chunk this many ticks before "
+    parser.add_argument("--lead-ticks", type=types.positive_int, default=6, help="request the next chunk this many ticks before "
                                                                   "the current one runs out")
     parser.add_argument("--blend", choices=("crossfade", "none"), default="crossfade",
                         help="how a new chunk takes over from the running one (default crossfade)")
-    parser.add_argument("--temperature", type=float, default=1.0,
+    parser.add_argument("--temperature", type=types.nonneg_float, default=1.0,
                         help="scale of the action head's starting noise (0: deterministic chunks; default 1)")
-    parser.add_argument("--camera-size", type=int, default=96, help="rendered camera side in pixels")
-    parser.add_argument("--video", type=Path, help="write the scene camera to this MP4")
+    parser.add_argument("--camera-size", type=types.positive_int, default=96, help="rendered camera side in pixels")
+    parser.add_argument("--video", type=types.out_file, help="write the scene camera to this MP4")
     parser.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer (needs a display)")
-    parser.add_argument("--log", type=Path, default=None,
+    parser.add_argument("--log", type=types.out_file, default=None,
                         help="decision log path (default runs/deploy/<embodiment>-<task>-seed<seed>.jsonl)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads of the local planner")
+    parser.add_argument("--threads", type=types.positive_int, default=1, help="torch threads of the local planner")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     parser.set_defaults(handler=_handle)
 

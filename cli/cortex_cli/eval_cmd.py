@@ -13,6 +13,7 @@ from pathlib import Path
 
 from cortex_sdk.errors import ConfigError
 
+from cortex_cli import args as types
 from cortex_cli.output import print_json
 
 
@@ -23,7 +24,20 @@ def _ks(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(f"--k {text!r}: give planning budgets as integers, e.g. 1,2,4,8") from None
     if not values:
         raise argparse.ArgumentTypeError("--k needs at least one planning budget, e.g. --k 2")
+    if any(v < 1 for v in values):
+        raise argparse.ArgumentTypeError(f"--k {text!r}: planning budgets are integers >= 1, e.g. 1,2,4,8")
     return values
+
+
+def _check_out(args: argparse.Namespace) -> None:
+    """``--out`` is a file for ``twin`` and a directory otherwise; refuse a path of the other kind up front."""
+    if args.out is None:
+        return
+    check = types.out_file if args.action == "twin" else types.out_dir
+    try:
+        check(str(args.out))
+    except argparse.ArgumentTypeError as exc:
+        raise ConfigError(f"--out: {exc}") from None
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -42,19 +56,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--checkpoint", type=Path, help="finetune checkpoint (RUN/cortex or RUN/reactive)")
     parser.add_argument("--baseline", choices=("reactive", "expert"), default=None,
                         help="reactive: the checkpoint is the reactive ablation; expert: the task's scripted expert")
-    parser.add_argument("--trials", type=int, default=16, help="seeded trials per k (default 16, as the paper)")
+    parser.add_argument("--trials", type=types.positive_int, default=16, help="seeded trials per k (default 16, as the paper)")
     parser.add_argument("--k", type=_ks, default=None, help="planning budgets to sweep, e.g. 1,2,4,8,16,30 "
                                                             "(default: the task's k)")
-    parser.add_argument("--workers", type=int, default=1, help="parallel trial processes")
-    parser.add_argument("--seed-start", type=int, default=None, help="first trial seed (default 100000)")
-    parser.add_argument("--time-limit", type=float, default=None, help="robot seconds per trial (default: the task's)")
+    parser.add_argument("--workers", type=types.positive_int, default=1, help="parallel trial processes")
+    parser.add_argument("--seed-start", type=types.seed, default=None, help="first trial seed (default 100000)")
+    parser.add_argument("--time-limit", type=types.positive_float, default=None, help="robot seconds per trial (default: the task's)")
     parser.add_argument("--failure", default=None, help="expert only: inject this failure mode of the task")
-    parser.add_argument("--camera-size", type=int, default=96, help="rendered camera side in pixels")
+    parser.add_argument("--camera-size", type=types.positive_int, default=96, help="rendered camera side in pixels")
     parser.add_argument("--no-videos", action="store_true", help="do not keep videos of failed trials")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    parser.add_argument("--threads", type=types.positive_int, default=1, help="torch threads per worker")
     parser.add_argument("--blend", choices=("crossfade", "none"), default="crossfade",
                         help="how a new chunk takes over from the running one (default crossfade)")
-    parser.add_argument("--temperature", type=float, default=1.0,
+    parser.add_argument("--temperature", type=types.nonneg_float, default=1.0,
                         help="scale of the action head's starting noise (0: deterministic chunks; default 1)")
     parser.add_argument("--out", type=Path, help="output directory")
     parser.add_argument("--quiet", action="store_true", help="no per-trial progress lines")
@@ -74,6 +88,7 @@ def _print_summary(results: dict) -> None:
 def _handle(args: argparse.Namespace) -> int:
     from cortex_sdk.evaluation import DEFAULT_SEED_START, EvalConfig, combine, run_evaluation
 
+    _check_out(args)
     if args.action == "twin":
         import json
 

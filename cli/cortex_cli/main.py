@@ -12,12 +12,15 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 import traceback
 from collections.abc import Sequence
 
 import cortex_sdk
 from cortex_sdk.errors import CortexError
+
+from cortex_cli.args import Parser
 
 VERB_MODULES = {
     "plugins": "plugins_cmd",
@@ -41,7 +44,7 @@ VERB_MODULES = {
 def build_parser(verb: str | None = None, all_verbs: bool = True) -> argparse.ArgumentParser:
     """The parser with every verb, only the module that registers ``verb``, or (``all_verbs=False``
     and no verb) none: enough for ``--version``."""
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="cortex",
         description="Cortex SDK: plan-and-act robot control with embodiment and task plugins.",
     )
@@ -66,6 +69,18 @@ def _verb(argv: Sequence[str]) -> str | None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command line; returns its exit code (argparse's own exits raise SystemExit(2) or (0))."""
+    try:
+        try:
+            return _main(argv)
+        finally:
+            sys.stdout.flush()  # inside the guard: a reader that left shows up here as EPIPE
+    except BrokenPipeError:
+        _silence_stdout()
+        return 1
+
+
+def _main(argv: Sequence[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     verb = _verb(argv)
     wants_help = "-h" in argv or "--help" in argv
@@ -79,11 +94,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CortexError as exc:
         if args.debug:
             traceback.print_exc()
-        print(f"error: {exc}", file=sys.stderr)
+        print("error: " + " ".join(str(exc).split("\n")), file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+
+
+def _silence_stdout() -> None:
+    """After EPIPE: point stdout at devnull so the interpreter's final flush cannot raise again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):  # stdout without a real descriptor (tests capture it)
+        pass
 
 
 if __name__ == "__main__":

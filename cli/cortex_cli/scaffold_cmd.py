@@ -11,6 +11,7 @@ from pathlib import Path
 
 from cortex_sdk.errors import ConfigError
 
+from cortex_cli import args as types
 from cortex_cli.output import print_json
 
 
@@ -35,7 +36,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                      "replaced by the Cortex gripper; 'none' keeps every link; default: detect the hand")
     emb.add_argument("--package-dir", action="append", default=[], metavar="NAME=DIR",
                      help="resolve package://NAME/... mesh paths under DIR")
-    emb.add_argument("--out", type=Path, default=Path("."), help="folder to write <out>/<name>/ into (default: .)")
+    emb.add_argument("--out", type=types.out_dir, default=Path("."), help="folder to write <out>/<name>/ into (default: .)")
     emb.add_argument("--json", action="store_true", help="print the result as JSON")
     emb.set_defaults(handler=_add_embodiment)
 
@@ -43,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     task.add_argument("name", help="plugin name: lower-case identifier, e.g. box_on_pad")
     task.add_argument("--embodiment", action="append", default=[], metavar="NAME",
                       help="embodiment the task supports (repeat; default: single_ur)")
-    task.add_argument("--out", type=Path, default=Path("."), help="folder to write <out>/<name>/ into (default: .)")
+    task.add_argument("--out", type=types.out_dir, default=Path("."), help="folder to write <out>/<name>/ into (default: .)")
     task.add_argument("--json", action="store_true", help="print the result as JSON")
     task.set_defaults(handler=_add_task)
 

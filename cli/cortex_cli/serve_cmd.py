@@ -8,18 +8,20 @@ from pathlib import Path
 
 from cortex_sdk import registry
 
+from cortex_cli import args as types
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser("serve", help="serve a checkpoint's planner over a websocket (observation in, chunk out)")
     parser.add_argument("--checkpoint", type=Path, required=True, help="finetune checkpoint directory")
     parser.add_argument("--task", help="task plugin for the planner's lambda, beta, eps, k (default: the checkpoint's)")
-    parser.add_argument("--host", default="127.0.0.1", help="interface to listen on (default loopback only)")
-    parser.add_argument("--port", type=int, default=8765)
-    parser.add_argument("--k", type=int, default=None)
-    parser.add_argument("--wm-steps", type=int, default=None)
+    parser.add_argument("--host", type=types.host, default="127.0.0.1", help="interface to listen on (default loopback only)")
+    parser.add_argument("--port", type=types.port, default=8765)
+    parser.add_argument("--k", type=types.positive_int, default=None)
+    parser.add_argument("--wm-steps", type=types.positive_int, default=None)
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda[:N]")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads on CPU")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=types.positive_int, default=1, help="torch threads on CPU")
+    parser.add_argument("--seed", type=types.seed, default=0)
     parser.set_defaults(handler=_serve)
 
 

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 from cortex_sdk import registry
 from cortex_sdk.errors import ConfigError
 from cortex_sdk.sim.env import Simulation, run_trial
 from cortex_sdk.sim.scene import SCENE_CAMERA, SimConfig
 
+from cortex_cli import args as types
 from cortex_cli.output import print_json
 
 
@@ -21,9 +21,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--embodiment", required=True, help="embodiment plugin name, e.g. single_ur")
     run.add_argument("--expert", action="store_true", required=True, help="act with the task's scripted expert")
     run.add_argument("--failure", default=None, help="inject one of the task's failure modes into the expert")
-    run.add_argument("--seed", type=int, default=0)
-    run.add_argument("--time-limit", type=float, default=None, help="seconds (default: the task's limit)")
-    run.add_argument("--video", type=Path, default=None, help="write the scene camera to this MP4")
+    run.add_argument("--seed", type=types.seed, default=0)
+    run.add_argument("--time-limit", type=types.positive_float, default=None, help="seconds (default: the task's limit)")
+    run.add_argument("--video", type=types.out_file, default=None, help="write the scene camera to this MP4")
     run.add_argument("--json", action="store_true", help="print the result as JSON")
     run.set_defaults(handler=_run)
 

@@ -14,6 +14,7 @@ import argparse
 import os
 from typing import Any
 
+from cortex_cli import args as types
 from cortex_cli.output import print_json
 
 _FLAGS: dict[str, list[tuple[str, str, str]]] = {}
@@ -27,20 +28,20 @@ def _add(parser: argparse.ArgumentParser, verb: str, flag: str, kind: str = "val
 
 def _common(parser: argparse.ArgumentParser, verb: str) -> None:
     _add(parser, verb, "--data", required=True, help="dataset directory (LeRobot v3.0, e.g. from `cortex collect`)")
-    _add(parser, verb, "--out", required=True, help="checkpoint directory to write")
-    _add(parser, verb, "--steps", type=int, default=None, help="optimiser steps (default 1000)")
-    _add(parser, verb, "--batch-size", type=int, default=None, help="samples per step over all processes (default 32)")
-    _add(parser, verb, "--lr", type=float, default=None, help="peak learning rate (default 3e-4)")
-    _add(parser, verb, "--seed", type=int, default=None)
-    _add(parser, verb, "--save-every", type=int, default=None, help="steps between checkpoints (default 100)")
-    _add(parser, verb, "--val-every", type=int, default=None, help="steps between validations (default 100)")
+    _add(parser, verb, "--out", type=types.out_dir, required=True, help="checkpoint directory to write")
+    _add(parser, verb, "--steps", type=types.positive_int, default=None, help="optimiser steps (default 1000)")
+    _add(parser, verb, "--batch-size", type=types.positive_int, default=None, help="samples per step over all processes (default 32)")
+    _add(parser, verb, "--lr", type=types.positive_float, default=None, help="peak learning rate (default 3e-4)")
+    _add(parser, verb, "--seed", type=types.seed, default=None)
+    _add(parser, verb, "--save-every", type=types.positive_int, default=None, help="steps between checkpoints (default 100)")
+    _add(parser, verb, "--val-every", type=types.positive_int, default=None, help="steps between validations (default 100)")
     _add(parser, verb, "--device", default=None, help="auto (default), cpu, cuda or cuda:N")
     _add(parser, verb, "--train", kind="list", action="append", default=[], metavar="KEY=VALUE",
          help="any TrainConfig field, e.g. --train warmup_steps=20")
     _add(parser, verb, "--objective", kind="list", action="append", default=[], metavar="KEY=VALUE",
          help="any field of this verb's objective config")
     _add(parser, verb, "--resume", kind="flag", action="store_true", help="continue the checkpoint in --out")
-    _add(parser, verb, "--nproc", type=int, default=1, help="data-parallel processes on this machine (torchrun)")
+    _add(parser, verb, "--nproc", type=types.positive_int, default=1, help="data-parallel processes on this machine (torchrun)")
     _add(parser, verb, "--no-progress", kind="flag", action="store_true", help="no progress bar")
     _add(parser, verb, "--json", kind="flag", action="store_true", help="print the results as JSON")
 
@@ -77,16 +78,16 @@ def register_recipe(sub: argparse._SubParsersAction) -> None:
     rec = sub.add_parser("train", help="the whole recipe: collect, pretrain encoder and PRO, finetune, reactive baseline")
     rec.add_argument("--task", required=True)
     rec.add_argument("--embodiment", required=True)
-    rec.add_argument("--out", required=True, help="run directory (data, encoder, pro, cortex, reactive)")
+    rec.add_argument("--out", type=types.out_dir, required=True, help="run directory (data, encoder, pro, cortex, reactive)")
     rec.add_argument("--preset", default="small")
     rec.add_argument("--obs", choices=("vision", "state"), default=None,
                      help="observation mode: cameras (default) or robot state plus the simulation's object poses")
-    rec.add_argument("--episodes", type=int, default=None)
-    rec.add_argument("--workers", type=int, default=None, help="collection processes")
-    rec.add_argument("--encoder-steps", type=int, default=None)
-    rec.add_argument("--pro-steps", type=int, default=None)
-    rec.add_argument("--finetune-steps", type=int, default=None)
-    rec.add_argument("--batch-size", type=int, default=None)
+    rec.add_argument("--episodes", type=types.positive_int, default=None)
+    rec.add_argument("--workers", type=types.positive_int, default=None, help="collection processes")
+    rec.add_argument("--encoder-steps", type=types.positive_int, default=None)
+    rec.add_argument("--pro-steps", type=types.positive_int, default=None)
+    rec.add_argument("--finetune-steps", type=types.positive_int, default=None)
+    rec.add_argument("--batch-size", type=types.positive_int, default=None)
     rec.add_argument("--no-reactive", action="store_true", help="skip the reactive baseline")
     rec.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any RecipeConfig field")
     rec.add_argument("--model", action="append", default=[], metavar="KEY=VALUE",
@@ -99,7 +100,7 @@ def register_recipe(sub: argparse._SubParsersAction) -> None:
 def _recipe(args: argparse.Namespace) -> int:
     from cortex_sdk.training.recipe import RecipeConfig, run_recipe
 
-    values = {"task": args.task, "embodiment": args.embodiment, "out": args.out, "preset": args.preset,
+    values = {"task": args.task, "embodiment": args.embodiment, "out": str(args.out), "preset": args.preset,
               "episodes": args.episodes, "workers": args.workers, "encoder_steps": args.encoder_steps,
               "pro_steps": args.pro_steps, "finetune_steps": args.finetune_steps, "batch_size": args.batch_size,
               "observation": args.obs}

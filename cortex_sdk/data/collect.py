@@ -65,6 +65,7 @@ the same features appends to it.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import queue
 import signal
@@ -124,8 +125,9 @@ class CollectConfig(Config):
         require(isinstance(self.workers, int) and 1 <= self.workers <= 256,
                 f"collect.workers = {self.workers!r} must be an integer in 1..256")
         require(self.seed >= 0, f"collect.seed = {self.seed} must be >= 0")
-        require(self.time_limit_s is None or self.time_limit_s > 0,
-                f"collect.time_limit_s = {self.time_limit_s} must be > 0 (or omitted for the task's limit)")
+        require(self.time_limit_s is None or (math.isfinite(self.time_limit_s) and self.time_limit_s > 0),
+                f"collect.time_limit_s = {self.time_limit_s} must be a finite number > 0 (or omitted for the "
+                "task's limit); an infinite episode never ends")
         require(16 <= self.camera_size <= 1024 and self.camera_size % 2 == 0,
                 f"collect.camera_size = {self.camera_size} must be an even number in 16..1024")
         require(bool(str(self.out).strip()), "collect.out is empty; give the dataset directory")

@@ -153,6 +153,39 @@ def _pid_alive(writer_id: str) -> bool:
     return True
 
 
+def _make_root(root: Path) -> None:
+    """Create the dataset root; a path that is (or lies below) an existing file is a clear error, not an OSError."""
+    for path in (root, *root.parents):
+        if path.exists() and not path.is_dir():
+            raise DatasetError(f"{path} is an existing file, so the dataset directory {root} cannot be made there; "
+                               "choose another directory")
+        if path.exists():
+            break
+    root.mkdir(parents=True, exist_ok=True)
+
+
+def _describe_feature(ft: Mapping[str, Any]) -> str:
+    text = f"{ft.get('dtype')} of shape {list(ft.get('shape', []))}"
+    names = ft.get("names")
+    if isinstance(names, list) and names and names != ["height", "width", "channels"]:
+        text += f" named {names[:8]}" + (" ..." if len(names) > 8 else "")
+    labels = (ft.get("info") or {}).get("labels")
+    return text + (f" labelled {labels}" if labels else "")
+
+
+def feature_difference(stored: Mapping[str, Mapping[str, Any]], given: Mapping[str, Mapping[str, Any]]) -> str:
+    """The first feature where two specs differ, in words: what the dataset has against what was given."""
+    for key in list(stored) + [k for k in given if k not in stored]:
+        if key not in given:
+            return f"feature {key!r} ({_describe_feature(stored[key])}) is absent from the given spec"
+        if key not in stored:
+            return f"features lack {key!r}, which the given spec adds ({_describe_feature(given[key])})"
+        if dict(stored[key]) != dict(given[key]):
+            return (f"feature {key!r} is {_describe_feature(stored[key])}, the given spec has "
+                    f"{_describe_feature(given[key])}")
+    return "features differ from the given spec"
+
+
 # --------------------------------------------------------------------------- the writer
 
 
@@ -189,15 +222,16 @@ class DatasetWriter:
     def __init__(self, root: str | Path, spec: DatasetSpec | None = None, writer_id: str | None = None) -> None:
         self.root = Path(root)
         self.writer_id = writer_id or _default_writer_id()
-        self.root.mkdir(parents=True, exist_ok=True)
+        _make_root(self.root)
         with _locked(self.root):
             spec_path = self.root / SPEC_PATH
             if spec_path.exists():
                 stored = DatasetSpec.from_dict(fmt.read_json(spec_path, "recording spec"))
                 if spec is not None and spec.features() != stored.features():
                     raise DatasetError(
-                        f"{self.root} already holds a dataset with features {sorted(stored.features())}; "
-                        "the given spec differs. Record into a new directory or pass spec=None to append"
+                        f"{self.root} already holds a dataset whose {feature_difference(stored.features(), spec.features())}; "
+                        "episodes of one dataset share their features. Record into a new directory (--out), or "
+                        "append with the stored spec (DatasetWriter(root) with spec=None)"
                     )
                 self.spec = stored
             elif (self.root / fmt.INFO_PATH).exists():

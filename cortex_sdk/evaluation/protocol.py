@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import multiprocessing
 import os
 import sys
@@ -87,7 +88,8 @@ class EvalConfig(Config):
         require(self.trials >= 1, f"eval.trials = {self.trials} must be >= 1")
         require(self.workers >= 1, f"eval.workers = {self.workers} must be >= 1")
         require(self.seed_start >= 0, f"eval.seed_start = {self.seed_start} must be >= 0")
-        require(self.time_limit_s is None or self.time_limit_s > 0, "eval.time_limit_s must be > 0")
+        require(self.time_limit_s is None or (math.isfinite(self.time_limit_s) and self.time_limit_s > 0),
+                f"eval.time_limit_s = {self.time_limit_s} must be a finite number > 0")
         require(self.camera_size >= 16, f"eval.camera_size = {self.camera_size} must be >= 16 px")
         require(self.threads >= 1, "eval.threads must be >= 1")
         if self.ks is not None:
@@ -393,6 +395,15 @@ def check_method(config: EvalConfig) -> None:
                           "evaluate it on the embodiment it was trained for")
 
 
+def check_planner(config: EvalConfig, ks: list[int | None]) -> None:
+    """Each planning budget and the temperature as the planner will take them, checked before any trial runs
+    (a budget the planner refuses would otherwise fail in every worker after ``out`` was made)."""
+    from cortex_sdk.planning import PlannerConfig
+
+    for k in ks:
+        PlannerConfig(k=2 if k is None else k, action_temperature=config.action_temperature)
+
+
 def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
     """Run every (k, seed) trial, write ``OUT/results.json``, ``OUT/table.md`` and the plots; return the results."""
     from cortex_sdk.evaluation.report import write_outputs
@@ -400,9 +411,10 @@ def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
     code = code_version()  # at the start: the code this process imported, not what the tree holds by the end
     check_method(config)
     train = check_seeds_disjoint(config)
-    out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
     ks = resolve_ks(config)
+    check_planner(config, ks)
+    out = Path(config.out)  # created only once every setting has been accepted
+    out.mkdir(parents=True, exist_ok=True)
     specs = [(config.to_dict(), k, seed) for k in ks for seed in config.seeds]
     wall = time.perf_counter()
     records: list[dict[str, Any]] = []

@@ -119,7 +119,8 @@ class DeployConfig(Config):
     """Open the MuJoCo viewer (needs a display)."""
 
     def __post_init__(self) -> None:
-        require(self.seconds is None or self.seconds > 0, f"deploy.seconds = {self.seconds} must be > 0")
+        require(self.seconds is None or (math.isfinite(self.seconds) and self.seconds > 0),
+                f"deploy.seconds = {self.seconds} must be a finite number > 0")
         require(isinstance(self.lead_ticks, int) and self.lead_ticks >= 1,
                 f"deploy.lead_ticks = {self.lead_ticks!r} must be an integer >= 1")
         require(self.max_planner_errors >= 1, "deploy.max_planner_errors must be >= 1")
@@ -161,7 +162,7 @@ def chunk_problem(chunk: Any, n_arms: int, max_translation: float) -> str | None
         return "chunk holds a degenerate 6D rotation"
     worst = float(np.abs(arms[..., 0:3]).max())
     if worst > max_translation:
-        return f"chunk asks for a {worst:.3f} m translation, beyond the mapper's limit of {max_translation} m"
+        return f"chunk asks for a {worst:.3g} m translation, beyond the mapper's limit of {max_translation:.3g} m"
     return None
 
 

@@ -17,6 +17,7 @@ learned policy use the same interface.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 from typing import Any
@@ -28,7 +29,7 @@ from cortex_sdk.contract import ActionMapper, Embodiment, Intervention, Interven
 from cortex_sdk.control.actions import hold_chunk, to_absolute, to_relative
 from cortex_sdk.control.mapper import IKActionMapper, JointTrajectory
 from cortex_sdk.control.rotations import matrix_to_quat, matrix_to_rot6d, quat_to_matrix
-from cortex_sdk.errors import SimulationError
+from cortex_sdk.errors import ConfigError, SimulationError
 from cortex_sdk.sim.interventions import DeadlockDetector, InterventionConfig, collision_reason
 from cortex_sdk.sim.scene import SCENE_CAMERA, SceneIndex, SimConfig, build_scene
 from cortex_sdk.sim.telemetry import ContactMonitor, StepTelemetry
@@ -463,6 +464,14 @@ class TrialResult:
         return d
 
 
+def check_trial_settings(seed: int, time_limit_s: float | None) -> None:
+    """Raise :class:`ConfigError` for a seed that is not an integer >= 0 or a non-finite/non-positive limit."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ConfigError(f"trial seed {seed!r} must be an integer >= 0")
+    if time_limit_s is not None and not (math.isfinite(time_limit_s) and time_limit_s > 0):
+        raise ConfigError(f"time limit {time_limit_s!r} s must be a finite number > 0 (or None for the task's)")
+
+
 def run_trial(
     sim: Simulation,
     controller_factory: Callable[[Simulation], Controller],
@@ -470,7 +479,12 @@ def run_trial(
     time_limit_s: float | None = None,
     on_step: Callable[[Observation | None, StepRecord], Any] | None = None,
 ) -> TrialResult:
-    """Reset with ``seed``, then let the controller act until success or the time limit."""
+    """Reset with ``seed``, then let the controller act until success or the time limit.
+
+    A negative seed or a time limit that is not a finite number > 0 is refused up front: NumPy
+    rejects the one deep inside reset, and the other never ends the trial.
+    """
+    check_trial_settings(seed, time_limit_s)
     wall = time.perf_counter()
     limit = time_limit_s or sim.task.thresholds.time_limit_s
     obs = sim.reset(seed)

@@ -11,6 +11,7 @@ here.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Literal
 
 from cortex_sdk.config import Config, require
@@ -70,11 +71,13 @@ class TrainConfig(Config):
         for name in ("warmup_steps", "val_batches", "threads"):
             value = getattr(self, name)
             require(isinstance(value, int) and value >= 0, f"train.{name} = {value!r} must be an integer >= 0")
-        require(self.lr > 0, f"train.lr = {self.lr} must be > 0")
-        require(self.weight_decay >= 0, f"train.weight_decay = {self.weight_decay} must be >= 0")
+        require(math.isfinite(self.lr) and self.lr > 0, f"train.lr = {self.lr} must be a finite number > 0")
+        require(math.isfinite(self.weight_decay) and self.weight_decay >= 0,
+                f"train.weight_decay = {self.weight_decay} must be a finite number >= 0")
         require(len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas), f"train.betas = {self.betas} must be two numbers in [0, 1)")
         require(0 <= self.min_lr_ratio <= 1, f"train.min_lr_ratio = {self.min_lr_ratio} must be in [0, 1]")
-        require(self.grad_clip >= 0, f"train.grad_clip = {self.grad_clip} must be >= 0 (0 disables clipping)")
+        require(math.isfinite(self.grad_clip) and self.grad_clip >= 0,
+                f"train.grad_clip = {self.grad_clip} must be a finite number >= 0 (0 disables clipping)")
         require(0 <= self.ema_decay < 1, f"train.ema_decay = {self.ema_decay} must be in [0, 1)")
         require(0 <= self.val_fraction < 1, f"train.val_fraction = {self.val_fraction} must be in [0, 1)")
         require(self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),
