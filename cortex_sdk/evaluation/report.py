@@ -198,12 +198,63 @@ def write_outputs(meta: dict[str, Any], trials: list[TrialRecord], out: str | Pa
 
 
 def load_results(path: str | Path) -> dict[str, Any]:
-    """``results.json`` of an evaluation (its directory or the file)."""
+    """``results.json`` of an evaluation (its directory or the file), checked so that a broken file is one
+    :class:`ConfigError` naming it, not a traceback from the regrouping."""
     path = Path(path)
     file = path / "results.json" if path.is_dir() else path
     if not file.is_file():
         raise ConfigError(f"no evaluation results at {file}; run `cortex eval ... --out {path}` first")
-    return json.loads(file.read_text())
+    try:
+        results = json.loads(file.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
+        raise ConfigError(f"{file} is not valid JSON ({_first_line(exc)}); rerun `cortex eval ... --out {path}`") from None
+    check_results(results, file)
+    return results
+
+
+def _first_line(exc: Exception) -> str:
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+
+
+_TRIAL_FIELDS: dict[str, tuple[type, ...]] = {
+    "method": (str,), "seed": (int,), "success": (bool,), "credit": (int, float), "completion_time_s": (int, float),
+    "interventions": (list,), "decisions": (int,), "deadline_misses": (int,), "detail": (str,),
+    "wall_time_s": (int, float),
+}
+_OPTIONAL_TRIAL_FIELDS: dict[str, tuple[type, ...]] = {
+    "k": (int,), "ms_per_decision": (int, float), "video": (str,), "log": (str,),
+}
+
+
+def _check_trial(trial: Any, file: Path, index: int) -> None:
+    where = f"{file}: trials[{index}]"
+    if not isinstance(trial, dict):
+        raise ConfigError(f"{where} is a {type(trial).__name__}, not an object; rerun the evaluation")
+    for name, kinds in (*_TRIAL_FIELDS.items(), *_OPTIONAL_TRIAL_FIELDS.items()):
+        value = trial.get(name)
+        if value is None and name in _OPTIONAL_TRIAL_FIELDS:
+            continue
+        numeric = kinds != (str,) and kinds != (list,) and kinds != (bool,)
+        if not isinstance(value, kinds) or (numeric and isinstance(value, bool)) or (
+                isinstance(value, float) and not math.isfinite(value)):
+            raise ConfigError(f"{where}.{name} = {value!r} is not a valid {'/'.join(k.__name__ for k in kinds)}; "
+                              "the results file is corrupt, rerun the evaluation")
+    if not all(isinstance(e, dict) and isinstance(e.get("cause"), str) for e in trial["interventions"]):
+        raise ConfigError(f"{where}.interventions must be objects with a 'cause' string; rerun the evaluation")
+
+
+def check_results(results: Any, file: Path) -> None:
+    """Raise :class:`ConfigError` unless ``results`` has a task, an embodiment and well-formed trials."""
+    if not isinstance(results, dict):
+        raise ConfigError(f"{file} holds a JSON {type(results).__name__}, not an evaluation's results object; "
+                          "rerun `cortex eval`")
+    for key in ("task", "embodiment"):
+        if not isinstance(results.get(key), str):
+            raise ConfigError(f"{file} lacks a {key!r} string (found {results.get(key)!r}); rerun `cortex eval`")
+    if not isinstance(results.get("trials"), list):
+        raise ConfigError(f"{file} lacks its 'trials' list; rerun `cortex eval`")
+    for index, trial in enumerate(results["trials"]):
+        _check_trial(trial, file, index)
 
 
 def combine(paths: list[str | Path], out: str | Path | None = None) -> dict[str, Any]:
@@ -250,6 +301,8 @@ def results_twin(sources: dict[str, str | Path], train_seeds: list[int] | None =
     methods, codes, eval_seeds = {}, set(), set()
     for name, run in runs.items():
         trials = [TrialRecord.from_dict(t) for t in run["trials"]]
+        if not trials:
+            raise ConfigError(f"results twin: the {name} evaluation {sources[name]} holds no trials; rerun it")
         code = run.get("code") or {}
         codes.add(code.get("commit", "")[:7] + ("+uncommitted" if code.get("uncommitted") else "")
                   if isinstance(code, dict) else str(code))

@@ -16,6 +16,7 @@ Lines are flushed as they are written, so a crashed run leaves a readable log.
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import IO, Any
 
@@ -56,24 +57,73 @@ def _plain(value: Any) -> Any:
 
 
 def read_log(path: str | Path) -> list[dict[str, Any]]:
-    """Every record of a deploy log; a torn last line (a crash mid-write) is skipped."""
+    """Every record of a deploy log; a torn last line (a crash mid-write) is skipped.
+
+    Anything that is not a deploy log (binary bytes, a JSON list, a start
+    record without its tick period) is a :class:`ConfigError` naming the file
+    and line, never a traceback from deep inside :func:`summarize`.
+    """
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"deploy log {path} does not exist; pass the file `cortex deploy --log` wrote")
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except UnicodeDecodeError:
+        raise ConfigError(f"deploy log {path} is not a UTF-8 text file; pass the JSON-lines file "
+                          "`cortex deploy --log` wrote") from None
     records = []
-    lines = path.read_text().splitlines()
     for number, line in enumerate(lines, 1):
         if not line.strip():
             continue
         try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
+            record = json.loads(line)
+        except (json.JSONDecodeError, RecursionError):
             if number == len(lines):
                 break
             raise ConfigError(f"deploy log {path} line {number} is not JSON; the file is not a deploy log") from None
-    if not records or records[0].get("type") != "start":
-        raise ConfigError(f"{path} does not start with a deploy 'start' record; it is not a deploy log")
+        if not isinstance(record, dict):
+            raise ConfigError(f"deploy log {path} line {number} is a JSON {type(record).__name__}, not an object; "
+                              "the file is not a deploy log")
+        records.append(record)
+    check_records(records, str(path))
     return records
+
+
+_NUMBERS = {"start": ("tick_s",), "decision": ("latency_ms", "e2e_ms", "tick"), "event": ("tick",),
+            "end": ("ticks", "tick")}
+"""Fields per record type that :func:`summarize` computes with (each a number where present)."""
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _check_record(record: dict[str, Any], where: str, index: int) -> None:
+    kind = record.get("type")
+    for key in _NUMBERS.get(kind, ()) if isinstance(kind, str) else ():
+        if record.get(key) is not None and not _is_number(record[key]):
+            raise ConfigError(f"{where}: record {index} ({kind}) has {key} = {record[key]!r}, not a finite number; "
+                              "the log is corrupt, pass the file `cortex deploy --log` wrote")
+    timings = record.get("timings_ms")
+    if timings is not None and (not isinstance(timings, dict) or not _is_number(timings.get("inference", 0))):
+        raise ConfigError(f"{where}: record {index} has timings_ms = {timings!r}; expected an object of numbers")
+    for key in ("outcome", "why", "kind"):
+        if record.get(key) is not None and not isinstance(record[key], str):
+            raise ConfigError(f"{where}: record {index} has {key} = {record[key]!r}, not a string; the log is corrupt")
+
+
+def check_records(records: list[Any], where: str = "deploy log") -> None:
+    """Raise :class:`ConfigError` unless ``records`` is a deploy log: a start record with a tick period first."""
+    if not records or not isinstance(records[0], dict) or records[0].get("type") != "start":
+        raise ConfigError(f"{where} does not start with a deploy 'start' record; it is not a deploy log")
+    tick_s = records[0].get("tick_s")
+    if not _is_number(tick_s) or tick_s <= 0:
+        raise ConfigError(f"{where}: the start record has tick_s = {tick_s!r}; a deploy log records its tick "
+                          "period in seconds (e.g. 0.0333); pass the file `cortex deploy --log` wrote")
+    for index, record in enumerate(records):
+        if not isinstance(record, dict):
+            raise ConfigError(f"{where}: record {index} is a {type(record).__name__}, not an object")
+        _check_record(record, where, index)
 
 
 def _percentiles(values: list[float]) -> dict[str, float | None]:
@@ -88,6 +138,7 @@ def summarize(records: list[dict[str, Any]] | str | Path) -> dict[str, Any]:
     """Counts and latency statistics of a deploy log (records or a path)."""
     if not isinstance(records, list):
         records = read_log(records)
+    check_records(records)
     start = records[0]
     decisions = [r for r in records if r.get("type") == "decision"]
     events = [r for r in records if r.get("type") == "event"]

@@ -148,6 +148,11 @@ def _plan_timed(policy: Policy, packet: dict[str, Any]) -> tuple[PlanResult | No
         return None, f"{type(exc).__name__}: {exc}", time.perf_counter() - start
 
 
+def _compact(value: float) -> str:
+    """Millimetre precision for plausible values, ``%.3g`` beyond (1e308 is not printed as 309 digits)."""
+    return f"{value:.3f}" if abs(value) < 1e3 else f"{value:.3g}"
+
+
 def chunk_problem(chunk: Any, n_arms: int, max_translation: float) -> str | None:
     """Why ``chunk`` must not be executed (None when it may): shape, NaN/inf, degenerate rotation, translation."""
     arr = np.asarray(chunk)
@@ -162,7 +167,7 @@ def chunk_problem(chunk: Any, n_arms: int, max_translation: float) -> str | None
         return "chunk holds a degenerate 6D rotation"
     worst = float(np.abs(arms[..., 0:3]).max())
     if worst > max_translation:
-        return f"chunk asks for a {worst:.3g} m translation, beyond the mapper's limit of {max_translation:.3g} m"
+        return f"chunk asks for a {_compact(worst)} m translation, beyond the mapper's limit of {max_translation} m"
     return None
 
 
