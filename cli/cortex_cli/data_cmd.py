@@ -1,4 +1,9 @@
-"""``cortex data info|import|repair``: inspect, import and recover LeRobot v3.0 datasets."""
+"""``cortex data info|verify|import|repair``: inspect, check, import and recover LeRobot v3.0 datasets.
+
+``info`` and ``repair`` end with :func:`cortex_sdk.data.verify.verify_dataset` (``info --fast`` skips it), so
+neither reports a dataset as fine when a file of it does not decode; a problem is one ``error:`` line
+(exit 2), and ``verify`` lists every problem on stdout before it.
+"""
 
 from __future__ import annotations
 
@@ -17,7 +22,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     info.add_argument("dir", help="dataset root (holds meta/info.json)")
     info.add_argument("--map", help="JSON feature map for datasets whose keys are not standard")
     info.add_argument("--json", action="store_true", help="print JSON instead of text")
+    info.add_argument("--fast", action="store_true",
+                      help="skip decoding every data file and video (the metadata is still checked)")
     info.set_defaults(handler=_info)
+
+    ver = verbs.add_parser("verify", help="check that every parquet and video opens, decodes and holds the frames "
+                                          "info.json claims (exit 2 and a list of problems if not)")
+    ver.add_argument("dir", help="dataset root")
+    ver.add_argument("--json", action="store_true", help="print the verification as JSON")
+    ver.set_defaults(handler=_verify)
 
     imp = verbs.add_parser("import", help="copy a foreign LeRobot v3.0 dataset into a Cortex dataset")
     imp.add_argument("dir", help="source dataset root")
@@ -37,6 +50,10 @@ def _info(args: argparse.Namespace) -> int:
     from cortex_sdk.data import open_dataset
 
     summary = open_dataset(args.dir, args.map).summary()
+    if not args.fast:
+        from cortex_sdk.data.verify import verify_dataset
+
+        verify_dataset(args.dir).raise_if_problems()
     if args.json:
         print_json(summary)
         return 0
@@ -73,12 +90,40 @@ def _import(args: argparse.Namespace) -> int:
     return 0
 
 
-def _repair(args: argparse.Namespace) -> int:
-    from cortex_sdk.data import repair
+def _verify(args: argparse.Namespace) -> int:
+    from cortex_sdk.data.verify import verify_dataset
 
-    info = repair(args.dir)
+    result = verify_dataset(args.dir)
     if args.json:
-        print_json(info)
+        print_json(result.to_dict())
     else:
-        print(f"{args.dir}: {info['total_episodes']} episodes, {info['total_frames']} frames (finalized)")
+        _print_verification(result)
+    result.raise_if_problems()
+    return 0
+
+
+def _print_verification(result) -> None:
+    print(f"{result.root}: {len(result.checked)} files read, {result.frames_decoded} frames decoded, "
+          f"{len(result.problems)} problem(s)")
+    for problem in result.problems:
+        print(f"  problem  {problem}")
+
+
+def _repair(args: argparse.Namespace) -> int:
+    from cortex_sdk.data.writer import repair_dataset
+
+    report = repair_dataset(args.dir)
+    info = report.info
+    if args.json:
+        print_json(report.to_dict())
+    else:
+        if report.dropped_partial:
+            print(f"dropped   {report.dropped_partial} unfinished episode(s) of writers that stopped")
+        for line in report.rebuilt:
+            print(f"rebuilt   {line}")
+        for problem in report.verification.problems:
+            print(f"problem   {problem}")
+        state = "finalized" if report.verification.ok else "NOT repaired"
+        print(f"{args.dir}: {info['total_episodes']} episodes, {info['total_frames']} frames ({state})")
+    report.verification.raise_if_problems("repair could not fix")
     return 0

@@ -37,6 +37,7 @@ finalizing idempotent).
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 import os
 import tempfile
@@ -92,6 +93,8 @@ SUBTASK_KEY = "subtask_index"
 FAILURE_KEY = "failure"
 FORCE_NAMES = ["fx", "fy", "fz", "tx", "ty", "tz"]
 
+DIGESTS_PATH = ".cortex/digests.json"
+"""sha256 and size of every data and video file Cortex published (``cortex data verify`` compares them)."""
 STAGING_DIR = ".cortex/staging"
 """Where recordings wait, one committed folder per finished episode, until finalize."""
 LATENT_DIR = ".cortex/latents"
@@ -255,6 +258,17 @@ def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
         ) from None
 
 
+def task_list(table: pa.Table, task_col: str, path: Path) -> list[str]:
+    """Tasks of a ``meta/tasks.parquet`` table in task_index order (indices must be 0..N-1, tasks strings)."""
+    indices = table.column("task_index").to_pylist()
+    tasks = table.column(task_col).to_pylist()
+    if not all(_is_int(i) for i in indices) or sorted(indices) != list(range(len(indices))):
+        raise CorruptDatasetError(f"{path}: task_index values {indices[:10]} are not 0..N-1; rewrite it")
+    if not all(isinstance(t, str) for t in tasks):
+        raise CorruptDatasetError(f"{path}: a task is not a string; rewrite it")
+    return [t for _, t in sorted(zip(indices, tasks))]
+
+
 def load_info(root: Path) -> dict[str, Any]:
     """``meta/info.json`` of a v3.0 dataset, with the version and required keys checked.
 
@@ -297,17 +311,101 @@ def load_info(root: Path) -> dict[str, Any]:
         raise CorruptDatasetError(
             f"{info_path} lacks required key(s) {missing} (found {sorted(info)}); rewrite it as LeRobot v3.0 does"
         )
+    _check_info_values(info, info_path)
     features = info["features"]
     if not isinstance(features, dict) or not features:
         raise CorruptDatasetError(f"{info_path}: 'features' must be a non-empty object; rewrite the file")
+    for key, ft in features.items():
+        _check_feature_entry(key, ft, info_path)
     absent = [k for k in ("episode_index", "index", "frame_index") if k not in features]
     if absent:
         raise CorruptDatasetError(
             f"{info_path}: features lack {absent} (found {sorted(features)}); every v3.0 frame carries them"
         )
-    if video_keys(features) and not info.get("video_path"):
-        raise CorruptDatasetError(f"{info_path} declares video features but no video_path template; add it")
+    if video_keys(features):
+        _check_template(info, "video_path", info_path, video_key="observation.images.x")
     return info
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _check_info_values(info: dict[str, Any], info_path: Path) -> None:
+    """The scalar fields of ``info.json`` have the types LeRobot writes (``"fps": "thirty"`` is refused here)."""
+    fps = info["fps"]
+    if isinstance(fps, float) and fps.is_integer():
+        info["fps"] = fps = int(fps)
+    if not _is_int(fps) or fps < 1:
+        raise CorruptDatasetError(f"{info_path}: fps = {fps!r} must be a positive integer (frames per second, "
+                                  "e.g. 30); fix info.json (`cortex data repair` rewrites it for a Cortex recording)")
+    for key, low in (("total_episodes", 0), ("total_frames", 0), ("chunks_size", 1)):
+        if not _is_int(info[key]) or info[key] < low:
+            raise CorruptDatasetError(f"{info_path}: {key} = {info[key]!r} must be an integer >= {low}; "
+                                      "fix info.json (or run `cortex data repair` on a Cortex recording)")
+    _check_template(info, "data_path", info_path)
+
+
+def _check_template(info: dict[str, Any], key: str, info_path: Path, **extra: str) -> None:
+    template = info.get(key)
+    try:
+        ok = isinstance(template, str) and bool(template.format(chunk_index=0, file_index=0, **extra))
+    except (KeyError, IndexError, ValueError, AttributeError):
+        ok = False
+    if not ok:
+        default = DATA_PATH if key == "data_path" else VIDEO_PATH
+        raise CorruptDatasetError(f"{info_path}: {key} = {template!r} is not a path template; LeRobot v3.0 writes "
+                                  f"{default!r}")
+
+
+def _check_feature_entry(key: Any, ft: Any, info_path: Path) -> None:
+    """A feature is an object with a string dtype and a shape of positive integers (3 for cameras).
+
+    Dtypes this SDK does not compute with (``float16``, ``audio``) are allowed: the reader skips them."""
+    shape = ft.get("shape") if isinstance(ft, dict) else None
+    good_shape = isinstance(shape, (list, tuple)) and len(shape) > 0 and all(_is_int(d) and d > 0 for d in shape)
+    if not isinstance(ft, dict) or not isinstance(ft.get("dtype"), str) or not good_shape:
+        raise CorruptDatasetError(f"{info_path}: feature {key!r} = {ft!r} must be an object with a 'dtype' string and "
+                                  "a 'shape' list of positive integers; fix info.json")
+    if ft["dtype"] in VISUAL_DTYPES and len(shape) != 3:
+        raise CorruptDatasetError(f"{info_path}: camera feature {key!r} has shape {list(shape)}; cameras are "
+                                  "[height, width, channels]")
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def load_digests(root: Path) -> dict[str, dict[str, Any]]:
+    """``relative path -> {"bytes", "sha256"}`` of the files Cortex published ({} when none are recorded).
+
+    An unreadable manifest counts as no manifest: the files are then checked
+    by decoding alone, and the next finalize records fresh entries.
+    """
+    path = Path(root) / DIGESTS_PATH
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(data, dict):
+        return {}
+    return {k: v for k, v in data.items() if isinstance(v, dict) and isinstance(v.get("sha256"), str)
+            and _is_int(v.get("bytes"))}
+
+
+def record_digests(root: Path, relative_paths: list[str], keep: set[str] | None = None) -> None:
+    """Add the digests of ``relative_paths`` (files just written) to the manifest; drop entries not in ``keep``."""
+    root = Path(root)
+    digests = load_digests(root)
+    if keep is not None:
+        digests = {k: v for k, v in digests.items() if k in keep}
+    for rel in relative_paths:
+        digests[rel] = {"bytes": (root / rel).stat().st_size, "sha256": file_sha256(root / rel)}
+    atomic_write_json(root / DIGESTS_PATH, dict(sorted(digests.items())))
 
 
 def jsonable(value: Any) -> Any:

@@ -179,16 +179,14 @@ class DatasetReader:
                 )
             if self.info["total_episodes"] == 0:
                 return []
-            raise CorruptDatasetError(f"{path} is missing; every v3.0 dataset has it, restore the file")
+            raise CorruptDatasetError(f"{path} is missing; every v3.0 dataset has it, restore the file "
+                                      f"(`cortex data repair {self.root}` rebuilds it for a Cortex recording)")
         table = fmt.read_parquet(path)
         names = table.column_names
         task_col = "task" if "task" in names else "__index_level_0__" if "__index_level_0__" in names else None
         if "task_index" not in names or task_col is None:
             raise CorruptDatasetError(f"{path} has columns {names}; expected 'task_index' and 'task' (the index)")
-        pairs = sorted(zip(table.column("task_index").to_pylist(), table.column(task_col).to_pylist()))
-        if [i for i, _ in pairs] != list(range(len(pairs))):
-            raise CorruptDatasetError(f"{path}: task_index values {[i for i, _ in pairs]} are not 0..N-1; rewrite it")
-        return [t for _, t in pairs]
+        return fmt.task_list(table, task_col, path)
 
     def _load_episodes(self) -> tuple[list[dict[str, Any]], list[dict[str, dict[str, np.ndarray]]]]:
         paths = sorted((self.root / fmt.EPISODES_DIR).glob("chunk-*/file-*.parquet"))

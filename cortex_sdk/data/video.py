@@ -176,8 +176,9 @@ def decode_frames(path: Path, timestamps: Sequence[float], fps: float) -> np.nda
                     got[n] = frame.to_ndarray(format="rgb24")
                 if n >= last:
                     break
-    except av.error.FFmpegError as exc:
-        raise CorruptDatasetError(f"video {path} cannot be decoded ({exc}); restore or re-encode it") from None
+    except (av.error.FFmpegError, IndexError) as exc:  # IndexError: the file has no video stream
+        raise CorruptDatasetError(f"video {path} cannot be decoded ({exc or 'no video stream'}); restore or "
+                                  "re-encode it") from None
     missing = sorted(need - set(got))
     if missing:
         raise CorruptDatasetError(
@@ -185,3 +186,26 @@ def decode_frames(path: Path, timestamps: Sequence[float], fps: float) -> np.nda
             "than meta/episodes says or its timestamps disagree; re-encode the video or repair the metadata"
         )
     return np.stack([got[n] for n in wanted.tolist()])
+
+
+def frame_numbers(path: Path, fps: float) -> tuple[list[int], tuple[int, int]]:
+    """Decode every frame of ``path``: the frame numbers ``round(t * fps)`` in file order and the ``(H, W)`` size.
+
+    What :func:`cortex_sdk.data.verify.verify_dataset` checks a video with:
+    the file opens, every packet decodes and the frames sit where
+    ``meta/episodes`` says. Pixels are not converted (that is what costs).
+    """
+    numbers: list[int] = []
+    size = (0, 0)
+    try:
+        with av.open(str(path)) as c:
+            stream = c.streams.video[0]
+            tb = float(stream.time_base)
+            for frame in c.decode(stream):
+                t = frame.pts * tb if frame.pts is not None else float(frame.time)
+                numbers.append(int(round(t * fps)))
+                size = (int(frame.height), int(frame.width))
+    except (av.error.FFmpegError, IndexError, ValueError) as exc:
+        raise CorruptDatasetError(f"video {path} cannot be decoded ({exc or 'no video stream'}); restore or "
+                                  "re-encode it") from None
+    return numbers, size

@@ -229,7 +229,7 @@ class DatasetWriter:
                 stored = DatasetSpec.from_dict(fmt.read_json(spec_path, "recording spec"))
                 if spec is not None and spec.features() != stored.features():
                     raise DatasetError(
-                        f"{self.root} already holds a dataset whose {feature_difference(stored.features(), spec.features())}; "
+                        f"{self.root} already holds a dataset whose spec differs: {feature_difference(stored.features(), spec.features())}; "
                         "episodes of one dataset share their features. Record into a new directory (--out), or "
                         "append with the stored spec (DatasetWriter(root) with spec=None)"
                     )
@@ -440,7 +440,13 @@ def _read_episode_rows(root: Path) -> list[dict[str, Any]]:
     paths = sorted((root / fmt.EPISODES_DIR).glob("chunk-*/file-*.parquet"))
     rows: list[dict[str, Any]] = []
     for p in paths:
-        rows.extend(fmt.read_parquet(p).to_pylist())
+        table = fmt.read_parquet(p)
+        missing = [c for c in ("episode_index", "cortex/uid", "dataset_to_index") if c not in table.column_names]
+        if missing:
+            raise CorruptDatasetError(f"{p} lacks episode column(s) {missing}; restore the file (nothing was changed)")
+        rows.extend(table.to_pylist())
+    if not all(isinstance(r["episode_index"], int) for r in rows):
+        raise CorruptDatasetError(f"{root / fmt.EPISODES_DIR}: an episode_index is not an integer; restore meta/episodes")
     rows.sort(key=lambda r: r["episode_index"])
     return rows
 
@@ -502,7 +508,11 @@ def _pack(sizes: Sequence[int], cap_bytes: int) -> list[list[int]]:
 
 def finalize(root: str | Path) -> dict[str, Any]:
     """Publish committed staged episodes of ``root`` and rebuild its metadata (idempotent)."""
-    root = Path(root)
+    return _finalize(Path(root), [])
+
+
+def _finalize(root: Path, notes: list[str]) -> dict[str, Any]:
+    """:func:`finalize`, appending to ``notes`` what it had to rebuild (an unreadable info.json or tasks.parquet)."""
     spec_path = root / SPEC_PATH
     if not spec_path.exists():
         raise DatasetError(f"{root} was not recorded by Cortex (no {SPEC_PATH}); nothing to finalize")
@@ -510,65 +520,180 @@ def finalize(root: str | Path) -> dict[str, Any]:
         spec = DatasetSpec.from_dict(fmt.read_json(spec_path, "recording spec"))
         info = fmt.make_info(spec.fps, spec.features(), spec.robot_type, spec.chunks_size,
                              spec.data_files_size_in_mb, spec.video_files_size_in_mb)
-        old_info_path = root / fmt.INFO_PATH
-        if old_info_path.exists():  # keep the probed video info of earlier runs
-            old = fmt.read_json(old_info_path, "dataset info")
-            for key, ft in old.get("features", {}).items():
-                if key in info["features"] and "info" in ft and ft.get("dtype") == "video":
-                    info["features"][key]["info"] = ft["info"]
+        old_info = _old_info(root, notes)
+        for key, ft in old_info.get("features", {}).items():  # keep the probed video info of earlier runs
+            if key in info["features"] and isinstance(ft, dict) and "info" in ft and ft.get("dtype") == "video":
+                info["features"][key]["info"] = ft["info"]
         features = info["features"]
         rows = _read_episode_rows(root)
+        _check_rows(root, rows, old_info)
+        tasks, rebuilt_tasks = _tasks(root, rows)
+        if rebuilt_tasks:
+            notes.append(f"{fmt.TASKS_PATH} ({len(tasks)} tasks) from meta/episodes")
         known = {r["cortex/uid"] for r in rows}
         staged = _committed(root)
         fresh = [(folder, rec) for folder, rec in staged if rec["uid"] not in known]
         if fresh:
-            rows.extend(_publish(root, info, spec, rows, fresh))
+            rows.extend(_publish(root, info, spec, rows, fresh, tasks))
+        elif rebuilt_tasks:
+            fmt.atomic_write_parquet(root / fmt.TASKS_PATH, fmt.tasks_table(tasks))
         for key in fmt.video_keys(features):
             if "info" not in features[key] and rows:
                 features[key]["info"] = vid.probe_video(root / info["video_path"].format(
                     video_key=key, chunk_index=rows[0][f"videos/{key}/chunk_index"],
                     file_index=rows[0][f"videos/{key}/file_index"]))
-        _write_meta(root, info, rows)
+        _write_meta(root, info, rows, tasks)
+        corrected = [k for k in _INFO_FROM_SPEC if old_info and old_info.get(k) != info.get(k)]
+        if corrected:
+            notes.append(f"{fmt.INFO_PATH}: {', '.join(corrected)} rewritten from {SPEC_PATH} (they disagreed)")
         # Everything is published: staged copies and unreferenced files of crashed runs can go.
         for folder, _ in staged:
             shutil.rmtree(folder, ignore_errors=True)
         for writer_dir in (root / fmt.STAGING_DIR).glob("*"):
             if writer_dir.is_dir() and not any(writer_dir.iterdir()):
                 writer_dir.rmdir()
-        referenced = _referenced_files(info, rows)
-        for pattern in ("data/chunk-*/file-*.parquet", "videos/*/chunk-*/file-*.mp4"):
-            for path in root.glob(pattern):
-                if str(path.relative_to(root)) not in referenced:
-                    path.unlink()
-        for path in [*root.glob("data/chunk-*/.*.tmp"), *root.glob("videos/*/chunk-*/.*.tmp")]:
-            path.unlink()
+        _remove_cut_publications(root, info, rows, spec.chunks_size)
         return info
 
 
+_INFO_FROM_SPEC = ("codebase_version", "fps", "features", "chunks_size", "data_path", "video_path")
+"""info.json fields finalize derives from the recording spec alone (a damaged value is corrected, and said)."""
+
+
+def _old_info(root: Path, notes: list[str]) -> dict[str, Any]:
+    """The info.json being replaced, or {} when it is missing or unreadable (finalize rebuilds it from the spec)."""
+    path = root / fmt.INFO_PATH
+    if not path.exists():
+        return {}
+    try:
+        old = fmt.read_json(path, "dataset info")
+    except DatasetError:
+        old = None
+    if not isinstance(old, dict) or not isinstance(old.get("features", {}), dict):
+        notes.append(f"{fmt.INFO_PATH} (it was unreadable) from {SPEC_PATH} and meta/episodes")
+        return {}
+    return old
+
+
+def _check_rows(root: Path, rows: list[dict[str, Any]], old_info: dict[str, Any]) -> None:
+    """Refuse to rebuild metadata over a meta/episodes that lost episodes: that would drop their files."""
+    indices = [r.get("episode_index") for r in rows]
+    if indices != list(range(len(rows))):
+        raise CorruptDatasetError(
+            f"{root / fmt.EPISODES_DIR} lists episode_index values {indices[:10]}{'...' if len(indices) > 10 else ''}, "
+            "not 0..N-1: a meta/episodes file is missing or damaged; restore it (nothing was changed)")
+    before = old_info.get("total_episodes")
+    if isinstance(before, int) and not isinstance(before, bool) and before > len(rows):
+        raise CorruptDatasetError(
+            f"{root / fmt.INFO_PATH} counts {before} episodes but meta/episodes lists {len(rows)}: a meta/episodes "
+            "file is missing or damaged; restore it (nothing was changed)")
+
+
+def _tasks(root: Path, rows: list[dict[str, Any]]) -> tuple[list[str], bool]:
+    """The task list of ``meta/tasks.parquet`` and False; or, when it is missing, unreadable or lacks a task
+    the episodes name, the list rebuilt from meta/episodes and True.
+
+    Finalize numbers tasks in the order episodes first name them, so the
+    episodes' own ``tasks`` lists, in episode order, give the same indices.
+    """
+    named = list(dict.fromkeys(t for r in rows for t in (r.get("tasks") or [])))
+    try:
+        tasks = _read_tasks(root)
+    except DatasetError:
+        tasks = None
+    if tasks is not None and all(t in tasks for t in named) and (tasks or not rows):
+        return tasks, False
+    return named, True
+
+
+def _remove_cut_publications(root: Path, info: dict[str, Any], rows: list[dict[str, Any]], chunks: int) -> None:
+    """Delete data/video files a crashed finalize wrote beyond the last published one, and temp files.
+
+    An unreferenced file *before* the last referenced one is not a leftover but
+    a sign of lost metadata: it is kept (``cortex data verify`` reports it).
+    """
+    referenced = _referenced_files(info, rows)
+    kinds = [("data", "data/chunk-*/file-*.parquet")]
+    kinds += [(f"videos/{k}", f"videos/{k}/chunk-*/file-*.mp4") for k in fmt.video_keys(info["features"])]
+    for prefix, pattern in kinds:
+        first_free = _next_ordinal(rows, prefix, chunks)
+        for path in root.glob(pattern):
+            if str(path.relative_to(root)) not in referenced and _ordinal_of(path, chunks) >= first_free:
+                path.unlink()
+    for path in [*root.glob("data/chunk-*/.*.tmp"), *root.glob("videos/*/chunk-*/.*.tmp")]:
+        path.unlink()
+
+
+def _ordinal_of(path: Path, chunks: int) -> int:
+    """The file ordinal of ``.../chunk-CCC/file-FFF.ext`` (-1 for a name that is not of that form)."""
+    try:
+        return fmt.file_ordinal(int(path.parent.name.split("-")[1]), int(path.stem.split("-")[1]), chunks)
+    except (IndexError, ValueError):
+        return -1
+
+
 def repair(root: str | Path) -> dict[str, Any]:
-    """Recover a dataset after a crash: drop episodes whose writer died mid-episode, then finalize.
+    """Recover a dataset after a crash, then verify it; returns ``meta/info.json``.
+
+    Raises :class:`~cortex_sdk.errors.CorruptDatasetError` naming what could
+    not be repaired (a truncated data file, a missing video...): repair never
+    reports success over a dataset that does not read back. See
+    :func:`repair_dataset` for the full report.
+    """
+    report = repair_dataset(root)
+    report.verification.raise_if_problems("repair could not fix")
+    return report.info
+
+
+@dataclasses.dataclass
+class RepairReport:
+    """What :func:`repair_dataset` did: the new info.json, what it rebuilt, and the verification after it."""
+
+    info: dict[str, Any]
+    dropped_partial: int
+    """Episodes in progress of dead writers that were removed."""
+    rebuilt: list[str]
+    verification: Any
+    """:class:`~cortex_sdk.data.verify.Verification` of the repaired dataset."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"info": self.info, "dropped_partial_episodes": self.dropped_partial, "rebuilt": list(self.rebuilt),
+                "verification": self.verification.to_dict()}
+
+
+def repair_dataset(root: str | Path) -> RepairReport:
+    """Drop episodes whose writer died mid-episode, finalize (rebuilding unreadable info.json or
+    tasks.parquet from the spec and meta/episodes), then verify every file.
 
     Only ``.partial`` folders of writers that no longer run are removed, so
     calling this while other workers record is safe. (A writer id not made by
     the default ``host-pid-random`` scheme cannot be checked and counts as
-    stopped.)
+    stopped.) Files that cannot be rebuilt (data, videos, meta/episodes) are
+    never deleted or rewritten: they are reported in the verification.
     """
+    from cortex_sdk.data.verify import verify_dataset
+
     root = Path(root)
     staging = root / fmt.STAGING_DIR
+    dropped = 0
     if staging.is_dir():
         for writer_dir in staging.iterdir():
             if writer_dir.is_dir() and not _pid_alive(writer_dir.name):
                 for partial in writer_dir.glob("ep-*.partial"):
                     shutil.rmtree(partial, ignore_errors=True)
-    return finalize(root)
+                    dropped += 1
+    notes: list[str] = []
+    info = _finalize(root, notes)
+    return RepairReport(info, dropped, notes, verify_dataset(root))
 
 
 def _publish(root: Path, info: dict, spec: DatasetSpec, rows: list[dict[str, Any]],
-             fresh: list[tuple[Path, dict[str, Any]]]) -> list[dict[str, Any]]:
-    """Write data and video files for ``fresh`` episodes; return their meta/episodes rows."""
+             fresh: list[tuple[Path, dict[str, Any]]], tasks: list[str]) -> list[dict[str, Any]]:
+    """Write data and video files for ``fresh`` episodes (``tasks`` grows with their new tasks); return their
+    meta/episodes rows. The files' digests are recorded before meta/episodes, the point of no return."""
     features = info["features"]
     chunks = spec.chunks_size
-    tasks = _read_tasks(root)
+    written: list[str] = []
     task_index = {t: i for i, t in enumerate(tasks)}
     for _, rec in fresh:
         for t in rec["tasks"]:
@@ -616,6 +741,7 @@ def _publish(root: Path, info: dict, spec: DatasetSpec, rows: list[dict[str, Any
         path = root / info["data_path"].format(chunk_index=c, file_index=f)
         fmt.atomic_write_parquet(path, pa.concat_tables([tables[j] for j in group]),
                                  row_group_sizes=[tables[j].num_rows for j in group])
+        written.append(str(path.relative_to(root)))
         for j in group:
             new_rows[j]["data/chunk_index"], new_rows[j]["data/file_index"] = c, f
         ordinal += 1
@@ -636,6 +762,7 @@ def _publish(root: Path, info: dict, spec: DatasetSpec, rows: list[dict[str, Any
                 tmp = path.with_name(f".{path.name}.tmp")
                 vid.concat_videos([parts[j] for j in group], [fresh[j][1]["length"] for j in group], tmp, spec.fps)
                 os.replace(tmp, path)
+            written.append(str(path.relative_to(root)))
             offset = 0.0
             for j in group:
                 length = fresh[j][1]["length"] / spec.fps
@@ -668,6 +795,7 @@ def _publish(root: Path, info: dict, spec: DatasetSpec, rows: list[dict[str, Any
             "cortex/seed": rec.get("seed"),
         })
 
+    fmt.record_digests(root, written, keep=_referenced_files(info, rows))
     fmt.atomic_write_parquet(root / fmt.TASKS_PATH, fmt.tasks_table(tasks))
     ep_ordinal = _next_ordinal(rows, "meta/episodes", chunks)
     c, f = fmt.chunk_file(ep_ordinal, chunks)
@@ -709,13 +837,13 @@ def _read_tasks(root: Path) -> list[str]:
     if not path.exists():
         return []
     table = fmt.read_parquet(path)
-    pairs = sorted(zip(table.column("task_index").to_pylist(), table.column("task").to_pylist()))
-    return [t for _, t in pairs]
+    if "task_index" not in table.column_names or "task" not in table.column_names:
+        raise CorruptDatasetError(f"{path} has columns {table.column_names}; expected 'task_index' and 'task'")
+    return fmt.task_list(table, "task", path)
 
 
-def _write_meta(root: Path, info: dict, rows: list[dict[str, Any]]) -> None:
+def _write_meta(root: Path, info: dict, rows: list[dict[str, Any]], tasks: list[str]) -> None:
     """Recompute ``stats.json`` and ``info.json`` from the episode rows (the source of truth)."""
-    tasks = _read_tasks(root)
     info["total_episodes"] = len(rows)
     info["total_frames"] = rows[-1]["dataset_to_index"] if rows else 0
     info["total_tasks"] = len(tasks)
