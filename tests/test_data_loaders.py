@@ -135,6 +135,29 @@ def test_latent_cache_encodes_once_and_feeds_the_loader(dataset):
         LatentCache.build(reader, lambda obs: obs["state"], config=cfg)
 
 
+@pytest.mark.parametrize("damage", ["truncate", "flip", "garbage"])
+def test_a_damaged_latent_cache_is_rebuilt_and_said(dataset, damage, capsys):
+    reader, _ = dataset
+    enc = TinyEncoder()
+    cfg = LoaderConfig(wm_horizon=2, wm_stride=5)
+    cache = LatentCache.build(reader, enc, config=cfg)
+    data = bytearray(cache.path.read_bytes())
+    if damage == "truncate":
+        data = data[: len(data) // 2]
+    elif damage == "flip":
+        data[-16] ^= 0x40  # inside the tensor: safetensors' header checks cannot see it, the sha256 does
+    else:
+        data = bytearray(b"not a safetensors file")
+    cache.path.write_bytes(bytes(data))
+    calls = enc.calls
+    rebuilt = LatentCache.build(reader, enc, config=cfg)
+    assert enc.calls == calls + reader.num_frames  # encoded again, not trusted
+    torch.testing.assert_close(rebuilt.latents, cache.latents)
+    assert f"latent cache {cache.path}" in capsys.readouterr().err
+    assert LatentCache.build(reader, enc, config=cfg).latents.shape == cache.latents.shape
+    assert enc.calls == calls + reader.num_frames  # the rebuilt file is good
+
+
 def test_batches_convert_to_observation_batch(dataset):
     from cortex_sdk.models.encoder import ObservationBatch
 

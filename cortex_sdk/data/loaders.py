@@ -26,13 +26,14 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
 from cortex_sdk.config import Config, require
 from cortex_sdk.data import format as fmt
@@ -142,9 +143,8 @@ class LatentCache:
         }).encode()).hexdigest()[:16]
         path = reader.root / fmt.LATENT_DIR / f"{encoder_id}-{fingerprint}.safetensors"
         if path.exists():
-            stored = load_file(str(path))
-            latents = stored["latents"]
-            if latents.shape[0] == reader.num_frames:
+            latents = cls._load(path, reader.num_frames)
+            if latents is not None:
                 return cls(latents, path, encoder_id)
         was_training = getattr(encoder, "training", False)
         if isinstance(encoder, torch.nn.Module):
@@ -163,9 +163,50 @@ class LatentCache:
         latents = torch.cat(chunks).contiguous()
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp")
-        save_file({"latents": latents}, str(tmp), metadata={"encoder_id": encoder_id, "fingerprint": fingerprint})
+        save_file({"latents": latents}, str(tmp), metadata={"encoder_id": encoder_id, "fingerprint": fingerprint,
+                                                            "sha256": _tensor_sha256(latents)})
         tmp.replace(path)
         return cls(latents, path, encoder_id)
+
+    @staticmethod
+    def _load(path: Path, frames: int) -> torch.Tensor | None:
+        """The stored latents, or None (with a note on stderr) when the file is damaged and must be rebuilt.
+
+        A cache is derived data: a truncated or altered file (a killed job, a full
+        disk) is recomputed rather than trusted or fatal. Damage is detected by
+        safetensors' own header checks, the row count, finiteness and the
+        sha256 of the tensor stored beside it (files written before that was
+        recorded are checked without it).
+        """
+        from safetensors import safe_open
+
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                recorded = (f.metadata() or {}).get("sha256")
+                latents = f.get_tensor("latents").clone()  # not a view of the mapped file, which may change
+        except Exception as exc:  # noqa: BLE001 - safetensors raises its own error types for damaged files
+            problem = f"unreadable ({type(exc).__name__})"
+        else:
+            problem = _latent_problem(latents, frames, recorded)
+            if problem is None:
+                return latents
+        print(f"note: latent cache {path} is {problem}; rebuilding it", file=sys.stderr, flush=True)
+        path.unlink(missing_ok=True)
+        return None
+
+
+def _tensor_sha256(t: torch.Tensor) -> str:
+    return hashlib.sha256(t.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()).hexdigest()
+
+
+def _latent_problem(latents: torch.Tensor, frames: int, recorded: str | None) -> str | None:
+    if latents.ndim < 2 or latents.shape[0] != frames:
+        return f"of shape {tuple(latents.shape)}, not one row per frame of the dataset ({frames})"
+    if not latents.is_floating_point() or not bool(torch.isfinite(latents).all()):
+        return "holding non-finite values"
+    if recorded is not None and _tensor_sha256(latents) != recorded:
+        return "altered (its sha256 differs from the one recorded when it was written)"
+    return None
 
 
 class _Observations:
