@@ -90,15 +90,10 @@ def test_non_finite_time_limits_are_refused_by_the_sdk_too():
 
 
 def test_eval_rejects_k_before_creating_out(tmp_path):
-    from cortex_sdk.training.checkpoint import FORMAT
+    from test_checkpoint_load import DEMO
 
-    ckpt = tmp_path / "ckpt"
-    ckpt.mkdir()
-    (ckpt / "record.json").write_text(json.dumps({
-        "format": FORMAT, "kind": "finetune", "model": {"reactive": False}, "dataset": {"episodes": 2},
-        "state": {"step": 0}, "files": {}}))
     out = tmp_path / "eval-out"
-    run_cli("eval", "--task", "pick_place", "--embodiment", "single_ur", "--checkpoint", str(ckpt),
+    run_cli("eval", "--task", "pick_place", "--embodiment", "single_ur", "--checkpoint", str(DEMO),
             "--k", "300", "--trials", "1", "--out", str(out)).assert_clean("planner.k")
     assert not out.exists()
 

@@ -12,7 +12,7 @@ from cortex_sdk import registry
 from cortex_sdk.errors import ConfigError
 
 from cortex_cli import args as types
-from cortex_cli.output import print_json, print_table
+from cortex_cli.output import print_json, print_table, weights_words
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,6 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--checkpoint", type=Path, help="finetune checkpoint directory (cortex finetune / cortex train)")
     parser.add_argument("--preset", default="tiny",
                         help="without --checkpoint or --remote: a freshly initialised model of this preset (random motions)")
+    parser.add_argument("--weights", choices=("ema", "model"), default="ema",
+                        help="with --checkpoint: the EMA weights (default) or the raw weights of the last step")
     parser.add_argument("--remote", metavar="URL", help="plan on a `cortex serve` server, e.g. ws://127.0.0.1:8765")
     parser.add_argument("--k", type=types.positive_int, default=None, help="candidate futures per decision (default: the task's k)")
     parser.add_argument("--wm-steps", type=types.positive_int, default=None, help="Euler steps of world-model sampling")
@@ -81,8 +83,11 @@ def _policy(args: argparse.Namespace, embodiment: Any, task: Any) -> Any:
 
     torch.set_num_threads(max(1, args.threads))
     if args.checkpoint is not None:
-        return LocalPolicy.from_checkpoint(args.checkpoint, task, seed=args.seed, k=args.k, wm_steps=args.wm_steps,
-                                           action_temperature=args.temperature)
+        policy = LocalPolicy.from_checkpoint(args.checkpoint, task, seed=args.seed, k=args.k, wm_steps=args.wm_steps,
+                                             action_temperature=args.temperature, weights=args.weights)
+        print(f"note: planning with the {weights_words(args.weights)} of {args.checkpoint} "
+              f"(step {policy.description['step']})", file=sys.stderr)
+        return policy
     print(f"note: no --checkpoint: planning with a freshly initialised {args.preset!r} model, so the motions are "
           "random small steps (train one with `cortex train`)", file=sys.stderr)
     return LocalPolicy.untrained(args.preset, camera_names(embodiment), embodiment.name, len(embodiment.arms),

@@ -14,7 +14,7 @@ from pathlib import Path
 from cortex_sdk.errors import ConfigError
 
 from cortex_cli import args as types
-from cortex_cli.output import print_json
+from cortex_cli.output import print_json, weights_words
 
 
 def _ks(text: str) -> tuple[int, ...]:
@@ -70,6 +70,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="how a new chunk takes over from the running one (default crossfade)")
     parser.add_argument("--temperature", type=types.nonneg_float, default=1.0,
                         help="scale of the action head's starting noise (0: deterministic chunks; default 1)")
+    parser.add_argument("--weights", choices=("ema", "model"), default="ema",
+                        help="checkpoint weights that act: ema (default) or model (the raw weights of the last step)")
     parser.add_argument("--out", type=Path, help="output directory")
     parser.add_argument("--quiet", action="store_true", help="no per-trial progress lines")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
@@ -120,8 +122,11 @@ def _handle(args: argparse.Namespace) -> int:
             trials=args.trials, ks=args.k, workers=args.workers,
             seed_start=DEFAULT_SEED_START if args.seed_start is None else args.seed_start,
             time_limit_s=args.time_limit, camera_size=args.camera_size, videos=not args.no_videos,
-            failure=args.failure, threads=args.threads, blend=args.blend, action_temperature=args.temperature)
+            failure=args.failure, threads=args.threads, blend=args.blend, action_temperature=args.temperature,
+            weights=args.weights)
         results = run_evaluation(config, progress=not args.quiet)
+        if config.checkpoint is not None:
+            print(f"note: evaluated the {weights_words(args.weights)} of {config.checkpoint}", file=sys.stderr)
     if args.json:
         print_json(results)
     else:

@@ -20,3 +20,8 @@ def print_table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
         print("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip())
         if i == 0:
             print("  ".join("-" * w for w in widths))
+
+
+def weights_words(weights: str) -> str:
+    """How the CLI says which weights of a checkpoint act (``--weights ema|model``)."""
+    return "EMA weights (ema.safetensors)" if weights == "ema" else "raw weights (model.safetensors, not the EMA)"

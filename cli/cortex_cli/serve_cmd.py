@@ -19,6 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--port", type=types.port, default=8765)
     parser.add_argument("--k", type=types.positive_int, default=None)
     parser.add_argument("--wm-steps", type=types.positive_int, default=None)
+    parser.add_argument("--weights", choices=("ema", "model"), default="ema",
+                        help="the checkpoint's EMA weights (default) or its raw weights of the last step")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda[:N]")
     parser.add_argument("--threads", type=types.positive_int, default=1, help="torch threads on CPU")
     parser.add_argument("--seed", type=types.seed, default=0)
@@ -36,9 +38,10 @@ def _serve(args: argparse.Namespace) -> int:
     task_name = args.task or Checkpoint.open(args.checkpoint).record.get("task")
     task = registry.load_task(task_name) if task_name else None
     policy = LocalPolicy.from_checkpoint(args.checkpoint, task, seed=args.seed, k=args.k, wm_steps=args.wm_steps,
-                                         device=args.device)
+                                         device=args.device, weights=args.weights)
     server = PolicyServer(policy, args.host, args.port).start()
-    print(f"serving {args.checkpoint} (k = {policy.planner.config.k}, {policy.planner.device}) on {server.url}; "
+    print(f"serving {args.checkpoint} ({args.weights} weights, k = {policy.planner.config.k}, "
+          f"{policy.planner.device}) on {server.url}; "
           "Ctrl-C stops", file=sys.stderr, flush=True)
     try:
         server.serve_forever()

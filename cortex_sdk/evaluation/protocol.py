@@ -82,6 +82,8 @@ class EvalConfig(Config):
     """Scale of the action head's starting noise (:class:`~cortex_sdk.planning.PlannerConfig`; 0: deterministic)."""
     threads: int = 1
     """Torch threads per worker."""
+    weights: str = "ema"
+    """Which weights of the checkpoint act: ``ema`` (default) or ``model`` (the raw ones); never swapped silently."""
 
     def __post_init__(self) -> None:
         require(self.method in METHODS, f"eval.method = {self.method!r} must be one of {', '.join(METHODS)}")
@@ -92,6 +94,7 @@ class EvalConfig(Config):
                 f"eval.time_limit_s = {self.time_limit_s} must be a finite number > 0")
         require(self.camera_size >= 16, f"eval.camera_size = {self.camera_size} must be >= 16 px")
         require(self.threads >= 1, "eval.threads must be >= 1")
+        require(self.weights in ("ema", "model"), f"eval.weights = {self.weights!r} must be 'ema' or 'model'")
         if self.ks is not None:
             self.ks = tuple(int(k) for k in self.ks)
             require(len(self.ks) > 0 and all(k >= 1 for k in self.ks),
@@ -294,7 +297,7 @@ def _policy_trial(config: EvalConfig, k: int | None, seed: int) -> TrialRecord:
     task, embodiment = _plugins(config)
     backend = _cached("backend", lambda: SimBackend(embodiment, task, camera_size=config.camera_size))
     policy = _cached(f"policy:{k}", lambda: LocalPolicy.from_checkpoint(
-        config.checkpoint, task, seed=seed, k=k, action_temperature=config.action_temperature))
+        config.checkpoint, task, seed=seed, k=k, action_temperature=config.action_temperature, weights=config.weights))
     policy.generator.manual_seed(seed)  # each trial's decisions depend on its seed only, not on the worker's history
     tag = config.method if k is None else f"{config.method}_k{k}"
     log = Path(config.out) / "logs" / f"{tag}_seed{seed}.jsonl"
@@ -377,9 +380,13 @@ def check_method(config: EvalConfig) -> None:
                           f"{', '.join(task.failure_modes)}")
     if config.checkpoint is None:
         return
-    from cortex_sdk.training import Checkpoint
+    from cortex_sdk.training.stages import load_action_normalizer, load_model
 
-    record = Checkpoint.open(config.checkpoint).record
+    # Loaded once here (digests, finite weights, the record's settings) so that a bad checkpoint fails
+    # before `out` exists, not in every worker after it was made.
+    _, ckpt = load_model(config.checkpoint, config.weights)
+    load_action_normalizer(ckpt)
+    record = ckpt.record
     if record.get("kind") != "finetune":
         raise ConfigError(f"{config.checkpoint} is a {record.get('kind')!r} checkpoint; evaluation needs a finetune "
                           "checkpoint (RUN/cortex or RUN/reactive of `cortex train`)")
@@ -441,7 +448,8 @@ def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
     order = {k: i for i, k in enumerate(ks)}
     records.sort(key=lambda r: (order[r["k"]], r["seed"]))
     meta = {"task": config.task, "embodiment": config.embodiment, "method": config.method,
-            "checkpoint": config.checkpoint, "seeds": [config.seed_start, config.seed_start + config.trials],
+            "checkpoint": config.checkpoint, "weights": None if config.checkpoint is None else config.weights,
+            "seeds": [config.seed_start, config.seed_start + config.trials],
             "training_seeds": train, "code": code, "workers": workers, "wall_s": round(time.perf_counter() - wall, 2),
             "config": config.to_dict()}
     return write_outputs(meta, [TrialRecord.from_dict(r) for r in records], out)

@@ -120,21 +120,25 @@ class LocalPolicy:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_checkpoint(cls, path: str | Path, task: Task | None = None, seed: int = 0,
+    def from_checkpoint(cls, path: str | Path, task: Task | None = None, seed: int = 0, weights: str = "ema",
                         **planner_overrides: Any) -> "LocalPolicy":
-        """A finetune checkpoint's EMA model, its normalisers, and planner settings from ``task``."""
-        from cortex_sdk.training import load_action_normalizer, load_model
+        """A finetune checkpoint's model, its normalisers, and planner settings from ``task``.
 
-        model, ckpt = load_model(path)
+        ``weights`` picks the EMA weights (``"ema"``, the default) or the raw ones (``"model"``); a
+        checkpoint without the chosen file is refused, never silently swapped
+        (:func:`~cortex_sdk.training.stages.check_weights`). The choice is in :attr:`description`.
+        """
+        from cortex_sdk.training import load_action_normalizer, load_model
+        from cortex_sdk.training.stages import load_input_normalization
+
+        model, ckpt = load_model(path, weights)
         actions = load_action_normalizer(ckpt)
-        features = ckpt.record.get("dataset", {}).get("normalization", {}).get("features", {})
-        inputs = {k: (np.asarray(v["shift"]), np.asarray(v["scale"])) for k, v in features.items()
-                  if k in (STATE_KEY, FORCE_KEY, ENV_STATE_KEY)}
+        inputs = load_input_normalization(ckpt, (STATE_KEY, FORCE_KEY, ENV_STATE_KEY))
         overrides = {k: v for k, v in planner_overrides.items() if v is not None}
         config = (PlannerConfig.from_thresholds(task.thresholds, task.subtasks, **overrides) if task is not None
                   else PlannerConfig(**overrides))
         return cls(model, config, actions, inputs, seed,
-                   {"checkpoint": str(path), "task": ckpt.record.get("task"),
+                   {"checkpoint": str(path), "task": ckpt.record.get("task"), "weights": weights, "step": ckpt.step,
                     "cameras_trained": ckpt.record.get("dataset", {}).get("cameras")})
 
     @classmethod

@@ -22,6 +22,16 @@ hit while writing, and the previous checkpoint is intact). Readers
 staging directory present they read the staged files, which are the newest
 consistent checkpoint. A SIGKILL therefore loses at most the steps since the
 last save.
+
+Verified at load. :meth:`Checkpoint.open` refuses a ``record.json`` that is
+not an object of the expected shape (``[]``, ``"files"`` as a list...) with a
+:class:`~cortex_sdk.errors.CheckpointError`; :meth:`Checkpoint.tensors`
+refuses a file the record names but that is missing, whose sha256 differs
+from the recorded one, that safetensors cannot read, or that holds NaN or
+infinite values (a diverged run: every decision would be held).
+:meth:`Checkpoint.require_complete` (resuming) needs every named file;
+inference needs only the weights, so an inference-only copy without
+``optimizer``/``rng`` still loads.
 """
 
 from __future__ import annotations
@@ -150,9 +160,11 @@ class Checkpoint:
         if not record_path.is_file():
             raise CheckpointError(f"{root} holds no {RECORD}; it is not a Cortex checkpoint (or its first save never finished)")
         try:
-            record = json.loads(record_path.read_text())
-        except json.JSONDecodeError as exc:
-            raise CheckpointError(f"{record_path} is not valid JSON ({exc}); the checkpoint is corrupt, retrain or restore it") from None
+            record = json.loads(record_path.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
+            raise CheckpointError(f"{record_path} is not valid JSON ({str(exc).splitlines()[0]}); the checkpoint is "
+                                  "corrupt, retrain or restore it") from None
+        check_record(record, record_path)
         if record.get("format") != FORMAT:
             raise CheckpointError(f"{root} has format {record.get('format')!r}; this SDK reads {FORMAT!r}")
         ckpt = cls(root, record, source)
@@ -170,7 +182,7 @@ class Checkpoint:
 
     @property
     def step(self) -> int:
-        return int(self.record["state"]["step"])
+        return int(self.record.get("state", {}).get("step", 0))
 
     def _file(self, name: str) -> Path:
         # Inside a staging directory a file may already have been moved up one level.
@@ -183,18 +195,91 @@ class Checkpoint:
     def has(self, stem: str) -> bool:
         return self._file(f"{stem}.safetensors").is_file()
 
+    def names(self, stem: str) -> bool:
+        """Whether ``record.json`` lists ``<stem>.safetensors`` among the checkpoint's files."""
+        return f"{stem}.safetensors" in self.record["files"]
+
+    def missing(self) -> list[str]:
+        """Files ``record.json`` names that are not on disk."""
+        return sorted(name for name in self.record["files"] if not self._file(name).is_file())
+
+    def require_complete(self, why: str) -> None:
+        """Raise :class:`CheckpointError` unless every file the record names is present (resuming needs all)."""
+        missing = self.missing()
+        if missing:
+            raise CheckpointError(f"{why}: checkpoint {self.path} lacks {', '.join(missing)}, which {RECORD} names "
+                                  "(renamed or deleted?); restore them or start a new run in another --out")
+
     def tensors(self, stem: str) -> dict[str, torch.Tensor]:
-        """The state dict stored in ``<stem>.safetensors`` (its digest checked against the record)."""
+        """The state dict stored in ``<stem>.safetensors``: present, its digest as recorded, readable, finite."""
         path = self._file(f"{stem}.safetensors")
         if not path.is_file():
-            raise CheckpointError(f"checkpoint {self.path} lacks {path.name}; it is incomplete, retrain or restore it")
-        expected = self.record.get("files", {}).get(path.name)
+            named = " (record.json names it: renamed or deleted?)" if self.names(stem) else ""
+            raise CheckpointError(f"checkpoint {self.path} lacks {path.name}{named}; it is incomplete, retrain or "
+                                  "restore it")
+        expected = self.record["files"].get(path.name)
         if expected is not None and file_digest(path) != expected:
             raise CheckpointError(f"{path} does not match the digest in {RECORD}; the file is corrupt or was replaced")
         try:
-            return load_file(str(path))
+            state = load_file(str(path))
         except Exception as exc:  # safetensors raises its own error types
-            raise CheckpointError(f"{path} is not a readable safetensors file ({exc})") from None
+            raise CheckpointError(f"{path} is not a readable safetensors file ({str(exc).splitlines()[0]}); "
+                                  "restore it or retrain") from None
+        check_finite(state, path)
+        return state
+
+
+def check_finite(state: dict[str, torch.Tensor], path: Path) -> None:
+    """Refuse NaN/inf weights: a model with them holds at every decision, which looks like a policy that waits."""
+    bad = [name for name, t in state.items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+    if bad:
+        raise CheckpointError(f"{path} holds NaN or infinite values in {len(bad)} tensor(s) (e.g. {bad[0]}); the "
+                              "training run diverged or the file was damaged: use an earlier checkpoint or retrain")
+
+
+_RECORD_FIELDS: dict[str, tuple[type, ...]] = {
+    "kind": (str,), "files": (dict,), "model": (dict,), "state": (dict,), "dataset": (dict,), "parents": (dict,),
+    "task": (str, type(None)), "actions": (dict,), "embodiments": (list,), "train": (dict,), "objective": (dict,),
+    "results": (dict,), "horizons": (dict,), "thresholds": (dict,), "encoder_digest": (str,),
+}
+"""Top-level fields of record.json and their JSON types (kind and files are required)."""
+_DATASET_FIELDS: dict[str, tuple[type, ...]] = {
+    "root": (str, type(None)), "episodes": (int, type(None)), "fingerprint": (str, type(None)),
+    "normalization": (dict, type(None)), "cameras": (list, type(None)), "embodiments": (list, type(None)),
+}
+
+
+def _type_problem(value: Any, kinds: tuple[type, ...]) -> bool:
+    return not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds)
+
+
+def check_record(record: Any, path: Path) -> None:
+    """Raise :class:`CheckpointError` unless ``record`` has the shape :func:`save` writes.
+
+    Only the structure is checked here (objects, lists, strings, the step);
+    values are checked where they are used (``ModelConfig.from_dict`` and
+    friends raise :class:`~cortex_sdk.errors.ConfigError` naming the field).
+    """
+    fix = "the checkpoint is corrupt or not a Cortex checkpoint; restore it or retrain"
+    if not isinstance(record, dict):
+        raise CheckpointError(f"{path} holds a JSON {type(record).__name__}, not an object; {fix}")
+    for key in ("kind", "files"):
+        if key not in record:
+            raise CheckpointError(f"{path} lacks {key!r}; {fix}")
+    for key, kinds in _RECORD_FIELDS.items():
+        if key in record and _type_problem(record[key], kinds):
+            raise CheckpointError(f"{path}: {key!r} is a {type(record[key]).__name__}, expected "
+                                  f"{' or '.join(k.__name__ for k in kinds)}; {fix}")
+    for name, digest in record["files"].items():
+        if not name.endswith(".safetensors") or "/" in name or not isinstance(digest, str):
+            raise CheckpointError(f"{path}: files entry {name!r}: {digest!r} is not 'NAME.safetensors': sha256; {fix}")
+    step = record.get("state", {}).get("step", 0)
+    if _type_problem(step, (int,)) or step < 0:
+        raise CheckpointError(f"{path}: state.step = {step!r} is not an integer >= 0; {fix}")
+    for key, kinds in _DATASET_FIELDS.items():
+        value = record.get("dataset", {}).get(key)
+        if _type_problem(value, kinds):
+            raise CheckpointError(f"{path}: dataset.{key} = {value!r} has the wrong type; {fix}")
 
 
 # ---------------------------------------------------------------------- compatibility checks

@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -215,8 +216,15 @@ class Trainer:
         ckpt.recover(self.out) if self.dist.is_main else None
         self.dist.barrier()
         if not (self.out / ckpt.RECORD).is_file():
+            if self.dist.is_main:  # a typo in --out must not pass for a resumed run
+                print(f"note: --resume: {self.out} holds no checkpoint yet, so this run starts from step 0",
+                      file=sys.stderr, flush=True)
             return False
         c = ckpt.Checkpoint.open(self.out)
+        c.require_complete(f"cannot resume {c.path}")
+        if not isinstance(c.record.get("state"), dict) or "rng" not in c.record["state"]:
+            raise CheckpointError(f"cannot resume {c.path}: {ckpt.RECORD} holds no training state (step, random "
+                                  "state); it is an inference-only copy, start a new run in another --out")
         self._check_resumable(c)
         for stem, modules in self.files.items():
             state = c.tensors(stem)
@@ -237,7 +245,12 @@ class Trainer:
         self.step = int(state["step"])
         for g in self.groups:
             g.lr_scale = float(state.get("groups", {}).get(g.name, g.lr_scale))
-        ckpt.set_rng_state(c.tensors("rng"), state["rng"], {})
+        try:
+            ckpt.set_rng_state(c.tensors("rng"), state["rng"], {})
+        except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as exc:
+            raise CheckpointError(f"cannot resume {c.path}: its random state (state.rng in {ckpt.RECORD}, "
+                                  f"rng.safetensors) is malformed ({type(exc).__name__}); start a new run in another "
+                                  "--out") from None
         self.record["results"] = c.record.get("results", {})
         self.results["resumed_from_step"] = self.step
         if self.dist.is_main:
@@ -257,7 +270,10 @@ class Trainer:
         if stored != wanted:
             raise CheckpointMismatchError(f"cannot resume {c.path}: training settings differ ({_diff(stored, wanted)}); "
                                           "only steps, save/val/log intervals, progress, threads and device may change")
-        world = int(rec["state"].get("world_size", 1))
+        world = rec["state"].get("world_size", 1)
+        if not isinstance(world, int) or isinstance(world, bool) or world < 1:
+            raise CheckpointError(f"cannot resume {c.path}: state.world_size = {world!r} in {ckpt.RECORD} is not a "
+                                  "process count; the record is damaged, start a new run in another --out")
         if world != self.dist.world:
             raise CheckpointMismatchError(f"cannot resume {c.path}: it was trained by {world} process(es), this run has "
                                           f"{self.dist.world}; exact resume needs the same number (--nproc {world})")
