@@ -78,11 +78,17 @@ def _info(args: argparse.Namespace) -> int:
 def _import(args: argparse.Namespace) -> int:
     from cortex_sdk.data import import_dataset
 
+    shown = []
+
     def progress(done: int, total: int) -> None:
+        shown.append(done)
         print(f"\rimported {done}/{total} episodes", end="", file=sys.stderr, flush=True)
 
-    info = import_dataset(args.dir, args.out, args.map, embodiment=args.embodiment, progress=progress)
-    print(file=sys.stderr)
+    try:
+        info = import_dataset(args.dir, args.out, args.map, embodiment=args.embodiment, progress=progress)
+    finally:
+        if shown:  # end the progress line, so that an error starts a line of its own
+            print(file=sys.stderr)
     if args.json:
         print_json(info)
     else:

@@ -19,6 +19,7 @@ from cortex_sdk.contract import Outcome
 from cortex_sdk.data import format as fmt
 from cortex_sdk.data.reader import FeatureMap, open_dataset
 from cortex_sdk.data.spec import DatasetSpec
+from cortex_sdk.data.verify import verify_dataset
 from cortex_sdk.data.writer import DatasetWriter
 from cortex_sdk.errors import DatasetError
 
@@ -40,6 +41,9 @@ def import_dataset(source: str | Path, out: str | Path, feature_map: FeatureMap 
     if out.exists() and any(out.iterdir()):
         raise DatasetError(f"output {out} exists and is not empty; choose a new --out directory")
     reader = open_dataset(source, feature_map)
+    # Every source file decodes before anything is written: a damaged video would otherwise stop the
+    # copy halfway and leave a half-made dataset at `out`.
+    verify_dataset(source).raise_if_problems("the source has")
     fm = reader.feature_map
     feats = reader.features
     cameras = {}

@@ -142,7 +142,11 @@ class DatasetReader:
     ``bounds`` (``[E, 2]`` frame ranges ``[from, to)`` in dataset index).
     """
 
-    def __init__(self, root: str | Path, feature_map: FeatureMap | None = None, video_cache_episodes: int = 8) -> None:
+    def __init__(self, root: str | Path, feature_map: FeatureMap | None = None, video_cache_episodes: int = 8,
+                 roles: bool = True) -> None:
+        """``roles=False`` skips inferring the :class:`FeatureMap` (``feature_map`` is then None): what
+        :func:`~cortex_sdk.data.verify.verify_dataset` uses, since which feature is the state is not a
+        question of the files' integrity."""
         self.root = Path(root)
         self.info = fmt.load_info(self.root)
         self.unfinalized_episodes = len([p for p in (self.root / fmt.STAGING_DIR).glob("*/ep-*")
@@ -158,11 +162,13 @@ class DatasetReader:
         self.episodes, self.episode_stats = self._load_episodes()
         self.bounds = np.array([[e["dataset_from_index"], e["dataset_to_index"]] for e in self.episodes], dtype=np.int64)
         stats_path = self.root / fmt.STATS_PATH
-        self.stats = stats_from_json(fmt.read_json(stats_path, "dataset stats")) if stats_path.exists() else {}
+        self.stats = stats_from_json(fmt.read_json(stats_path, "dataset stats"), str(stats_path)) \
+            if stats_path.exists() else {}
         self._columns = self._load_columns()
         self._check_offsets()
-        self.feature_map = feature_map if feature_map is not None else infer_feature_map(self.features)
-        self.feature_map.check(self.features)
+        self.feature_map = feature_map if feature_map is not None or not roles else infer_feature_map(self.features)
+        if self.feature_map is not None:
+            self.feature_map.check(self.features)
         self._frame_cache: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()
         self._frame_cache_size = video_cache_episodes
 

@@ -21,7 +21,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from cortex_sdk.errors import DatasetError
+from cortex_sdk.errors import CorruptDatasetError, DatasetError
 from cortex_sdk.data.format import QUANTILE_KEYS, QUANTILES
 
 NormMode = Literal["mean_std", "min_max", "quantile", "identity"]
@@ -92,8 +92,16 @@ def stats_to_json(stats: Mapping[str, Mapping[str, np.ndarray]]) -> dict:
     return {k: {s: np.asarray(v).tolist() for s, v in st.items()} for k, st in stats.items()}
 
 
-def stats_from_json(data: Mapping) -> dict[str, dict[str, np.ndarray]]:
-    return {k: {s: np.atleast_1d(np.asarray(v, dtype=np.float64)) for s, v in st.items()} for k, st in data.items()}
+def stats_from_json(data: Mapping, where: str = "statistics") -> dict[str, dict[str, np.ndarray]]:
+    """Statistics as :func:`stats_to_json` wrote them; anything else is a :class:`CorruptDatasetError` naming ``where``."""
+    if not isinstance(data, Mapping) or not all(isinstance(st, Mapping) for st in data.values()):
+        raise CorruptDatasetError(f"{where} must map each feature to an object of statistics; restore or rewrite it "
+                                  "(`cortex data repair` recomputes meta/stats.json for a Cortex recording)")
+    try:
+        return {k: {s: np.atleast_1d(np.asarray(v, dtype=np.float64)) for s, v in st.items()} for k, st in data.items()}
+    except (TypeError, ValueError):
+        raise CorruptDatasetError(f"{where} holds a statistic that is not a number or a list of numbers; restore or "
+                                  "rewrite it (`cortex data repair` recomputes meta/stats.json)") from None
 
 
 @dataclasses.dataclass(frozen=True)

@@ -110,7 +110,34 @@ def verify_dataset(root: str | Path) -> Verification:
     for key in fmt.video_keys(info["features"]):
         _check_videos(v, info, rows, key, digests)
     _check_unreferenced(v, info, rows)
+    _check_stats(v)
+    if v.ok:
+        _check_reader(v)
     return v
+
+
+def _check_stats(v: Verification) -> None:
+    from cortex_sdk.data.stats import stats_from_json
+
+    path = v.root / fmt.STATS_PATH
+    if not path.exists():
+        return
+    try:
+        stats_from_json(fmt.read_json(path, "dataset stats"), fmt.STATS_PATH)
+    except DatasetError as exc:
+        v.add(path, _strip_root(str(exc), v.root).replace(f"{fmt.STATS_PATH} ", "", 1))
+        return
+    v.checked.append(fmt.STATS_PATH)
+
+
+def _check_reader(v: Verification) -> None:
+    """Last, the reader's own consistency checks: a dataset that verifies is one that opens."""
+    from cortex_sdk.data.reader import DatasetReader
+
+    try:
+        DatasetReader(v.root, roles=False)
+    except DatasetError as exc:
+        v.add("", _strip_root(str(exc), v.root))
 
 
 def _strip_root(message: str, root: Path) -> str:
