@@ -472,7 +472,7 @@ def _duplicate_names(root: ET.Element, work: Path) -> None:
 
 def _names_the_duplicate(work: Path, proc: subprocess.CompletedProcess) -> str | None:
     """A refusal must say the names repeat (not a consequence of merging them, e.g. 'two root links')."""
-    text = proc.stderr.lower()
+    text = proc.stderr.replace(str(work), "").lower()  # the case's own folder name says "duplicate"
     return None if "duplicate" in text or "twice" in text or "more than once" in text else \
         "the error does not say that a joint name repeats"
 
