@@ -243,16 +243,20 @@ def test_more_clients_than_the_bound_get_503(world):
 
 @pytest.mark.parametrize("argv, needle", [
     (["--host", "0.0.0.0"], "not loopback"),
-    (["--port", "-1"], "not a TCP port"),
-    (["--port", "70000"], "not a TCP port"),
-    (["--host", "999.1.1.1"], "neither an IP address nor a name"),
+    (["--port", "-1"], "must be in 0..65535"),
+    (["--port", "70000"], "must be in 0..65535"),
+    (["--host", "999.1.1.1"], "not a valid IP address"),
     (["--host", "0.0.0.0", "--token", "short"], "at least 16"),
-    (["--threads", "0"], "--threads 0"),
+    (["--threads", "0"], "--threads: 0 must be an integer >= 1"),
 ])
 def test_cortex_serve_refuses_bad_settings_in_one_line(argv, needle, capsys):
     from cortex_cli.main import main
 
-    assert main(["serve", "--checkpoint", "no/such/checkpoint", *argv]) == 2
+    try:
+        code = main(["serve", "--checkpoint", "no/such/checkpoint", *argv])
+    except SystemExit as exc:  # flag values are refused by argparse (cli/cortex_cli/args.py)
+        code = exc.code
+    assert code == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "\n" not in err and needle in err, err
 

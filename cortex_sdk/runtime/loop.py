@@ -119,7 +119,8 @@ class DeployConfig(Config):
     """Open the MuJoCo viewer (needs a display)."""
 
     def __post_init__(self) -> None:
-        require(self.seconds is None or self.seconds > 0, f"deploy.seconds = {self.seconds} must be > 0")
+        require(self.seconds is None or (math.isfinite(self.seconds) and self.seconds > 0),
+                f"deploy.seconds = {self.seconds} must be a finite number > 0")
         require(isinstance(self.lead_ticks, int) and self.lead_ticks >= 1,
                 f"deploy.lead_ticks = {self.lead_ticks!r} must be an integer >= 1")
         require(self.max_planner_errors >= 1, "deploy.max_planner_errors must be >= 1")
@@ -147,6 +148,11 @@ def _plan_timed(policy: Policy, packet: dict[str, Any]) -> tuple[PlanResult | No
         return None, f"{type(exc).__name__}: {exc}", time.perf_counter() - start
 
 
+def _compact(value: float) -> str:
+    """Millimetre precision for plausible values, ``%.3g`` beyond (1e308 is not printed as 309 digits)."""
+    return f"{value:.3f}" if abs(value) < 1e3 else f"{value:.3g}"
+
+
 def chunk_problem(chunk: Any, n_arms: int, max_translation: float) -> str | None:
     """Why ``chunk`` must not be executed (None when it may): shape, NaN/inf, degenerate rotation, translation."""
     arr = np.asarray(chunk)
@@ -161,8 +167,7 @@ def chunk_problem(chunk: Any, n_arms: int, max_translation: float) -> str | None
         return "chunk holds a degenerate 6D rotation"
     worst = float(np.abs(arms[..., 0:3]).max())
     if worst > max_translation:
-        shown = f"{worst:.3f}" if worst < 1e3 else f"{worst:.3g}"  # 1e308 as 309 digits says nothing
-        return f"chunk asks for a {shown} m translation, beyond the mapper's limit of {max_translation} m"
+        return f"chunk asks for a {_compact(worst)} m translation, beyond the mapper's limit of {max_translation} m"
     return None
 
 
