@@ -473,8 +473,15 @@ def _duplicate_names(root: ET.Element, work: Path) -> None:
 def _names_the_duplicate(work: Path, proc: subprocess.CompletedProcess) -> str | None:
     """A refusal must say the names repeat (not a consequence of merging them, e.g. 'two root links')."""
     text = proc.stderr.replace(str(work), "").lower()  # the case's own folder name says "duplicate"
-    return None if "duplicate" in text or "twice" in text or "more than once" in text else \
+    return None if any(w in text for w in ("duplicate", "twice", "more than once", "must be unique")) else \
         "the error does not say that a joint name repeats"
+
+
+def _notes_unknown_embodiment(work: Path, proc: subprocess.CompletedProcess) -> str | None:
+    """A task may be written before its robot is installed; the scaffold must say so (and
+    `cortex plugins check` then fails, tests/test_scaffold*.py)."""
+    return None if "'nosuch' is not installed" in proc.stdout + proc.stderr else \
+        "add-task did not say that embodiment 'nosuch' is not installed"
 
 
 def _zero_axis(root: ET.Element, work: Path) -> None:
@@ -531,7 +538,8 @@ def urdf_cases() -> list[Case]:
         Case("urdf-not-xml", "urdf", add, setup=write("robot.urdf", "<robot name='x'><link"), timeout=URDF_TIMEOUT_S),
         Case("urdf-empty", "urdf", add, setup=write("robot.urdf", ""), timeout=URDF_TIMEOUT_S),
         Case("urdf-missing", "urdf", ["add-embodiment", "fuzzarm", "--urdf", "nowhere.urdf", "--out", "pkgs"]),
-        Case("add-task-unknown-embodiment", "urdf", ["add-task", "fuzz_task", "--embodiment", "nosuch", "--out", "pkgs"]),
+        Case("add-task-unknown-embodiment", "urdf", ["add-task", "fuzz_task", "--embodiment", "nosuch", "--out", "pkgs"],
+             expect="ok", check=_notes_unknown_embodiment),
     ]
     return cases
 
