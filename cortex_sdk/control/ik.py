@@ -26,6 +26,17 @@ configuration and is reported by the caller.
 
 Split like mink: :meth:`DifferentialIK.build` returns the ``qpsolvers.Problem``
 of one tick, :meth:`DifferentialIK.solve` builds, solves and integrates it.
+
+Two paths solve the same QP. The default one (:class:`~cortex_sdk.control.qp.TickQP`)
+keeps the QP in preallocated buffers, passes the joint position and velocity
+limits to daqp as simple bounds, leaves out collision rows that cannot bind, and
+computes forward kinematics and arm-to-arm distances once per configuration
+(:class:`~cortex_sdk.control.distances.PairDistances`), shared by the QP, the
+reached poses and the clearance checks. ``IKConfig(reference=True)`` runs plain
+:func:`mink.solve_ik` on mink's limit rows and exact distances for every pair
+on every query: the specification the fast path is tested against
+(``tests/test_control_fast_path.py``: single solves agree to 1e-16 rad, chunks of
+waypoints to 2e-10 rad, checked at 1e-8).
 """
 
 from __future__ import annotations
@@ -40,7 +51,9 @@ import qpsolvers
 
 from cortex_sdk.config import Config, require
 from cortex_sdk.contract import JointLimits, WorkspaceBox
+from cortex_sdk.control.distances import joint_reach
 from cortex_sdk.control.limits import WorkspaceBoxLimit, clamp_joint_positions
+from cortex_sdk.control.qp import TickQP
 from cortex_sdk.errors import EmbodimentError, IKError
 
 
@@ -67,6 +80,9 @@ class IKConfig(Config):
     clearance_buffer: float = 0.03
     """The IK keeps the arms this much (m) beyond the minimum clearance, so that the
     jerk-limited stream, which lags and rounds off the IK path, still keeps the minimum."""
+    reference: bool = False
+    """Solve with plain ``mink.solve_ik`` (mink's limit rows, exact distances for every pair on
+    every query) instead of the preallocated QP; the same waypoints, slower (module docstring)."""
 
     def __post_init__(self) -> None:
         require(
@@ -166,10 +182,19 @@ class DifferentialIK:
         self.min_clearance = min_clearance
         """The hard minimum; the IK's own target is ``min_clearance + config.clearance_buffer``."""
         self._fromto = np.zeros(6)
-        self.joint_reach = self._joint_reach()
+        arm_geoms = [] if self.collision_limit is None else sorted(
+            {g for pair in self.collision_limit.geom_id_pairs for g in pair})
+        self.joint_reach = joint_reach(model, arm_geoms)
         r"""Per joint, an upper bound :math:`r_j` (m) on how far a point of a collision-group geom
         lies from the joint's axis, at any configuration: a point then moves at most
         :math:`\sum_j r_j |\dot q_j|` (0 for joints that move no such geom)."""
+        self.qp: TickQP | None = None
+        """The preallocated QP of the fast path (``None`` with ``config.reference``)."""
+        if not cfg.reference:
+            try:
+                self.qp = TickQP(self.configuration, self.tasks, self.limits, cfg.damping, cfg.solver)
+            except ValueError as exc:
+                raise EmbodimentError(f"{exc}; set ik.reference = True to solve with plain mink.solve_ik") from None
 
     @property
     def tasks(self) -> list[mink.tasks.BaseTask]:
@@ -181,90 +206,74 @@ class DifferentialIK:
         if targets.shape != (len(self.ee_bodies), 4, 4):
             raise IKError(f"IK targets have shape {targets.shape}, expected ({len(self.ee_bodies)}, 4, 4)")
         for task, T in zip(self.frame_tasks, targets):
-            task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(T[:3, :3]), T[:3, 3]))
+            current = task.transform_target_to_world
+            if self.config.reference or current is None:
+                task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(T[:3, :3]), T[:3, 3]))
+            else:  # the same conversion (mink's SO3.from_matrix is mju_mat2Quat), written in place: no new objects
+                mujoco.mju_mat2Quat(current.wxyz_xyz[:4], T[:3, :3].ravel())
+                current.wxyz_xyz[4:] = T[:3, 3]
+
+    def _at(self, q: np.ndarray) -> None:
+        """Run forward kinematics at ``q`` unless :attr:`configuration` is already there (fast path:
+        one FK per configuration; ``Configuration.update`` always sets ``qpos`` and runs FK together)."""
+        q = np.asarray(q, dtype=float)
+        if self.config.reference or q.tobytes() != self.configuration.data.qpos.tobytes():
+            self.configuration.update(q)
 
     def build(self, q: np.ndarray, dt: float) -> qpsolvers.Problem:
-        """The QP of one tick of length ``dt`` from configuration ``q`` (targets set before)."""
-        self.configuration.update(np.asarray(q, dtype=float))
+        """The QP of one tick of length ``dt`` from configuration ``q`` (targets set before), as mink builds it."""
+        self._at(q)
         return mink.build_ik(self.configuration, self.tasks, dt, damping=self.config.damping, limits=self.limits)
 
     def solve(self, q: np.ndarray, dt: float) -> np.ndarray:
         """One tick: build the QP at ``q``, solve it, integrate; the result is clamped into the limits.
 
+        The fast path skips ``mink.solve_ik``'s ``check_limits``, which only logs: ``q`` is
+        inside the limits here (the mapper clamps measured joints, every step is clamped).
         Raises :class:`~cortex_sdk.errors.IKError` if the QP solver fails.
         """
-        self.configuration.update(np.asarray(q, dtype=float))
-        try:
-            v = mink.solve_ik(
-                self.configuration, self.tasks, dt, self.config.solver,
-                damping=self.config.damping, limits=self.limits, safety_break=False,
-            )
-        except mink.NoSolutionFound as exc:
-            raise IKError(f"the IK QP has no solution ({exc}); holding the configuration") from None
+        self._at(q)
+        if self.qp is None:
+            try:
+                v = mink.solve_ik(
+                    self.configuration, self.tasks, dt, self.config.solver,
+                    damping=self.config.damping, limits=self.limits, safety_break=False,
+                )
+            except mink.NoSolutionFound as exc:
+                raise IKError(f"the IK QP has no solution ({exc}); holding the configuration") from None
+        else:
+            dq = self.qp.solve(dt)
+            if dq is None:
+                raise IKError(f"the IK QP has no solution (solver {self.config.solver}); holding the configuration")
+            v = dq / dt  # as mink.solve_ik returns it, so both paths integrate the same numbers
         q_next = self.configuration.integrate(v, dt)
         return clamp_joint_positions(q_next, self.joint_limits)[0]
 
-    def ee_poses(self, q: np.ndarray) -> np.ndarray:
-        """World poses ``(n_ee, 4, 4)`` of the end effectors at ``q`` (MuJoCo forward kinematics)."""
-        self.configuration.update(np.asarray(q, dtype=float))
+    def ee_poses(self, q: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """World poses ``(n_ee, 4, 4)`` of the end effectors at ``q`` (MuJoCo forward kinematics),
+        written into ``out`` when given."""
+        self._at(q)
         data = self.configuration.data
-        out = np.zeros((len(self._ee_ids), 4, 4))
-        out[:, 3, 3] = 1.0
+        if out is None:
+            out = np.zeros((len(self._ee_ids), 4, 4))
+        out[:, 3] = (0.0, 0.0, 0.0, 1.0)
         out[:, :3, :3] = data.xmat[self._ee_ids].reshape(-1, 3, 3)
         out[:, :3, 3] = data.xpos[self._ee_ids]
         return out
 
-    def _joint_reach(self) -> np.ndarray:
-        r"""Chain bound on the lever arm of each joint over the collision geoms.
-
-        Along the body chain from joint :math:`j` to geom :math:`g`, consecutive joint anchors
-        are rigidly linked, so
-        :math:`|x_g - a_j| \le \sum_i |a_{i+1} - a_i| + |x_g - a_{last}| + \rho_g`
-        (:math:`\rho_g` the geom's bounding radius) holds at every configuration; slide joints
-        count 1 m per m. Evaluated once at the model's reference configuration.
-        """
-        model = self.model
-        reach = np.zeros(model.nv)
-        if self.collision_limit is None:
-            return reach
-        data = mujoco.MjData(model)
-        mujoco.mj_kinematics(model, data)
-        geoms = {g for pair in self.collision_limit.geom_id_pairs for g in pair}
-
-        def anchor(body: int) -> np.ndarray | None:
-            jnts = [j for j in range(model.njnt) if model.jnt_bodyid[j] == body]
-            return data.xanchor[jnts[0]].copy() if jnts else None
-
-        for j in range(model.njnt):
-            if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE:
-                reach[model.jnt_dofadr[j]] = 1.0
-                continue
-            top = model.jnt_bodyid[j]
-            for g in geoms:
-                chain, b = [], model.geom_bodyid[g]
-                while b not in (top, 0):
-                    chain.append(b)
-                    b = model.body_parentid[b]
-                if b != top:
-                    continue  # g does not move with joint j
-                length, point = 0.0, data.xanchor[j].copy()
-                for body in reversed(chain):
-                    a = anchor(body)
-                    if a is not None:
-                        length += float(np.linalg.norm(a - point))
-                        point = a
-                length += float(np.linalg.norm(data.geom_xpos[g] - point)) + float(model.geom_rbound[g])
-                reach[model.jnt_dofadr[j]] = max(reach[model.jnt_dofadr[j]], length)
-        return reach
-
     def clearance(self, q: np.ndarray, distmax: float = 1.0) -> float:
         """Smallest distance (m) between the collision groups at ``q``; ``inf`` without groups.
 
-        Exact narrow-phase distances (``mj_geomDistance``), capped at ``distmax``.
+        Exact narrow-phase distances (``mj_geomDistance``), capped at ``distmax``. The fast
+        path takes them from the distances the QP uses at ``q`` (computed once per
+        configuration, bounding spheres skipping far pairs: :class:`PairDistances`); the
+        reference path queries every pair.
         """
         if self.collision_limit is None:
             return float("inf")
-        self.configuration.update(np.asarray(q, dtype=float))
+        self._at(q)
+        if self.qp is not None:
+            return self.qp.distances[id(self.collision_limit)].minimum(distmax)
         data = self.configuration.data
         best = distmax
         for g1, g2 in self.collision_limit.geom_id_pairs:

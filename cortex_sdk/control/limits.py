@@ -39,9 +39,10 @@ def clamp_joint_positions(
     round-off from the linearised QP limits is not worth reporting).
     """
     q = np.asarray(q, dtype=float)
-    lo = limits.lower + margin
-    hi = limits.upper - margin
+    lo, hi = (limits.lower, limits.upper) if margin == 0.0 else (limits.lower + margin, limits.upper - margin)
     clamped = np.clip(q, lo, hi)
+    if (clamped == q).all():  # the usual case, on every IK tick: nothing moved, no per-joint report
+        return clamped, []
     moved = np.abs(clamped - q) > 1e-9
     return clamped, [n for n, m in zip(limits.names, moved) if m]
 
@@ -85,25 +86,24 @@ class WorkspaceBoxLimit(mink.Limit):
             if fid < 0:
                 raise ConfigError(f"WorkspaceBoxLimit: the model has no {frame_type} named {name!r}")
             self._ids.append((fid, frame_type))
-        self._jacp = np.zeros((3, model.nv))
+        self._jac = {"body": mujoco.mj_jacBody, "site": mujoco.mj_jacSite}
+        self._G = np.zeros((6 * len(self._ids), model.nv))
+        self._h = np.zeros(6 * len(self._ids))
 
     def compute_qp_inequalities(self, configuration: mink.Configuration, dt: float) -> Constraint:
+        """The rows at the current configuration (buffers reused: copy them to keep them)."""
         del dt  # a position limit, independent of the step length
         data = configuration.data
-        G = np.empty((6 * len(self._ids), self.model.nv))
-        h = np.empty(6 * len(self._ids))
+        G, h = self._G, self._h
         for i, (fid, frame_type) in enumerate(self._ids):
             # MuJoCo's positional Jacobians are already world-aligned.
-            if frame_type == "body":
-                mujoco.mj_jacBody(self.model, data, self._jacp, None, fid)
-                p = data.xpos[fid]
-            else:
-                mujoco.mj_jacSite(self.model, data, self._jacp, None, fid)
-                p = data.site_xpos[fid]
-            G[6 * i : 6 * i + 3] = self._jacp
-            G[6 * i + 3 : 6 * i + 6] = -self._jacp
-            h[6 * i : 6 * i + 3] = self.gain * np.maximum(self.box.upper - p, 0.0)
-            h[6 * i + 3 : 6 * i + 6] = self.gain * np.maximum(p - self.box.lower, 0.0)
+            self._jac[frame_type](self.model, data, G[6 * i : 6 * i + 3], None, fid)
+            np.negative(G[6 * i : 6 * i + 3], out=G[6 * i + 3 : 6 * i + 6])
+            p = data.xpos[fid] if frame_type == "body" else data.site_xpos[fid]
+            h[6 * i : 6 * i + 3] = self.box.upper - p
+            h[6 * i + 3 : 6 * i + 6] = p - self.box.lower
+        np.maximum(h, 0.0, out=h)
+        h *= self.gain
         return Constraint(G=G, h=h)
 
 
