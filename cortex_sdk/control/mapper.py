@@ -67,7 +67,7 @@ from cortex_sdk.config import Config, require
 from cortex_sdk.contract import ACTION_DIM, ARM_ACTION_DIM, JointLimits, WorkspaceBox
 from cortex_sdk.control.ik import DifferentialIK, IKConfig
 from cortex_sdk.control.limits import clamp_joint_positions
-from cortex_sdk.control.rotations import DEGENERATE_EPS, rot6d_degeneracy, rot6d_to_matrix, rotation_error
+from cortex_sdk.control.rotations import DEGENERATE_EPS, rot6d_to_matrix_checked, rotation_error
 from cortex_sdk.control.streaming import JointStream
 from cortex_sdk.errors import ActionShapeError, IKError
 
@@ -212,8 +212,7 @@ class IKActionMapper:
         self._synced = False
         self._last_clearance: tuple[np.ndarray, float] | None = None
         self._gripper = np.zeros(self.n_arms)
-        self._waypoints = np.zeros((1, joint_limits.size))
-        self._waypoint_velocity = np.zeros((1, joint_limits.size))
+        self._load_plan(np.zeros((1, joint_limits.size)), np.zeros((1, joint_limits.size)))
         self._gripper_plan = np.zeros((1, self.n_arms))
         self._t = 0.0
         self._tick = -1
@@ -234,11 +233,15 @@ class IKActionMapper:
         self.stream_.reset(q)
         self._synced = True
         self._gripper = np.zeros(self.n_arms) if gripper is None else np.clip(np.asarray(gripper, float), 0, 1)
-        self._waypoints = q[None].copy()
-        self._waypoint_velocity = np.zeros_like(self._waypoints)
+        self._load_plan(q[None].copy(), np.zeros((1, q.size)))
         self._gripper_plan = self._gripper[None].copy()
         self._t = 0.0
         self._tick = -1
+
+    def _load_plan(self, waypoints: np.ndarray, velocities: np.ndarray) -> None:
+        """The waypoints and pass velocities the stream follows, sanitised for it once per plan."""
+        self._waypoints, self._waypoint_velocity = waypoints, velocities
+        self._stream_targets, self._stream_velocities = self.stream_.sanitize_targets(waypoints, velocities)
 
     def ee_poses(self, q: np.ndarray) -> np.ndarray:
         """End-effector world poses ``(n_arms, 4, 4)`` at ``q``."""
@@ -316,8 +319,7 @@ class IKActionMapper:
                     )
                 )
 
-        self._waypoints = waypoints
-        self._waypoint_velocity = waypoint_velocities(q0, waypoints, cfg.control_dt)
+        self._load_plan(waypoints, waypoint_velocities(q0, waypoints, cfg.control_dt))
         guard = self._guard_stream(q0)
         if guard is not None:
             events.append(guard)
@@ -366,7 +368,7 @@ class IKActionMapper:
             if ev:
                 events.append(ev)
             waypoints[i] = q_k
-            reached[i] = self.ik.ee_poses(q_k)
+            self.ik.ee_poses(q_k, out=reached[i])  # the kinematics the clearance step already ran at q_k
         return waypoints, reached
 
     def _decode(
@@ -380,7 +382,8 @@ class IKActionMapper:
         H = actions.shape[0]
         finite = np.isfinite(actions).all(axis=-1)
         safe = np.where(finite[..., None], actions, 0.0)
-        degenerate = rot6d_degeneracy(safe[..., 3:9]) < DEGENERATE_EPS
+        R_delta, degeneracy = rot6d_to_matrix_checked(safe[..., 3:9])  # one Gram-Schmidt for both
+        degenerate = degeneracy < DEGENERATE_EPS
         rejected = ~finite | degenerate
         d = safe[..., 0:3]
         d_clamped = np.clip(d, -cfg.max_translation, cfg.max_translation)
@@ -388,7 +391,7 @@ class IKActionMapper:
         g_clamped = np.clip(g, 0.0, 1.0)
         targets = np.zeros((H, self.n_arms, 4, 4))
         targets[..., 3, 3] = 1.0
-        targets[..., :3, :3] = rot6d_to_matrix(safe[..., 3:9]) @ start[None, :, :3, :3]
+        targets[..., :3, :3] = R_delta @ start[None, :, :3, :3]
         p = start[None, :, :3, 3] + d_clamped
         p_box = np.clip(p, self.workspace.lower, self.workspace.upper)
         clipped = np.any(p_box != p, axis=-1) & ~rejected
@@ -487,8 +490,7 @@ class IKActionMapper:
             cut = min(first, cut - 1)  # strictly earlier each time: momentum from before may be the cause
             wp = self._waypoints.copy()
             wp[cut:] = wp[cut - 1] if cut > 0 else self.stream_.state.q
-            self._waypoints = wp
-            self._waypoint_velocity = waypoint_velocities(q0, wp, self.config.control_dt)
+            self._load_plan(wp, waypoint_velocities(q0, wp, self.config.control_dt))
             if cut == 0:
                 break
             first = self._first_unsafe_tick(floor)
@@ -503,21 +505,23 @@ class IKActionMapper:
         """The first tick at which a copy of the stream, run through the loaded chunk and
         then to rest, passes below ``floor`` (``None`` if it never does).
 
-        Per tick, Ruckig's motion towards that tick's waypoint is computed once
-        (:meth:`JointStream.plan`) and sampled every 5 ms for the travel bound; the (costly)
+        Per tick, Ruckig's motion towards that tick's (already sanitised) waypoint is computed
+        once (:meth:`JointStream.plan`) and sampled every 5 ms for the travel bound; the (costly)
         distance query runs only when the bound says the arms may have closed the slack.
         """
         cfg = self.config
         probe = self._probe
         s = self.stream_.state
         probe.reset(s.q, s.dq, s.ddq)
-        H = self._waypoints.shape[0]
+        targets, velocities = self._stream_targets, self._stream_velocities
+        H = targets.shape[0]
         distmax = floor + 1.0
         reach = self.ik.joint_reach
-        retarget = lambda k: int(np.ceil(k * cfg.control_dt / cfg.stream_dt - 1e-9))  # noqa: E731
+        per_tick = cfg.control_dt / cfg.stream_dt
+        retarget = lambda k: int(np.ceil(k * per_tick - 1e-9))  # noqa: E731
         slack, travel = 0.0, 0.0
         for k in range(H):
-            probe.set_target(self._waypoints[k], self._waypoint_velocity[k])
+            probe.set_target(targets[k], velocities[k], sanitized=True)
             last = k == H - 1
             traj = probe.plan()
             if traj is None:  # resting on its target (or refused: the live stream then holds)
@@ -532,11 +536,14 @@ class IKActionMapper:
             if last:
                 span = min(span, cfg.control_dt + cfg.guard_rest_s)
             n = max(int(np.ceil(span / 0.005)), 1)  # |dq| is smooth (acceleration-limited): 5 ms samples
-            for t in np.linspace(span / n, span, n):
-                q, dq, _ = traj.at_time(float(t))
-                travel += float(reach @ np.abs(dq)) * (span / n)
-                if travel >= slack or (last and t == span):
-                    c = self.ik.clearance(np.asarray(q), distmax)
+            h = span / n
+            samples = [traj.at_time(h * (j + 1) if j < n - 1 else span) for j in range(n)]
+            # Travel of the fastest geom point per sample, sum_j r_j |dq_j| h, for all samples at once.
+            steps = (np.abs(np.array([x[1] for x in samples])) @ reach * h).tolist()
+            for j, step in enumerate(steps):
+                travel += step
+                if travel >= slack or (last and j == n - 1):
+                    c = self.ik.clearance(samples[j][0], distmax)
                     if c < floor:
                         return k
                     slack, travel = c - floor, 0.0
@@ -578,7 +585,7 @@ class IKActionMapper:
         H = self._waypoints.shape[0]
         tick = min(int(self._t / self.config.control_dt + 1e-9), H - 1)
         if tick != self._tick:
-            self.stream_.set_target(self._waypoints[tick], self._waypoint_velocity[tick])
+            self.stream_.set_target(self._stream_targets[tick], self._stream_velocities[tick], sanitized=True)
             self._tick = tick
         state = self.stream_.step()
         self._t += self.config.stream_dt

@@ -53,13 +53,29 @@ def rot6d_to_matrix(r6: Any) -> Any:
         b2 = u2 / u2.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         b3 = torch.cross(b1, b2, dim=-1)
         return torch.stack((b1, b2, b3), dim=-1)
+    return rot6d_to_matrix_checked(r6)[0]
+
+
+def rot6d_to_matrix_checked(r6: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`rot6d_to_matrix` and :func:`rot6d_degeneracy` from one Gram-Schmidt pass (NumPy).
+
+    Returns ``(R (..., 3, 3), degeneracy (...,))``: the lengths Gram-Schmidt divides by are
+    the degeneracy measure, so a caller that checks and converts (the action mapper) pays once.
+    """
     r6 = np.asarray(r6, dtype=float)
     a1, a2 = r6[..., 0:3], r6[..., 3:6]
-    b1 = a1 / np.maximum(np.linalg.norm(a1, axis=-1, keepdims=True), 1e-12)
+    n1 = np.sqrt(np.sum(a1 * a1, axis=-1, keepdims=True))
+    b1 = a1 / np.maximum(n1, 1e-12)
     u2 = a2 - np.sum(b1 * a2, axis=-1, keepdims=True) * b1
-    b2 = u2 / np.maximum(np.linalg.norm(u2, axis=-1, keepdims=True), 1e-12)
-    b3 = np.cross(b1, b2)
-    return np.stack((b1, b2, b3), axis=-1)
+    n2 = np.sqrt(np.sum(u2 * u2, axis=-1, keepdims=True))
+    b2 = u2 / np.maximum(n2, 1e-12)
+    R = np.empty(r6.shape[:-1] + (3, 3))
+    R[..., :, 0], R[..., :, 1] = b1, b2
+    # b3 = b1 x b2, written out (np.cross's axis handling costs more than the product on small batches)
+    x1, y1, z1 = b1[..., 0], b1[..., 1], b1[..., 2]
+    x2, y2, z2 = b2[..., 0], b2[..., 1], b2[..., 2]
+    R[..., 0, 2], R[..., 1, 2], R[..., 2, 2] = y1 * z2 - z1 * y2, z1 * x2 - x1 * z2, x1 * y2 - y1 * x2
+    return R, np.minimum(n1, n2)[..., 0]
 
 
 def matrix_to_rot6d(R: Any) -> Any:
@@ -76,15 +92,10 @@ def rot6d_degeneracy(r6: np.ndarray) -> np.ndarray:
     r"""How far ``(..., 6)`` inputs are from the degenerate set, as ``(...,)``.
 
     :math:`\min(\lVert a_1\rVert,\ \lVert a_2 - (\hat a_1^\top a_2)\hat a_1\rVert)`: the lengths
-    Gram-Schmidt divides by. Values below :data:`DEGENERATE_EPS` mean the
-    input names no rotation (a zero column, or parallel columns).
+    Gram-Schmidt divides by (:func:`rot6d_to_matrix_checked`). Values below :data:`DEGENERATE_EPS`
+    mean the input names no rotation (a zero column, or parallel columns).
     """
-    r6 = np.asarray(r6, dtype=float)
-    a1, a2 = r6[..., 0:3], r6[..., 3:6]
-    n1 = np.linalg.norm(a1, axis=-1)
-    b1 = a1 / np.maximum(n1, 1e-300)[..., None]
-    u2 = a2 - np.sum(b1 * a2, axis=-1, keepdims=True) * b1
-    return np.minimum(n1, np.linalg.norm(u2, axis=-1))
+    return rot6d_to_matrix_checked(r6)[1]
 
 
 def identity_rot6d() -> np.ndarray:
@@ -213,6 +224,7 @@ __all__ = [
     "matrix_to_axis_angle",
     "yaw_quat",
     "rot6d_to_matrix",
+    "rot6d_to_matrix_checked",
     "matrix_to_rot6d",
     "rot6d_degeneracy",
     "identity_rot6d",

@@ -72,6 +72,9 @@ class JointStream:
         self._inp.max_jerk = limits.jerk.tolist()
         self._inp.synchronization = ruckig.Synchronization.Phase
         self._target = None  # type: np.ndarray | None
+        self._traj = ruckig.Trajectory(n)  # plan()'s, reused
+        self._v_pass = 0.95 * limits.velocity  # sanitize_targets' constants
+        self._two_a = 2 * limits.acceleration
         self.fault_count = 0
         self.reset(np.clip(np.zeros(n), limits.lower, limits.upper))
 
@@ -97,11 +100,11 @@ class JointStream:
     def advance_along(self, traj: "ruckig.Trajectory", t: float) -> None:
         """Move the commanded state to ``traj.at_time(t)`` of a :meth:`plan`, keeping the target
         (how a preview follows its own plan without stepping every ``dt``)."""
-        q, dq, ddq = (np.asarray(x, dtype=float) for x in traj.at_time(t))
-        self._inp.current_position = q.tolist()
-        self._inp.current_velocity = dq.tolist()
-        self._inp.current_acceleration = ddq.tolist()
-        self._state = StreamState(q, dq, ddq)
+        q, dq, ddq = traj.at_time(t)  # lists, as Ruckig's input takes them
+        self._inp.current_position = q
+        self._inp.current_velocity = dq
+        self._inp.current_acceleration = ddq
+        self._state = StreamState(np.array(q), np.array(dq), np.array(ddq))
         self._at_rest_on_target = False
 
     @property
@@ -112,35 +115,53 @@ class JointStream:
     def target(self) -> np.ndarray:
         return self._target.copy()
 
-    def set_target(self, q_target: np.ndarray, dq_target: np.ndarray | None = None) -> None:
+    def sanitize_targets(self, q_targets: np.ndarray, dq_targets: np.ndarray | None = None
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        r"""Targets ``(..., n)`` and target velocities as :meth:`set_target` loads them, for any leading shape.
+
+        Positions are clipped into the limits, velocities to :math:`0.95\,v_{max}`; a velocity
+        component is zeroed when braking from it, :math:`\dot q^2 / 2a + \dot q\,a / j`, would
+        not fit between the target and the limit it heads for, and below 1e-6 rad/s (round-off
+        velocities of 1e-15 rad/s make Ruckig return NaN; they mean rest). Vectorised, so a
+        whole chunk of waypoints is sanitised at once.
+        """
+        lim = self.limits
+        q = np.asarray(q_targets, dtype=float)
+        if q.shape[-1:] != (self.size,) or not np.all(np.isfinite(q)):
+            raise SafetyError(f"stream targets must be {self.size} finite joint positions, got {q_targets}")
+        target = np.clip(q, lim.lower, lim.upper)
+        v = np.zeros_like(target) if dq_targets is None else np.asarray(dq_targets, dtype=float)
+        if v.shape != target.shape or not np.all(np.isfinite(v)):
+            raise SafetyError(f"stream target velocities must be {target.shape} finite numbers, got {dq_targets}")
+        v = np.clip(v, -self._v_pass, self._v_pass)
+        room = np.where(v > 0, lim.upper - target, target - lim.lower)
+        speed = np.abs(v)
+        brake = v**2 / self._two_a + speed * lim.acceleration / lim.jerk
+        return target, np.where((brake < room) & (speed > 1e-6), v, 0.0)
+
+    def set_target(self, q_target: np.ndarray, dq_target: np.ndarray | None = None, *,
+                   sanitized: bool = False) -> None:
         r"""Retarget to ``q_target`` (clipped into the position limits), passed with velocity ``dq_target``.
 
-        The target velocity (default 0: arrive at rest) lets the stream follow a
-        moving waypoint without stopping at each one. A component is zeroed when
-        braking from it, :math:`\dot q^2 / 2a + \dot q\,a / j`, would not fit
-        between the target and the limit it heads for.
+        The target velocity (default 0: arrive at rest) lets the stream follow a moving
+        waypoint without stopping at each one; see :meth:`sanitize_targets` for what is
+        clipped or zeroed. ``sanitized=True``: the pair is a row of :meth:`sanitize_targets`'
+        output (a chunk sanitised once), loaded as it is.
         """
-        q_target = np.asarray(q_target, dtype=float).reshape(-1)
-        if q_target.shape != (self.size,) or not np.all(np.isfinite(q_target)):
-            raise SafetyError(f"stream target must be {self.size} finite joint positions, got {q_target}")
-        lim = self.limits
-        self._target = np.clip(q_target, lim.lower, lim.upper)
-        v = np.zeros(self.size) if dq_target is None else np.asarray(dq_target, dtype=float).reshape(-1)
-        if v.shape != (self.size,) or not np.all(np.isfinite(v)):
-            raise SafetyError(f"stream target velocity must be {self.size} finite numbers, got {v}")
-        v = np.clip(v, -0.95 * lim.velocity, 0.95 * lim.velocity)
-        room = np.where(v > 0, lim.upper - self._target, self._target - lim.lower)
-        brake = v**2 / (2 * lim.acceleration) + np.abs(v) * lim.acceleration / lim.jerk
-        # Round-off velocities (1e-15 rad/s) make Ruckig return NaN; they mean rest.
-        v = np.where((brake < room) & (np.abs(v) > 1e-6), v, 0.0)
-        self._inp.target_position = self._target.tolist()
+        if sanitized:
+            target, v = q_target, dq_target
+        else:
+            target, v = self.sanitize_targets(np.reshape(q_target, -1),
+                                              None if dq_target is None else np.reshape(dq_target, -1))
+        self._target = target
+        self._inp.target_position = target.tolist()
         self._inp.target_velocity = v.tolist()
         self._inp.target_acceleration = [0.0] * self.size
         self._target_at_rest = not v.any()
         s = self._state
         self._at_rest_on_target = bool(
             self._target_at_rest
-            and np.abs(s.q - self._target).max() < 1e-10
+            and np.abs(s.q - target).max() < 1e-10
             and np.abs(s.dq).max() < 1e-9
             and np.abs(s.ddq).max() < 1e-9
         )
@@ -174,20 +195,25 @@ class JointStream:
         would reach them (up to the ``dt`` grid), and ``traj.duration`` when it arrives;
         ``None`` when the stream already rests on its target or Ruckig refuses the problem.
         Checks of the commanded path (the mapper's clearance guard) sample it instead of stepping.
+        The trajectory object is reused: the next call overwrites it.
         """
         if self._at_rest_on_target:
             return None
-        traj = ruckig.Trajectory(self.size)
-        for sync in (ruckig.Synchronization.Phase, ruckig.Synchronization.No):
-            self._inp.synchronization = sync
-            try:
-                result = self._otg.calculate(self._inp, traj)
-            except ruckig.RuckigError:
-                continue
-            finally:
-                self._inp.synchronization = ruckig.Synchronization.Phase
-            if result in (ruckig.Result.Working, ruckig.Result.Finished) and np.isfinite(traj.duration):
+        traj = self._traj
+        ok = (ruckig.Result.Working, ruckig.Result.Finished)
+        try:  # phase-synchronised first (the common case: one call), unsynchronised if Ruckig refuses
+            if self._otg.calculate(self._inp, traj) in ok and np.isfinite(traj.duration):
                 return traj
+        except ruckig.RuckigError:
+            pass
+        self._inp.synchronization = ruckig.Synchronization.No
+        try:
+            if self._otg.calculate(self._inp, traj) in ok and np.isfinite(traj.duration):
+                return traj
+        except ruckig.RuckigError:
+            pass
+        finally:
+            self._inp.synchronization = ruckig.Synchronization.Phase
         return None
 
     def step(self) -> StreamState:
