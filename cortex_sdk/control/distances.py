@@ -3,23 +3,21 @@ r"""Distances between geom pairs, each computed once per configuration and only 
 The IK's collision rows and the mapper's clearance checks ask for the same
 narrow-phase distances (``mj_geomDistance``) between the same pairs, often at
 the same configuration: the clearance step ends a tick at :math:`q` and the
-next tick's QP starts there. :class:`PairDistances` computes them once per
-configuration and skips pairs a bounding-sphere bound rules out:
+next tick's QP starts there. :class:`PairDistances` computes each pair's
+distance at most once per configuration, and only where a bounding-sphere
+bound cannot settle the query:
 
 .. math::
 
-    d_{12} \;\ge\; \underline d_{12} = \lVert c_1 - c_2\rVert - \rho_1 - \rho_2,
+    d_p \;\ge\; \underline d_p = \lVert c_1 - c_2\rVert - \rho_1 - \rho_2,
 
 with :math:`c_g` a geom's centre (``geom_xpos``) and :math:`\rho_g` the radius
 of its bounding sphere (``geom_rbound``, the bound MuJoCo's own broadphase and
-mink's use). A pair with :math:`\underline d \ge` ``cap`` lies at least ``cap``
-apart, which is all a capped query (``mj_geomDistance(..., distmax=cap)``)
-would have said about it.
-
-``mj_geomDistance`` returns the same distance (bit for bit, checked on the
-dual_ur and humanoid models) whatever its ``distmax`` when the pair is closer
-than that cap, so distances computed under one cap answer every query with a
-smaller one.
+mink's use). Queries stay exact: a pair is measured whenever its bound does not
+rule it out. ``mj_geomDistance`` returns the same distance (bit for bit,
+checked on the dual_ur and humanoid models) whatever its ``distmax`` when the
+pair is closer than that cap, so a distance computed under one cap answers
+every query with a smaller one.
 """
 
 from __future__ import annotations
@@ -54,6 +52,10 @@ class PairDistances:
         self._g1, self._g2 = self.pairs[:, 0].tolist(), self.pairs[:, 1].tolist()
         self._i1, self._i2 = self.pairs[:, 0], self.pairs[:, 1]
         self._rsum = model.geom_rbound[self._i1] + model.geom_rbound[self._i2]
+        per_geom = {g: joint_reach(model, [g]) for g in np.unique(self.pairs).tolist()}
+        self.reach = np.array([per_geom[a] + per_geom[b] for a, b in zip(self._g1, self._g2)]).reshape(n, model.nv)
+        r"""``(P, nv)``: :math:`R_{pj} = r_{j g_1} + r_{j g_2}` (:func:`joint_reach`): a joint step
+        :math:`\Delta q` changes pair :math:`p`'s distance by at most :math:`\sum_j R_{pj} |\Delta q_j|`."""
         # Python lists, not arrays: the loops below touch one pair at a time.
         self.dist = [self.cap] * n
         """Per pair, its distance at the current configuration where :attr:`known` (``cap``: at least ``cap``)."""
@@ -68,6 +70,9 @@ class PairDistances:
 
     def _sync(self) -> list[float]:
         """Forget the previous configuration's distances if ``qpos`` changed; the sphere bounds here."""
+        # Tried and dropped: carrying each pair's last distance over the joint motion since
+        # (d - R |dq|, tighter than the spheres along the guard's path) saved 8 of 37 distance
+        # queries per dual_ur tick but its numpy per configuration made the tick 1.16x slower.
         key = self.data.qpos.tobytes()
         if key != self._key:
             self._key = key
@@ -79,7 +84,7 @@ class PairDistances:
         return self._low
 
     def lower_bounds(self) -> np.ndarray:
-        r"""``(P,)`` the bounding-sphere bounds :math:`\underline d` at the current configuration."""
+        r"""``(P,)`` the sphere bounds :math:`\underline d_p` at the current configuration."""
         self._sync()
         return self._lower.copy()
 
@@ -98,18 +103,19 @@ class PairDistances:
         self.known[i] = True
         return d
 
-    def closer_than(self, d: float) -> list[int]:
-        """Indices of the pairs closer than ``min(d, cap)`` at the current configuration (their
-        :attr:`dist` and :attr:`fromto` filled); pairs the sphere bound puts beyond are never computed."""
-        low = self._sync()
-        d = min(d, self.cap)
-        return [i for i in range(len(low)) if low[i] < d and self._exact(i, self.cap) < d]
+    def closer_than(self, d: float | np.ndarray) -> list[int]:
+        """Indices of the pairs closer than ``min(d, cap)`` (``d``: one distance, or one per pair) at the
+        current configuration, their :attr:`dist` and :attr:`fromto` filled; pairs the sphere bound
+        puts beyond are never measured."""
+        self._sync()
+        limit = np.broadcast_to(np.minimum(d, self.cap), self._lower.shape)
+        return [i for i in np.flatnonzero(self._lower < limit).tolist() if self._exact(i, self.cap) < limit[i]]
 
     def minimum(self, distmax: float) -> float:
         """The smallest distance over the pairs at the current configuration, capped at ``distmax``.
 
-        Branch and bound: pairs in increasing order of their sphere bound, stopping once the
-        bound reaches the best distance found (no later pair can be closer); distances already
+        Branch and bound: pairs in increasing order of their sphere bound, stopping once the bound
+        reaches the best distance found (no later pair can be closer); distances already
         known at this configuration are not recomputed.
         """
         low = self._sync()

@@ -31,11 +31,12 @@ of :math:`G`, and :func:`mink.solve_ik` hands it to the solver through
   :math:`-n^\top (J_2 - J_1)\,\Delta q \le \gamma\,(d - d_{min}) / dt + r`
   (:math:`n` the unit vector between the nearest points, :math:`J_{1,2}` their
   Jacobians; bound :math:`r` once :math:`d \le d_{min}`). The left side is the
-  approach of two points of the pair's geoms, at most
-  :math:`A = 2 \sum_j \rho_j \max(|l_j|, |u_j|)` inside the box
-  (:math:`\rho_j`: :func:`~cortex_sdk.control.distances.joint_reach` over the limit's
-  geoms), so a row whose bound is at least :math:`A` cannot bind and is left out
-  before its Jacobian is computed. The distances come from
+  approach of a point of each geom, at most
+  :math:`A = \sum_j (\rho_{j,1} + \rho_{j,2}) \max(|l_j|, |u_j|)` inside the box
+  (:math:`\rho_{j,g}`: :func:`~cortex_sdk.control.distances.joint_reach` of joint
+  :math:`j` over geom :math:`g`; ``PairDistances.reach``), so a row whose bound is at least :math:`A` cannot
+  bind and is left out; as the bound grows with :math:`d`, a pair whose sphere
+  bound :math:`\underline d` already gives one at least :math:`A` is not even measured. The distances come from
   :class:`~cortex_sdk.control.distances.PairDistances`, once per configuration,
   shared with the mapper's clearance checks.
 * **Any other limit** (the workspace box) contributes its own rows.
@@ -59,7 +60,7 @@ import numpy as np
 import qpsolvers
 from mink.limits.collision_avoidance_limit import compute_contact_normal_jacobian
 
-from cortex_sdk.control.distances import PairDistances, joint_reach
+from cortex_sdk.control.distances import PairDistances
 
 _INF = 1e30
 """daqp's infinity."""
@@ -115,8 +116,6 @@ class TickQP:
             for lim in self._collision
         }
         """Per collision limit (keyed by ``id(limit)``): its pairs' distances, once per configuration."""
-        self._reach = {id(lim): joint_reach(model, sorted({g for p in lim.geom_id_pairs for g in p}))
-                       for lim in self._collision}
         # Box: gain * (q_lim - q) per joint (gain 1 and infinite limits where no limit applies), then
         # the velocity bound, cached per dt.
         self._gain, self._lo, self._hi = np.ones(nv), np.full(nv, -np.inf), np.full(nv, np.inf)
@@ -195,17 +194,15 @@ class TickQP:
         for lim in self._collision:
             pairs = self.distances[id(lim)]
             gain, d_min, relax = lim.gain, lim.minimum_distance_from_collisions, lim.bound_relaxation
-            approach = 2.0 * float(self._reach[id(lim)] @ step)  # the largest approach the box allows
-            if relax >= approach:
-                continue  # no row can bind, not even between touching geoms
-            # h(d) = gain (d - d_min) / dt + relax grows with d: rows can bind only below d_bind.
-            d_bind = d_min + (approach - relax) * dt / gain
+            approach = pairs.reach @ step  # per pair, the largest approach the box allows
+            # h(d) = gain (d - d_min) / dt + relax grows with d: a row can bind only below d_bind.
+            d_bind = np.where(approach > relax, d_min + (approach - relax) * dt / gain, -np.inf)
             for i in pairs.closer_than(d_bind):
                 d = pairs.dist[i]
                 if abs(d - lim.collision_detection_distance) < 1e-12:
                     continue  # mink's test for "beyond the detection distance"
                 h = gain * (d - d_min) / dt + relax if d > d_min else relax  # mink's bound, same operations
-                if h >= approach:
+                if h >= approach[i]:
                     continue
                 row = compute_contact_normal_jacobian(cfg.model, cfg.data, pairs._g1[i], pairs._g2[i],
                                                       pairs.fromto[i], self._normal, self._jac1, self._jac2)
