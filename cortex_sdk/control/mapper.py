@@ -440,19 +440,20 @@ class IKActionMapper:
         if self.ik.min_clearance is None or self.ik.collision_limit is None:
             return q_new, None
         keep = self.ik.min_clearance + self.ik.config.clearance_buffer
-        distmax = keep + 0.05
+        # Distances beyond keep never change the floor below, so queries stop there (capped at keep,
+        # a clearance query measures fewer pairs), and the tries only need to know "at least floor".
         if self._last_clearance is not None and np.array_equal(self._last_clearance[0], q_prev):
             prev = self._last_clearance[1]  # the previous tick's result
         else:
-            prev = self.ik.clearance(q_prev, distmax)
+            prev = self.ik.clearance(q_prev, keep)
         floor = min(keep, prev) - 1e-4
-        now = self.ik.clearance(q_new, distmax)
+        now = self.ik.clearance(q_new, keep)
         if now >= floor:
             self._last_clearance = (q_new.copy(), now)
             return q_new, None
         for alpha in (0.5, 0.25, 0.125, 0.0625):
             q_try = q_prev + alpha * (q_new - q_prev)
-            if self.ik.clearance(q_try, distmax) >= floor:
+            if self.ik.clearance(q_try, floor) >= floor:
                 break
         else:
             q_try = q_prev
