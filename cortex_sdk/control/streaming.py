@@ -166,27 +166,26 @@ class JointStream:
             and np.abs(s.ddq).max() < 1e-9
         )
 
-    def _update(self) -> bool:
-        """One Ruckig update with a finite result; a phase-synchronised problem Ruckig
-        fails on (numerically degenerate ones do) is retried unsynchronised."""
+    def _update(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """One Ruckig update: the new ``(q, dq, ddq)`` if finite, else ``None``. A phase-synchronised
+        problem Ruckig fails on (numerically degenerate ones do) is retried unsynchronised."""
         ok = (ruckig.Result.Working, ruckig.Result.Finished)
-
-        def attempt() -> bool:
+        out = self._out
+        for unsynchronised in (False, True):
+            if unsynchronised:
+                self._inp.synchronization = ruckig.Synchronization.No
             try:
-                result = self._otg.update(self._inp, self._out)
+                result = self._otg.update(self._inp, out)
             except ruckig.RuckigError:
-                return False
-            return result in ok and all(
-                np.all(np.isfinite(x)) for x in (self._out.new_position, self._out.new_velocity, self._out.new_acceleration)
-            )
-
-        if attempt():
-            return True
-        self._inp.synchronization = ruckig.Synchronization.No
-        try:
-            return attempt()
-        finally:
-            self._inp.synchronization = ruckig.Synchronization.Phase
+                result = None
+            finally:
+                if unsynchronised:
+                    self._inp.synchronization = ruckig.Synchronization.Phase
+            if result in ok:
+                q, dq, ddq = np.array(out.new_position), np.array(out.new_velocity), np.array(out.new_acceleration)
+                if np.isfinite(q).all() and np.isfinite(dq).all() and np.isfinite(ddq).all():
+                    return q, dq, ddq
+        return None
 
     def plan(self) -> "ruckig.Trajectory | None":
         """Ruckig's whole motion from the current state to the current target, without moving.
@@ -221,16 +220,14 @@ class JointStream:
         s = self._state
         if self._at_rest_on_target:
             return s  # holding exactly (Ruckig can fail on problems this small)
-        if not self._update():
+        new = self._update()
+        if new is None:
             # Ruckig refused (it should not for valid limits): hold the current position at rest.
             self.fault_count += 1
             self.reset(s.q)
             return self._state
-        out = self._out
-        q = np.array(out.new_position)
-        dq = np.array(out.new_velocity)
-        ddq = np.array(out.new_acceleration)
-        out.pass_to_input(self._inp)
+        q, dq, ddq = new
+        self._out.pass_to_input(self._inp)
         lim = self.limits
         if (q < lim.lower).any() or (q > lim.upper).any():
             self.fault_count += 1
