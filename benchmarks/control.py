@@ -196,6 +196,61 @@ def stream_clearance(name: str, seeds: int, chunks: int = 4) -> dict:
     }
 
 
+def mink_collision_rows(name: str, chunks: int = 24, seed: int = 0) -> dict:
+    """Where mink's clearance rows bind: the reference path's QPs over chunks that drive the arms
+    at each other, each solved again through qpsolvers to read its active set.
+
+    mink bounds the approach of a displacement by gain (d - d_min) / dt, a velocity
+    (cortex_sdk/control/ik.py), so its rows should bind only just above d_min.
+    """
+    import qpsolvers
+
+    emb = registry.load_embodiment(name)
+    cfg = emb.config.mapper
+    mapper = emb.action_mapper(dataclasses.replace(cfg, ik=dataclasses.replace(cfg.ik, reference=True)))
+    ik, limit = mapper.ik, mapper.ik.collision_limit
+    rows = active = ticks = 0
+    gaps: list[float] = []
+    solve = ik.solve
+
+    def watched(q, dt):
+        nonlocal rows, active, ticks
+        problem = ik.build(q, dt)
+        result = qpsolvers.solve_problem(problem, solver=ik.config.solver)
+        con = limit.compute_qp_inequalities(ik.configuration, dt)
+        live = np.isfinite(con.h)
+        rows += int(live.sum())
+        ticks += 1
+        if result.found:
+            on = live & (con.G @ result.x >= con.h - 1e-9)
+            active += int(on.sum())
+            # h = gain (d - d_min) / dt + relaxation above d_min, so the gap is recovered from h
+            gaps.extend(((con.h[on] - limit.bound_relaxation) * dt / limit.gain).tolist())
+        return solve(q, dt)
+
+    ik.solve = watched
+    rng = np.random.default_rng(seed)
+    q = emb.home_configuration
+    mapper.reset(q)
+    shortened = 0
+    for i in range(chunks):
+        traj = mapper.map_chunk(q, toward_each_other(emb, rng))
+        shortened += sum(e.kind == "clearance" and e.reason.startswith("IK step") for e in traj.events)
+        q = mapper.stream().q[-1]
+        if i % 4 == 3:
+            q = emb.home_configuration
+            mapper.reset(q)
+    return {
+        "ik_clearance_target_m": limit.minimum_distance_from_collisions,
+        "detection_distance_m": limit.collision_detection_distance,
+        "ticks": ticks,
+        "rows_within_detection_distance": rows,
+        "rows_active_at_optimum": active,
+        "active_rows_max_mm_above_target": round(1e3 * max(gaps), 2) if gaps else None,
+        "steps_shortened_by_the_mapper": shortened,
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ticks", type=int, default=600, help="IK ticks per embodiment")
@@ -215,6 +270,7 @@ def main() -> None:
         "stream_dt_s": 0.002,
         "embodiments": results,
         "dual_ur_stream_clearance": stream_clearance("dual_ur", args.clearance_seeds) if args.clearance_seeds else None,
+        "mink_collision_rows": {n: mink_collision_rows(n) for n in ("dual_ur", "humanoid") if n in args.embodiments},
     }
     report["load_average_1min_at_end"] = round(os.getloadavg()[0], 2)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

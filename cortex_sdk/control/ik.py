@@ -24,6 +24,19 @@ feasible at :math:`\Delta q = 0` from a configuration inside the limits, so a
 tick never fails for geometric reasons; a solver failure holds the
 configuration and is reported by the caller.
 
+mink's clearance rows are weaker than they look: with :math:`\Delta q` a
+displacement (mink's ``Limit`` contract, :math:`G \Delta q \le h`), its
+``CollisionAvoidanceLimit`` bounds the approach :math:`-n^\top (J_2 - J_1) \Delta q` by
+:math:`\gamma (d - d_{min}) / dt`, a velocity, so one tick may close
+:math:`\gamma / dt = 15` times the remaining gap at 30 Hz and
+:math:`\gamma = 0.5` (a displacement damper, like ``ConfigurationLimit``'s, would
+allow :math:`\gamma (d - d_{min})`). The rows bind only a few millimetres above
+:math:`d_{min} + b`, and what keeps the clearance is the mapper's step shortening
+(:meth:`~cortex_sdk.control.mapper.IKActionMapper._keep_clearance`); measured by
+``benchmarks/control.py`` (``mink_collision_rows``: over 24 chunks driving the arms
+at each other, active rows at most 5.5 mm above it on dual_ur, 2.8 mm on the
+humanoid, while the step shortening acted on 190 and 247 of the 288 ticks).
+
 Split like mink: :meth:`DifferentialIK.build` returns the ``qpsolvers.Problem``
 of one tick, :meth:`DifferentialIK.solve` builds, solves and integrates it.
 
