@@ -214,17 +214,32 @@ class DifferentialIK:
         return [*self.frame_tasks, self.posture_task]
 
     def set_targets(self, targets: np.ndarray) -> None:
-        """World poses ``(n_ee, 4, 4)`` the end effectors should reach."""
+        """World poses ``(n_ee, 4, 4)`` the end effectors should reach, or the same as mink's
+        ``wxyz_xyz`` rows ``(n_ee, 7)`` (:meth:`wxyz_xyz`: a whole chunk converted at once)."""
         targets = np.asarray(targets, dtype=float)
-        if targets.shape != (len(self.ee_bodies), 4, 4):
-            raise IKError(f"IK targets have shape {targets.shape}, expected ({len(self.ee_bodies)}, 4, 4)")
-        for task, T in zip(self.frame_tasks, targets):
+        n = len(self.ee_bodies)
+        if targets.shape == (n, 4, 4):
+            targets = self.wxyz_xyz(targets)
+        elif targets.shape != (n, 7):
+            raise IKError(f"IK targets have shape {targets.shape}, expected ({n}, 4, 4) or ({n}, 7)")
+        for task, x in zip(self.frame_tasks, targets):
             current = task.transform_target_to_world
             if self.config.reference or current is None:
-                task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3.from_matrix(T[:3, :3]), T[:3, 3]))
-            else:  # the same conversion (mink's SO3.from_matrix is mju_mat2Quat), written in place: no new objects
-                mujoco.mju_mat2Quat(current.wxyz_xyz[:4], T[:3, :3].ravel())
-                current.wxyz_xyz[4:] = T[:3, 3]
+                task.set_target(mink.SE3(wxyz_xyz=x.copy()))
+            else:
+                current.wxyz_xyz[:] = x  # in place: no new SE3 per tick
+
+    @staticmethod
+    def wxyz_xyz(poses: np.ndarray) -> np.ndarray:
+        """Pose matrices ``(..., 4, 4)`` as mink's ``SE3.wxyz_xyz`` ``(..., 7)``: the quaternion of
+        ``mju_mat2Quat`` (what ``mink.SO3.from_matrix`` calls), then the translation."""
+        poses = np.asarray(poses, dtype=float)
+        out = np.empty(poses.shape[:-2] + (7,))
+        flat, rows = out.reshape(-1, 7), poses.reshape(-1, 4, 4)
+        for x, T in zip(flat, rows):
+            mujoco.mju_mat2Quat(x[:4], T[:3, :3].ravel())
+        flat[:, 4:] = rows[:, :3, 3]
+        return out
 
     def _at(self, q: np.ndarray) -> None:
         """Run forward kinematics at ``q`` unless :attr:`configuration` is already there (fast path:

@@ -355,8 +355,9 @@ class IKActionMapper:
         reached = np.empty_like(targets)
         sub_dt = cfg.control_dt / cfg.ik_iterations
         q_k = q0.copy()
+        poses = self.ik.wxyz_xyz(targets)  # converted once per chunk
         for i in range(H):
-            self.ik.set_targets(targets[i])
+            self.ik.set_targets(poses[i])
             q_prev = q_k.copy()
             for _ in range(cfg.ik_iterations):
                 try:
