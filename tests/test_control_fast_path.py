@@ -30,8 +30,10 @@ TOLERANCE = 1e-8
 
 
 def _paths(emb):
+    """A mapper on the fast path and one on the reference path, otherwise configured alike."""
     cfg = emb.config.mapper
-    return emb.action_mapper(), emb.action_mapper(dataclasses.replace(cfg, ik=dataclasses.replace(cfg.ik, reference=True)))
+    reference = dataclasses.replace(cfg, ik=dataclasses.replace(cfg.ik, reference=True))
+    return emb.action_mapper(), emb.action_mapper(reference)
 
 
 def _sweep(emb, start, rng, H=12):

@@ -1,5 +1,6 @@
 """Shared control mechanisms: rotations, limits, the IK QP, jerk-limited streaming, the action mapper."""
 
+from cortex_sdk.control.distances import PairDistances, joint_reach
 from cortex_sdk.control.ik import DifferentialIK, IKConfig
 from cortex_sdk.control.limits import WorkspaceBoxLimit, clamp_joint_positions, within_joint_limits
 from cortex_sdk.control.mapper import (
@@ -10,11 +11,15 @@ from cortex_sdk.control.mapper import (
     SafetyEvent,
     StreamedTrajectory,
 )
+from cortex_sdk.control.qp import TickQP
 from cortex_sdk.control.streaming import JointStream, StreamState
 
 __all__ = [
     "DifferentialIK",
     "IKConfig",
+    "TickQP",
+    "PairDistances",
+    "joint_reach",
     "WorkspaceBoxLimit",
     "clamp_joint_positions",
     "within_joint_limits",

@@ -34,9 +34,10 @@ of :math:`G`, and :func:`mink.solve_ik` hands it to the solver through
   approach of a point of each geom, at most
   :math:`A = \sum_j (\rho_{j,1} + \rho_{j,2}) \max(|l_j|, |u_j|)` inside the box
   (:math:`\rho_{j,g}`: :func:`~cortex_sdk.control.distances.joint_reach` of joint
-  :math:`j` over geom :math:`g`; ``PairDistances.reach``), so a row whose bound is at least :math:`A` cannot
-  bind and is left out; as the bound grows with :math:`d`, a pair whose sphere
-  bound :math:`\underline d` already gives one at least :math:`A` is not even measured. The distances come from
+  :math:`j` over geom :math:`g`, ``PairDistances.reach``), so a row whose bound is
+  at least :math:`A` cannot bind and is left out; as the bound grows with
+  :math:`d`, a pair whose sphere bound :math:`\underline d` already gives one at
+  least :math:`A` is not even measured. The distances come from
   :class:`~cortex_sdk.control.distances.PairDistances`, once per configuration,
   shared with the mapper's clearance checks.
 * **Any other limit** (the workspace box) contributes its own rows.
@@ -204,8 +205,9 @@ class TickQP:
                 h = gain * (d - d_min) / dt + relax if d > d_min else relax  # mink's bound, same operations
                 if h >= approach[i]:
                     continue
-                row = compute_contact_normal_jacobian(cfg.model, cfg.data, pairs._g1[i], pairs._g2[i],
-                                                      pairs.fromto[i], self._normal, self._jac1, self._jac2)
+                g1, g2 = pairs.pairs[i].tolist()
+                row = compute_contact_normal_jacobian(cfg.model, cfg.data, g1, g2, pairs.fromto[i], self._normal,
+                                                      self._jac1, self._jac2)
                 m = self._append(m, (-1.0 if d >= 0 else 1.0) * row[None], np.array([h]))
         return m
 
