@@ -32,7 +32,7 @@ of :math:`G`, and :func:`mink.solve_ik` hands it to the solver through
   (:math:`n` the unit vector between the nearest points, :math:`J_{1,2}` their
   Jacobians; bound :math:`r` once :math:`d \le d_{min}`). The left side is the
   approach of a point of each geom, at most
-  :math:`A = \sum_j (\rho_{j,1} + \rho_{j,2}) \max(|l_j|, |u_j|)` inside the box
+  :math:`A = \sum_j (\rho_{j,1} + \rho_{j,2})\, v_{max,j}\, dt` inside the velocity box
   (:math:`\rho_{j,g}`: :func:`~cortex_sdk.control.distances.joint_reach` of joint
   :math:`j` over geom :math:`g`, ``PairDistances.reach``), so a row whose bound is
   at least :math:`A` cannot bind and is left out; as the bound grows with
@@ -129,6 +129,7 @@ class TickQP:
         for lim in self._velocity:
             self._vmax[lim.indices] = np.minimum(self._vmax[lim.indices], lim.limit)
         self._dt: float | None = None
+        self._bind: dict[tuple[int, float], tuple[np.ndarray, np.ndarray]] = {}
         self._v_lo, self._v_hi = np.zeros(nv), np.zeros(nv)
         rows = sum(len(lim.geom_id_pairs) for lim in self._collision) + 64
         self._A = np.zeros((rows, nv))
@@ -189,15 +190,10 @@ class TickQP:
             if con.inactive:
                 continue
             m = self._append(m, con.G, con.h)
-        if not self._collision:
-            return m
-        step = np.maximum(np.abs(self.lb), np.abs(self.ub))
         for lim in self._collision:
             pairs = self.distances[id(lim)]
+            approach, d_bind = self._binding(lim, dt)
             gain, d_min, relax = lim.gain, lim.minimum_distance_from_collisions, lim.bound_relaxation
-            approach = pairs.reach @ step  # per pair, the largest approach the box allows
-            # h(d) = gain (d - d_min) / dt + relax grows with d: a row can bind only below d_bind.
-            d_bind = np.where(approach > relax, d_min + (approach - relax) * dt / gain, -np.inf)
             for i in pairs.closer_than(d_bind):
                 d = pairs.dist[i]
                 if abs(d - lim.collision_detection_distance) < 1e-12:
@@ -210,6 +206,19 @@ class TickQP:
                                                       self._jac1, self._jac2)
                 m = self._append(m, (-1.0 if d >= 0 else 1.0) * row[None], np.array([h]))
         return m
+
+    def _binding(self, lim: mink.CollisionAvoidanceLimit, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Per pair of ``lim``: the largest approach one step of length ``dt`` allows, and the distance
+        below which its row can bind (cached per ``dt``: the velocity box bounds every step)."""
+        key = (id(lim), dt)
+        if key not in self._bind:
+            pairs = self.distances[id(lim)]
+            approach = pairs.reach @ np.minimum(self._vmax * dt, _INF)
+            relax, d_min = lim.bound_relaxation, lim.minimum_distance_from_collisions
+            # h(d) = gain (d - d_min) / dt + relax grows with d: the row can bind only below d_bind.
+            d_bind = np.where(approach > relax, d_min + (approach - relax) * dt / lim.gain, -np.inf)
+            self._bind[key] = (approach, d_bind)
+        return self._bind[key]
 
     def _append(self, m: int, G: np.ndarray, h: np.ndarray) -> int:
         n = G.shape[0]
