@@ -53,6 +53,10 @@ Safety (every event is recorded with its reason in ``traj.events``):
 
 Joint waypoints never leave the position limits; the stream never exceeds
 the velocity, acceleration and jerk limits.
+
+The per-tick IK runs on :class:`~cortex_sdk.control.ik.DifferentialIK`'s fast
+path; ``config.ik.reference = True`` runs plain ``mink.solve_ik`` instead, with
+the same waypoints (:mod:`cortex_sdk.control.ik`).
 """
 
 from __future__ import annotations
