@@ -254,7 +254,11 @@ def test_out_pointing_at_a_file_is_one_error_line(tmp_path, capsys, verb):
     target = tmp_path / "a_file"
     target.write_text("keep me")
     for out in (target, target / "below"):
-        assert main([*verb, "--out", str(out)]) == 2
+        try:
+            code = main([*verb, "--out", str(out)])
+        except SystemExit as exc:  # refused by argparse (cli/cortex_cli/args.py) before the scaffold runs
+            code = exc.code
+        assert code == 2
         err = capsys.readouterr().err.strip()
-        assert err.startswith("error: ") and "\n" not in err and "is a file, not a folder" in err, err
+        assert err.startswith("error: ") and "\n" not in err and str(target) in err and "file" in err, err
     assert target.read_text() == "keep me"
