@@ -294,7 +294,8 @@ class DifferentialIK:
 
         Exact narrow-phase distances (``mj_geomDistance``), capped at ``distmax``. The fast
         path takes them from the distances the QP uses at ``q`` (computed once per
-        configuration, bounding spheres skipping far pairs: :class:`PairDistances`); the
+        configuration, bounding spheres skipping far pairs:
+        :class:`~cortex_sdk.control.distances.PairDistances`); the
         reference path queries every pair.
         """
         if self.collision_limit is None:
