@@ -66,11 +66,10 @@ def _fsync(path: Path) -> None:
 
 
 def file_digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    """SHA-256 of a file, the one the datasets record too (:func:`cortex_sdk.data.format.file_sha256`)."""
+    from cortex_sdk.data.format import file_sha256
+
+    return file_sha256(path)
 
 
 def weights_digest(state: dict[str, torch.Tensor], prefixes: tuple[str, ...] = ("",)) -> str:
