@@ -359,6 +359,50 @@ COMPLETION_WEIGHT = 0.5
 
 
 @dataclasses.dataclass
+class ProtectiveStop(Config):
+    """Limits of the UR-style protective stop (a safety-critical collision of the protocol).
+
+    A UR arm stops when the force it exerts on its surroundings, or a joint's
+    torque, leaves its limits, whichever contact causes it. The simulation
+    checks, every physics step, the normal force summed over all contacts of
+    one *pair*, never the largest single contact (a gripper on a floor presses
+    with two fingers and a housing; each contact alone can stay under a
+    limit its sum exceeds):
+
+    - robot-environment: an arm (all its links and gripper) against one
+      static body (table, bin, toolbox, box): ``sum_i f_i`` > ``force_n``;
+    - robot-object: an arm against one object (all its bodies: a lid, the
+      plates of a paper sheet): ``|sum_i f_i n_i|`` > ``force_n``, the net
+      normal force, because a grasp's squeeze (up to the gripper's force
+      per finger, from both sides) cancels inside the gripper as it does in a
+      real wrist force sensor, while a press does not;
+    - object-environment: one object against one static body:
+      ``sum_i f_i`` > ``force_n`` (an item driven into a floor);
+    - joint torque: an arm joint's actuator force at ``torque_fraction`` of
+      its limit or more for ``torque_hold_s`` (the arm pushes on something it
+      cannot move).
+
+    Defaults follow a UR's factory safety configuration (150 N). A task sets
+    its own through ``Thresholds(protective_stop=ProtectiveStop(...))``.
+    """
+
+    force_n: float = 150.0
+    """Summed normal force per pair (N) above which the arm stops."""
+    torque_fraction: float = 0.98
+    """Fraction of a joint's actuator force limit that counts as saturated."""
+    torque_hold_s: float = 0.1
+    """Saturated for this long (s, robot time) stops the arm; shorter peaks are accelerations."""
+
+    def __post_init__(self) -> None:
+        require(math.isfinite(self.force_n) and self.force_n > 0,
+                f"protective_stop.force_n = {self.force_n} must be a finite force > 0 N")
+        require(0 < self.torque_fraction <= 1,
+                f"protective_stop.torque_fraction = {self.torque_fraction} must be in (0, 1]")
+        require(math.isfinite(self.torque_hold_s) and self.torque_hold_s > 0,
+                f"protective_stop.torque_hold_s = {self.torque_hold_s} must be a finite time > 0 s")
+
+
+@dataclasses.dataclass
 class Thresholds(Config):
     """PRO and planning settings a task supplies.
 
@@ -376,6 +420,8 @@ class Thresholds(Config):
     time_limit_s: float = 120.0
     deadlock_s: float = 10.0
     """Motion without progress for this long counts as a persistent deadlock."""
+    protective_stop: ProtectiveStop = dataclasses.field(default_factory=ProtectiveStop)
+    """Force and torque limits of the protective stop (see :class:`ProtectiveStop`)."""
 
     def __post_init__(self) -> None:
         require(bool(self.eps), "thresholds.eps must give a threshold for every subtask")
@@ -393,6 +439,9 @@ class Thresholds(Config):
         require(1 <= self.wm_horizon <= 64, f"thresholds.wm_horizon = {self.wm_horizon} must be in 1..64")
         require(self.time_limit_s > 0, f"thresholds.time_limit_s = {self.time_limit_s} must be > 0")
         require(self.deadlock_s > 0, f"thresholds.deadlock_s = {self.deadlock_s} must be > 0")
+        require(isinstance(self.protective_stop, ProtectiveStop),
+                f"thresholds.protective_stop is a {type(self.protective_stop).__name__}; "
+                "give a cortex_sdk.contract.ProtectiveStop")
 
 
 class InterventionCause(str, enum.Enum):

@@ -12,8 +12,12 @@ CFG = InterventionConfig()
 
 def test_collision_reasons():
     assert collision_reason(StepTelemetry(), CFG) is None
-    assert collision_reason(StepTelemetry(robot_env_force=20.0), CFG) is None  # a light gripper touch
-    assert "pressed" in collision_reason(StepTelemetry(robot_env_force=400.0), CFG)
+    assert collision_reason(StepTelemetry(robot_env_force=20.0, robot_env_pair_force=20.0), CFG) is None  # a touch
+    # The protective stop reads the pair's summed force: two 100 N contacts are a 200 N press.
+    pressed = StepTelemetry(robot_env_force=100.0, robot_env_pair_force=200.0, pressing={"robot_env": "arm | bin"})
+    assert "protective stop: arm | bin pressed with 200 N" in collision_reason(pressed, CFG)
+    for channel in ("robot_object_pair_force", "object_env_pair_force"):
+        assert "protective stop" in collision_reason(StepTelemetry(**{channel: 400.0}), CFG)
     assert "link hit" in collision_reason(StepTelemetry(link_env_contact=True, robot_env_force=5.0), CFG)
     assert "arm-arm" in collision_reason(StepTelemetry(arm_arm_force=3.0), CFG)
 

@@ -47,6 +47,9 @@ class TrialRecord:
     """Stream safety events (clearance guard, limits) by kind, where the trial ran in the simulation."""
     video: str | None = None
     log: str | None = None
+    fault: str | None = None
+    """A simulation fault that ended the trial (:mod:`cortex_sdk.sim.integrity`): the simulator broke, not the
+    controller, so the trial is reported apart from the controller's failures (and never as a success)."""
 
     @property
     def interventions_by_cause(self) -> dict[str, int]:

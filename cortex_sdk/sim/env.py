@@ -8,6 +8,9 @@ every physics step (:class:`~cortex_sdk.sim.telemetry.ContactMonitor`).
 After every control step the intervention detectors run
 (:mod:`cortex_sdk.sim.interventions`); an intervention applies its minimum
 remedy, is logged, and ends the chunk early so the controller replans.
+Every physics step the integrity monitor (:mod:`cortex_sdk.sim.integrity`)
+checks the simulation itself; its first fault (``Simulation.fault``) ends
+the chunk, and the trial.
 
 A controller is any callable ``controller(obs) -> chunk`` returning a
 canonical action chunk ``(H, ACTION_DIM)``: the scripted experts and the
@@ -29,6 +32,7 @@ from cortex_sdk.control.actions import hold_chunk, to_absolute, to_relative
 from cortex_sdk.control.mapper import IKActionMapper, JointTrajectory
 from cortex_sdk.control.rotations import matrix_to_quat, matrix_to_rot6d, quat_to_matrix
 from cortex_sdk.errors import SimulationError
+from cortex_sdk.sim.integrity import IntegrityConfig, IntegrityMonitor, SimulationFault
 from cortex_sdk.sim.interventions import DeadlockDetector, InterventionConfig, collision_reason
 from cortex_sdk.sim.scene import SCENE_CAMERA, SceneIndex, SimConfig, build_scene
 from cortex_sdk.sim.telemetry import ContactMonitor, StepTelemetry
@@ -92,6 +96,8 @@ class StepRecord:
     joint_command: np.ndarray
     gripper_command: np.ndarray
     intervention: Intervention | None = None
+    fault: SimulationFault | None = None
+    """Set once the simulation broke (see :mod:`cortex_sdk.sim.integrity`): the trial must end."""
 
 
 @dataclasses.dataclass
@@ -117,6 +123,7 @@ class Simulation:
         task: Task,
         config: SimConfig | None = None,
         interventions: InterventionConfig | None = None,
+        integrity: IntegrityConfig | None = None,
     ) -> None:
         self.embodiment = embodiment
         self.task = task
@@ -126,9 +133,14 @@ class Simulation:
         self.data = mujoco.MjData(self.model)
         self.index = SceneIndex.build(self.model, embodiment, robot_bodies)
         self.n_arms = len(embodiment.arms)
-        self.monitor = ContactMonitor(self.model, self.index, self.n_arms)
         self.mapper = _mapper_at_rates(embodiment.action_mapper(), self.config)
         self._joint_act = np.array([self._actuator(name) for name in embodiment.joint_names])
+        self.monitor = ContactMonitor(self.model, self.index, self.n_arms, self._joint_act,
+                                      task.thresholds.protective_stop.torque_fraction,
+                                      tuple(a.name for a in embodiment.arms))
+        self.integrity = IntegrityMonitor(self.model, self.index, integrity)
+        self.fault: SimulationFault | None = None
+        """The first simulation fault since the reset (None while the simulation is sound)."""
         self._gripper_act = np.array(
             [self._actuator(a.gripper.actuator) if a.gripper else -1 for a in embodiment.arms]
         )
@@ -188,6 +200,9 @@ class Simulation:
         self._was_held = set()
         self._released = {}
         self._settle(0.3)
+        self.monitor.reset_torque_runs()
+        self.integrity.reset(self.data)
+        self.fault = None
         return self.observe()
 
     def _settle(self, seconds: float) -> None:
@@ -339,7 +354,7 @@ class Simulation:
             steps.append(record)
             if on_step is not None:
                 on_step(record)
-            if record.intervention is not None:
+            if record.intervention is not None or record.fault is not None:
                 return ChunkResult(steps, traj, interrupted=True)
         return ChunkResult(steps, traj, interrupted=False)
 
@@ -354,6 +369,8 @@ class Simulation:
             self._apply_gripper()
             mujoco.mj_step(self.model, self.data)
             self.monitor.observe(self.data)
+            if self.integrity.config.enabled:
+                self.integrity.observe(self.data, self.time)
         tele = self.monitor.finish()
         self._plan_ticks += 1
         self._detect_drops(tele)
@@ -362,6 +379,11 @@ class Simulation:
             time_s=self.time, progress=progress, subtask=int(self.task.subtask_index(self)), telemetry=tele,
             joint_command=cmd.q.copy(), gripper_command=self._gripper_cmd.copy(),
         )
+        if self.integrity.config.enabled:
+            record.fault = self.integrity.finish(self.data, self.time)
+            if record.fault is not None:
+                self.fault = self.fault or record.fault
+                return record  # a broken simulation decides nothing more: the trial ends
         if self.intervention_config.enabled:
             record.intervention = self._check_interventions(tele, progress)
             if record.intervention is not None:
@@ -391,7 +413,7 @@ class Simulation:
     # ------------------------------------------------------------------ interventions
 
     def _check_interventions(self, tele: StepTelemetry, progress: float) -> Intervention | None:
-        reason = collision_reason(tele, self.intervention_config)
+        reason = collision_reason(tele, self.intervention_config, self.task.thresholds.protective_stop)
         if reason:
             return self._intervene(InterventionCause.COLLISION, reason, self.rehome())
         ee = self.ee_poses()[:, :3, 3]
@@ -402,6 +424,7 @@ class Simulation:
         if reasons:
             remedy = self.task.recover(self, reasons, self.rng)
             mujoco.mj_forward(self.model, self.data)
+            self.integrity.rebase(self.data)
             return self._intervene(InterventionCause.UNRECOVERABLE, "; ".join(reasons), remedy)
         return None
 
@@ -421,6 +444,8 @@ class Simulation:
         mujoco.mj_forward(self.model, self.data)
         self.mapper.reset(self.home, self._gripper_cmd)
         self._plan, self._plan_ticks = None, 0
+        self.monitor.reset_torque_runs()
+        self.integrity.rebase(self.data)  # the teleport is the harness's, not an energy spike
         return "re-homed the arms and opened the grippers"
 
     def close(self) -> None:

@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Generator, Iterator
 
+import mujoco
 import numpy as np
 
 from cortex_sdk.contract import ACTION_DIM, ARM_ACTION_DIM, check_failure_mode
@@ -291,6 +292,55 @@ def park_positions(ee_positions: np.ndarray, active: int, workspace, push: float
         side = np.sign(p[1] - ee_positions[active][1]) or 1.0
         out.append(workspace.clip(p + np.array([0.0, side * push, lift])))
     return out
+
+
+def geom_world_half_extents(model, data, geoms: np.ndarray) -> np.ndarray:
+    """(n, 3) half extents of each geom's world-axis-aligned bounding box.
+
+    A box of half sizes ``s`` rotated by ``R`` spans ``|R| s`` along the world
+    axes; a cylinder of radius ``r`` and half length ``h`` along its axis
+    ``a`` spans ``|a_i| h + r sqrt(1 - a_i^2)`` along world axis ``i`` (its
+    end discs), a capsule ``|a_i| h + r``; anything else its bounding sphere.
+    """
+    geoms = np.asarray(geoms, dtype=int)
+    R = data.geom_xmat[geoms].reshape(-1, 3, 3)
+    size = model.geom_size[geoms]
+    kind = model.geom_type[geoms]
+    out = np.repeat(model.geom_rbound[geoms][:, None], 3, axis=1)
+    axis = np.abs(R[:, :, 2])  # the geom's local z in world coordinates, per world axis
+    box = kind == mujoco.mjtGeom.mjGEOM_BOX
+    out[box] = np.einsum("nij,nj->ni", np.abs(R[box]), size[box])
+    cyl = kind == mujoco.mjtGeom.mjGEOM_CYLINDER
+    out[cyl] = axis[cyl] * size[cyl, 1:2] + size[cyl, 0:1] * np.sqrt(np.clip(1 - axis[cyl] ** 2, 0, 1))
+    cap = kind == mujoco.mjtGeom.mjGEOM_CAPSULE
+    out[cap] = axis[cap] * size[cap, 1:2] + size[cap, 0:1]
+    sphere = kind == mujoco.mjtGeom.mjGEOM_SPHERE
+    out[sphere] = size[sphere, 0:1]
+    return out
+
+
+def pile_top(scene, center_xy: np.ndarray, radius: float, floor_z: float, exclude: tuple[int, ...] = ()) -> float:
+    """Height of the highest object surface over the disc of ``radius`` about ``center_xy``, or ``floor_z``.
+
+    An expert releases an item above this, not above the bare floor: a screw
+    lowered to 1 cm above a compartment floor with three screws lying there
+    is driven into them by the arm (and them into the floor). ``exclude``
+    lists object indices (:attr:`SceneIndex.object_bodies` order) to ignore,
+    e.g. the item being placed. Uses each geom's world bounding box, which
+    overestimates a tilted item's top by at most its radius: a release a few
+    millimetres high is a shorter drop, a release too low a press.
+    """
+    index = scene.index
+    geoms = np.flatnonzero((index.object_of_geom >= 0) & ~np.isin(index.object_of_geom, list(exclude)))
+    if not len(geoms):
+        return float(floor_z)
+    centre = scene.data.geom_xpos[geoms]
+    half = geom_world_half_extents(scene.model, scene.data, geoms)
+    # The disc overlaps a box footprint where the distance from its centre to the box is below radius.
+    gap = np.maximum(np.abs(centre[:, :2] - np.asarray(center_xy)[:2]) - half[:, :2], 0.0)
+    over = np.linalg.norm(gap, axis=1) < radius
+    tops = centre[over, 2] + half[over, 2]
+    return float(max([floor_z, *tops[tops > floor_z - 0.05]])) if len(tops) else float(floor_z)
 
 
 def grasp_height(center_z: float, support_z: float, tip_depth: float, clearance: float = 0.004) -> float:

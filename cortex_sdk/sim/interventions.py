@@ -3,8 +3,10 @@
 Three conditions count as an intervention (DESIGN.md section 4):
 
 1. **Safety-critical collision**: a robot link (not its gripper) touches the
-   environment, the gripper presses on it harder than ``collision_force``,
-   the two arms touch, or an arm hits the robot's own body.
+   environment, the two arms touch, an arm hits the robot's own body, or
+   the UR-style protective stop trips: a pair's summed normal force
+   (robot-environment, robot-object, object-environment) or a saturated
+   joint torque beyond the task's :class:`~cortex_sdk.contract.ProtectiveStop`.
 2. **Persistent deadlock**: over the task's ``deadlock_s`` window the end
    effectors keep moving (path length above ``motion_m``) while task
    progress rises by less than ``progress_eps``; or, over half that window,
@@ -27,14 +29,15 @@ import dataclasses
 import numpy as np
 
 from cortex_sdk.config import Config, require
-from cortex_sdk.contract import InterventionCause
+from cortex_sdk.contract import InterventionCause, ProtectiveStop
 from cortex_sdk.sim.telemetry import StepTelemetry
 
 
 @dataclasses.dataclass
 class InterventionConfig(Config):
-    collision_force: float = 150.0
-    """Gripper-environment normal force (N) above which a press is a collision."""
+    """Detector settings of the harness; the force and torque limits are the task's
+    (``Thresholds.protective_stop``)."""
+
     arm_arm_force: float = 0.5
     """Any contact between two arms above this force (N) is safety-critical."""
     progress_eps: float = 0.02
@@ -43,22 +46,29 @@ class InterventionConfig(Config):
     enabled: bool = True
 
     def __post_init__(self) -> None:
-        require(self.collision_force > 0, "interventions.collision_force must be > 0")
         require(self.progress_eps >= 0, "interventions.progress_eps must be >= 0")
         require(self.motion_m > 0, "interventions.motion_m must be > 0")
         require(self.oscillation_ratio > 1, "interventions.oscillation_ratio must be > 1")
 
 
-def collision_reason(t: StepTelemetry, config: InterventionConfig) -> str | None:
-    """Why this step's contacts are a safety-critical collision, or None."""
+def collision_reason(t: StepTelemetry, config: InterventionConfig, stop: ProtectiveStop | None = None) -> str | None:
+    """Why this step's contacts are a safety-critical collision, or None (``stop``: the task's limits,
+    :class:`~cortex_sdk.contract.ProtectiveStop`'s defaults if None)."""
+    stop = stop or ProtectiveStop()
     if t.arm_arm_force > config.arm_arm_force:
         return f"arm-arm contact ({t.arm_arm_force:.1f} N)"
     if t.self_force > config.arm_arm_force:
         return f"self-collision ({t.self_force:.1f} N)"
     if t.link_env_contact:
         return f"robot link hit the environment ({t.robot_env_force:.1f} N)"
-    if t.robot_env_force > config.collision_force:
-        return f"gripper pressed the environment with {t.robot_env_force:.0f} N > {config.collision_force:.0f} N"
+    for kind, value in (("robot_env", t.robot_env_pair_force), ("robot_object", t.robot_object_pair_force),
+                        ("object_env", t.object_env_pair_force)):
+        if value > stop.force_n:
+            pair = t.pressing.get(kind, kind.replace("_", "-"))
+            return f"protective stop: {pair} pressed with {value:.0f} N > {stop.force_n:.0f} N"
+    if t.torque_saturated_s >= stop.torque_hold_s:
+        return (f"protective stop: joint {t.saturated_joint} at its torque limit for {t.torque_saturated_s:.2f} s "
+                f">= {stop.torque_hold_s:.2f} s")
     return None
 
 

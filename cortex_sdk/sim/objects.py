@@ -19,6 +19,52 @@ from cortex_sdk.errors import SimulationError
 GEOM = {"box": mujoco.mjtGeom.mjGEOM_BOX, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
         "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE, "sphere": mujoco.mjtGeom.mjGEOM_SPHERE}
 
+CONTACT_SOLREF = (0.004, 1.0)
+"""Contact time constant and damping ratio of the scene's geoms (s, -)."""
+CONTACT_SOLIMP = (0.995, 0.999, 0.001, 0.5, 2.0)
+"""Contact impedance of the scene's geoms: ``d`` from 0.995 at first touch to 0.999 at 1 mm overlap."""
+MUJOCO_DEFAULT_SOLREF = (0.02, 1.0)
+MUJOCO_DEFAULT_SOLIMP = (0.9, 0.95, 0.001, 0.5, 2.0)
+FIXTURE_FLOOR_DEPTH = 0.03
+"""How far (m) a fixture's floor plate reaches down from its top surface (into the table beneath)."""
+
+
+def harden_contacts(spec: mujoco.MjSpec) -> int:
+    r"""Give every geom of ``spec`` still at MuJoCo's default ``solref`` and ``solimp`` the scene's hard ones.
+
+    Why: MuJoCo solves a contact as a soft constraint. At rest under a push
+    ``F`` its overlap is
+
+    .. math:: r = \frac{1 - d}{d} \, \frac{F}{m_\mathrm{eff} \, k}, \qquad
+              k = \frac{1}{d_\max^2 \, \tau^2 \, \zeta^2}
+
+    with ``d`` the impedance (``solimp``), ``tau, zeta`` the time constant and
+    damping ratio (``solref``) and ``m_eff`` the contact's effective mass.
+    The force per metre of overlap, ``m_eff k d / (1 - d)``, therefore falls
+    with the item's mass: the screws' former ``d = 0.95 .. 0.99`` and
+    ``tau = 4 ms``, averaged (MuJoCo averages both geoms' ``solref`` and
+    ``solimp``) with a toolbox floor's MuJoCo defaults (``d = 0.9 .. 0.95``,
+    ``tau = 20 ms``), gave an 8 g screw 0.7 to 1.9 N/mm, and the 150 N a
+    gripper can drive it with sank it up to 12.7 mm into a 10 mm floor
+    (issue 18). ``k`` cannot rise to make up for a small mass: ``tau`` must
+    stay above about two physics steps (3.3 ms at 600 Hz) or the contact
+    rings and explodes, so ``tau = 4 ms`` is kept and the mass-free factor is
+    the one raised: ``d = 0.995 .. 0.999`` makes ``(1 - d) / d`` 50 to 250
+    times smaller than MuJoCo's default, about 100 N/mm for the lightest
+    screw (0.3 mm at 30 N) and proportionally more for heavier items. An
+    impact, whose overlap is set by ``tau`` (about ``0.37 v tau``: 0.7 mm at
+    0.5 m/s), is mass-independent already. Both geoms of a contact need
+    these values (the average of hard and soft is soft), so the table,
+    fixtures and robot links get them too; geoms that chose their own (the
+    finger pads) keep them. Returns how many geoms changed.
+    """
+    changed = 0
+    for geom in spec.geoms:
+        if np.allclose(geom.solref, MUJOCO_DEFAULT_SOLREF) and np.allclose(geom.solimp, MUJOCO_DEFAULT_SOLIMP):
+            geom.solref, geom.solimp = list(CONTACT_SOLREF), list(CONTACT_SOLIMP)
+            changed += 1
+    return changed
+
 
 @dataclasses.dataclass(frozen=True)
 class Bin:
@@ -40,6 +86,23 @@ class Bin:
         return self.center[:2] + rng.uniform(-1, 1, 2) * span
 
 
+def add_floor(body: mujoco.MjsBody, name: str, half_xy: tuple[float, float], thickness: float, rgba) -> None:
+    """A fixture's floor plate: its top ``thickness`` above the body origin, its bottom
+    :data:`FIXTURE_FLOOR_DEPTH` below that top.
+
+    Why deeper than the visible ``thickness``: a box-shaped contact resolves
+    an overlap along the nearest face, so an item pressed more than half a
+    plate's depth into it is pushed out of the bottom (a screw sank through
+    10 mm floors to 4 mm below the table top). The part below the body origin
+    lies inside the table, where nothing moves: static geoms never collide
+    with each other, and the floor's top, walls and footprint are where they
+    were.
+    """
+    depth = max(FIXTURE_FLOOR_DEPTH, thickness)
+    body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=[half_xy[0], half_xy[1], depth / 2],
+                  pos=[0, 0, thickness - depth / 2], rgba=list(rgba))
+
+
 def add_bin(
     spec: mujoco.MjSpec,
     name: str,
@@ -55,7 +118,7 @@ def add_bin(
     t = thickness
     body = spec.worldbody.add_body(name=name, pos=[center_xy[0], center_xy[1], top_z])
     box = mujoco.mjtGeom.mjGEOM_BOX
-    body.add_geom(name=f"{name}_floor", type=box, size=[hx + t, hy + t, t / 2], pos=[0, 0, t / 2], rgba=rgba)
+    add_floor(body, f"{name}_floor", (hx + t, hy + t), t, rgba)
     h = wall_height / 2
     for side, (px, py, sx, sy) in {
         "xp": (hx + t / 2, 0, t / 2, hy + t),
@@ -110,7 +173,6 @@ def add_item(spec: mujoco.MjSpec, item: ItemSpec, pos: np.ndarray) -> None:
     body.add_geom(
         name=f"{item.name}_geom", type=GEOM[item.shape], size=size, mass=item.mass, rgba=list(item.rgba),
         friction=[item.friction, 0.01, 0.0005], condim=4,
-        solref=[0.004, 1.0], solimp=[0.95, 0.99, 0.001, 0.5, 2.0],
     )
 
 
@@ -166,7 +228,7 @@ def add_compartment_box(
     body = spec.worldbody.add_body(name=name, pos=[center_xy[0], center_xy[1], top_z])
     box = mujoco.mjtGeom.mjGEOM_BOX
     h = wall_height / 2
-    body.add_geom(name=f"{name}_floor", type=box, size=[hx + t, total_y / 2, t / 2], pos=[0, 0, t / 2], rgba=rgba)
+    add_floor(body, f"{name}_floor", (hx + t, total_y / 2), t, rgba)
     for side, px in (("xp", hx + t / 2), ("xn", -hx - t / 2)):
         body.add_geom(name=f"{name}_wall_{side}", type=box, size=[t / 2, total_y / 2, h], pos=[px, 0, t + h],
                       rgba=rgba)
@@ -266,7 +328,7 @@ def add_lidded_box(
     t = thickness
     box = mujoco.mjtGeom.mjGEOM_BOX
     body = spec.worldbody.add_body(name=name, pos=[0, 0, 0])
-    body.add_geom(name=f"{name}_floor", type=box, size=[hx + t, hy + t, t / 2], pos=[0, 0, t / 2], rgba=rgba)
+    add_floor(body, f"{name}_floor", (hx + t, hy + t), t, rgba)
     h = wall_height / 2
     for side, (px, py, sx, sy) in {
         "front": (-hx - t / 2, 0, t / 2, hy + t), "back": (hx + t / 2, 0, t / 2, hy + t),

@@ -275,6 +275,9 @@ def build_scene(
             f"task {task.name!r}: build_scene returned a {type(layout).__name__}; return a frozen "
             "cortex_sdk.contract.SceneLayout (or a dataclass extending it), or None"
         )
+    from cortex_sdk.sim.objects import harden_contacts
+
+    harden_contacts(spec)  # light items stay on (not in) what they touch: see objects.item_contact
     try:
         model = spec.compile()
     except Exception as exc:

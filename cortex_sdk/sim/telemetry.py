@@ -20,6 +20,21 @@ Channels (maxima over the substeps of one control step):
 - ``gripper_object_contact[arm]``: the arm's gripper touches an object;
 - ``grasp[arm]``: index of the object both fingers of that arm touch, else -1;
 - ``object_robot_force``: largest force between an object and the robot (N).
+
+Protective-stop channels (not dataset channels; see
+:class:`~cortex_sdk.contract.ProtectiveStop` for the pairs and why the
+robot-object one is a net force):
+
+- ``robot_env_pair_force``: largest summed normal force of one arm (or the
+  robot's body) against one static body (N);
+- ``robot_object_pair_force``: largest net normal force of one arm on one
+  object, all its bodies together (N);
+- ``object_env_pair_force``: largest summed normal force of one object
+  against one static body (N);
+- ``pressing``: the pair behind the largest of those three, by name;
+- ``torque_saturated_s``: longest run (s, up to this step) of an arm joint's
+  actuator force at the saturation fraction of its limit or above, and
+  ``saturated_joint`` its name.
 """
 
 from __future__ import annotations
@@ -56,6 +71,13 @@ class StepTelemetry:
     grasp: list[int] = dataclasses.field(default_factory=list)
     drop: list[int] = dataclasses.field(default_factory=list)
     """Objects released from a grasp while still in the air this step (filled by the simulator)."""
+    robot_env_pair_force: float = 0.0
+    robot_object_pair_force: float = 0.0
+    object_env_pair_force: float = 0.0
+    pressing: dict[str, str] = dataclasses.field(default_factory=dict)
+    """Contact class -> the pair (``"left arm | toolbox"``) behind that class's largest pair force."""
+    torque_saturated_s: float = 0.0
+    saturated_joint: str = ""
 
     def vector(self) -> np.ndarray:
         """Numeric channels in :data:`CHANNELS` order, for datasets."""
@@ -66,9 +88,16 @@ class StepTelemetry:
 
 
 class ContactMonitor:
-    """Accumulates contact telemetry over the physics substeps of one control step."""
+    """Accumulates contact telemetry over the physics substeps of one control step.
 
-    def __init__(self, model: mujoco.MjModel, index: SceneIndex, n_arms: int):
+    ``joint_actuators`` (the arm joints' position actuators) and
+    ``torque_fraction`` feed the joint-torque saturation channels; without
+    them those channels stay 0. ``arm_names`` name the arms in ``pressing``.
+    """
+
+    def __init__(self, model: mujoco.MjModel, index: SceneIndex, n_arms: int,
+                 joint_actuators: np.ndarray | None = None, torque_fraction: float = 1.0,
+                 arm_names: tuple[str, ...] = ()):
         self.model = model
         self.index = index
         self.n_arms = n_arms
@@ -76,16 +105,66 @@ class ContactMonitor:
             set(int(f) for f in np.unique(index.finger_of_geom[index.arm_of_geom == a]) if f >= 0)
             for a in range(n_arms)
         ]
+        # Entities of the protective stop: an arm (0..n_arms-1) or the robot's body (n_arms) for a robot
+        # geom, the object index for an object geom, the body id for a static geom.
+        self._robot_entity = np.where(index.arm_of_geom >= 0, index.arm_of_geom, n_arms)
+        self._arm_names = tuple(arm_names) or tuple(f"arm {a}" for a in range(n_arms))
+        self._object_names = tuple(model.body(b).name for b in index.object_bodies)
+        self._joint_act = np.asarray(joint_actuators if joint_actuators is not None else [], dtype=int)
+        limit = model.actuator_forcerange[self._joint_act, 1] if len(self._joint_act) else np.zeros(0)
+        limited = model.actuator_forcelimited[self._joint_act] == 1 if len(self._joint_act) else np.zeros(0, bool)
+        # An unlimited actuator never saturates: an infinite limit.
+        self._torque_limit = np.where(limited & (limit > 0), limit, np.inf) * torque_fraction
+        self._saturated_run = np.zeros(len(self._joint_act))
         self.start()
+
+    def reset_torque_runs(self) -> None:
+        """Forget saturation runs (a reset or re-home starts the arm afresh)."""
+        self._saturated_run[:] = 0.0
+
+    def _entity_name(self, kind: str, entity: int) -> str:
+        if kind == "robot":
+            return self._arm_names[entity] if entity < self.n_arms else "robot body"
+        if kind == "object":
+            return self._object_names[entity]
+        return self.model.body(entity).name or "world"
+
+    def _pair_force(self, mask: np.ndarray, left: np.ndarray, right: np.ndarray, force: np.ndarray,
+                    normal: np.ndarray | None, nright: int) -> tuple[float, int, int]:
+        """Largest per-pair force over the contacts in ``mask``: the sum of ``force`` per (left, right)
+        pair, or with ``normal`` (signed per contact) the norm of the summed force vectors."""
+        key = left[mask] * nright + right[mask]
+        pairs, inverse = np.unique(key, return_inverse=True)
+        if normal is None:
+            totals = np.bincount(inverse, weights=force[mask], minlength=len(pairs))
+        else:
+            vec = normal[mask] * force[mask, None]
+            totals = np.linalg.norm(np.stack([np.bincount(inverse, weights=vec[:, i], minlength=len(pairs))
+                                              for i in range(3)], axis=1), axis=1)
+        best = int(np.argmax(totals))
+        return float(totals[best]), int(pairs[best] // nright), int(pairs[best] % nright)
+
+    def _record_pair(self, channel: str, value: float, names: tuple[str, str]) -> None:
+        t = self.current
+        if value > getattr(t, channel):
+            setattr(t, channel, value)
+            t.pressing[channel.removesuffix("_pair_force")] = f"{names[0]} | {names[1]}"
 
     def start(self) -> None:
         self.current = StepTelemetry(
-            gripper_object_contact=[False] * self.n_arms, grasp=[-1] * self.n_arms, drop=[]
+            gripper_object_contact=[False] * self.n_arms, grasp=[-1] * self.n_arms, drop=[], pressing={}
         )
         self._touch: list[dict[int, set[int]]] = [dict() for _ in range(self.n_arms)]
 
     def observe(self, data: mujoco.MjData) -> None:
-        """Read the contacts of the current physics state (call after each mj_step)."""
+        """Read the contacts and joint torques of the current physics state (call after each mj_step)."""
+        if len(self._joint_act):
+            saturated = np.abs(data.actuator_force[self._joint_act]) >= self._torque_limit
+            self._saturated_run = np.where(saturated, self._saturated_run + self.model.opt.timestep, 0.0)
+            j = int(np.argmax(self._saturated_run))
+            if self._saturated_run[j] > self.current.torque_saturated_s:
+                self.current.torque_saturated_s = float(self._saturated_run[j])
+                self.current.saturated_joint = self.model.actuator(int(self._joint_act[j])).name
         ncon = data.ncon
         if ncon == 0:
             return
@@ -106,7 +185,14 @@ class ContactMonitor:
         grip = idx.gripper_geom[g]
         # robot vs environment; a link that is not part of a gripper touching it is a collision
         re = (robot[:, 0] & static[:, 1]) | (robot[:, 1] & static[:, 0])
+        body = self.model.geom_bodyid[g]
+        nbody = self.model.nbody
         if np.any(re):
+            side = static[:, 1]  # the robot is side 0 where the static geom is side 1
+            rent = np.where(side, self._robot_entity[g[:, 0]], self._robot_entity[g[:, 1]])
+            sbody = np.where(side, body[:, 1], body[:, 0])
+            value, r, b = self._pair_force(re, rent, sbody, force, None, nbody)
+            self._record_pair("robot_env_pair_force", value, (self._entity_name("robot", r), self._entity_name("static", b)))
             t.robot_env_force = max(t.robot_env_force, float(force[re].max()))
             link = (robot[:, 0] & ~grip[:, 0] & static[:, 1]) | (robot[:, 1] & ~grip[:, 1] & static[:, 0])
             t.link_env_contact |= bool(np.any(link & (force > 1.0)))
@@ -120,8 +206,23 @@ class ContactMonitor:
             own = both & ~cross & ((arm[:, 0] >= 0) | (arm[:, 1] >= 0)) & ~designed
             if np.any(own):
                 t.self_force = max(t.self_force, float(force[own].max()))
+        oe = ((obj[:, 0] >= 0) & static[:, 1]) | ((obj[:, 1] >= 0) & static[:, 0])
+        if np.any(oe):
+            side = obj[:, 0] >= 0
+            oent = np.where(side, obj[:, 0], obj[:, 1])
+            sbody = np.where(side, body[:, 1], body[:, 0])
+            value, o, b = self._pair_force(oe, oent, sbody, force, None, nbody)
+            self._record_pair("object_env_pair_force", value, (self._entity_name("object", o), self._entity_name("static", b)))
         ro = (robot[:, 0] & (obj[:, 1] >= 0)) | (robot[:, 1] & (obj[:, 0] >= 0))
         if np.any(ro):
+            side = robot[:, 0]
+            rent = np.where(side, self._robot_entity[g[:, 0]], self._robot_entity[g[:, 1]])
+            oent = np.where(side, obj[:, 1], obj[:, 0])
+            # The contact normal points from geom 0 to geom 1: flip it where the robot is geom 1, so every
+            # contact of a pair pushes the same way and a squeeze from both sides cancels.
+            normal = con.frame[:ncon, :3][active] * np.where(side, 1.0, -1.0)[:, None]
+            value, r, o = self._pair_force(ro, rent, oent, force, normal, max(len(self._object_names), 1))
+            self._record_pair("robot_object_pair_force", value, (self._entity_name("robot", r), self._entity_name("object", o)))
             t.object_robot_force = max(t.object_robot_force, float(force[ro].max()))
             for (g0, g1), o0, o1 in zip(g[ro], obj[ro][:, 0], obj[ro][:, 1]):
                 for geom, other_obj in ((g0, o1), (g1, o0)):

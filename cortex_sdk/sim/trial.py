@@ -6,7 +6,9 @@ resets with its seed, asks the controller for a chunk, executes
 ``SimConfig.replan_ticks`` rows of it (interventions, applied inside the
 simulation, end a chunk early), and repeats until the task's
 :meth:`~cortex_sdk.contract.Task.outcome` reports success or robot time
-reaches the limit. The result is the protocol's
+reaches the limit, or the integrity monitor reports a simulation fault
+(:mod:`cortex_sdk.sim.integrity`: the record's ``fault``, never a success).
+The result is the protocol's
 :class:`~cortex_sdk.evaluation.records.TrialRecord`.
 
 A controller is any callable ``controller(obs) -> chunk`` returning a
@@ -63,7 +65,7 @@ def run_trial(
     decision_s: list[float] = []
     events: dict[str, int] = {}
     outcome = sim.task.outcome(sim)
-    while not outcome.success and sim.time < limit:
+    while not outcome.success and sim.time < limit and sim.fault is None:
         start = time.perf_counter()
         chunk = controller(obs)
         decision_s.append(time.perf_counter() - start)
@@ -73,8 +75,11 @@ def run_trial(
             events[e.kind] = events.get(e.kind, 0) + 1
         obs = sim.observe()
         outcome = sim.task.outcome(sim)
+    # A faulted simulation proves nothing about the controller: no success, the fault on the record.
+    fault = None if sim.fault is None else str(sim.fault)
     return TrialRecord(
-        method=method, task=sim.task.name, embodiment=sim.embodiment.name, seed=seed, success=bool(outcome.success),
+        method=method, task=sim.task.name, embodiment=sim.embodiment.name, seed=seed,
+        success=bool(outcome.success) and fault is None, fault=fault,
         credit=float(outcome.credit), completion_time_s=float(min(sim.time, limit)), interventions=list(sim.interventions),
         decisions=len(decision_s), ms_per_decision=1e3 * sum(decision_s) / len(decision_s) if decision_s else None,
         safety_events=events, detail=outcome.detail, wall_time_s=time.perf_counter() - wall,

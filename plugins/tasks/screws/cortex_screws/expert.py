@@ -5,24 +5,26 @@ tips, and the tips stay :data:`TIP_CLEARANCE` above whatever the screw
 stands on, so a lying screw would need a diameter above about 24 mm to be
 pinched. Standing, shanks down to 7 mm diameter (M7) are grasped reliably.
 The arm on the screw's side picks it, releases it with its head 1 cm above
-its compartment's floor, and goes back to its home hover so the other arm
-has the toolbox to itself.
+its compartment's floor or above the screws already lying under the gripper,
+and goes back to its home hover so the other arm has the toolbox to itself.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from cortex_sdk.sim.expert import Move, ReplanningExpert, pick_place_moves
+from cortex_sdk.sim.expert import Move, ReplanningExpert, pick_place_moves, pile_top
 
 from cortex_screws.checks import position, remaining
 from cortex_screws.failures import perturbation
-from cortex_screws.scene import SCREW_TYPES, kind
+from cortex_screws.scene import SCREW_TYPES, SLOTS, kind
 
 CLEARANCE_Z = 0.15
 """Carrying height above the table top (m)."""
 TIP_CLEARANCE = 0.004
 """Finger tips stay this far above the screw head (m)."""
+RELEASE_GAP = 0.01
+"""The screw's head is released this far above the floor or the screws under it (m)."""
 GRASP_YAW = np.pi / 2
 """Fingers close along world x: along a compartment's long side."""
 
@@ -55,8 +57,12 @@ def expert(scene, rng, failure=None) -> ReplanningExpert:
             gripper = scene.embodiment.arms[arm].gripper
             grasp = grasp_point(scene, slot, gripper)
             cell = layout.toolbox.compartments[slot % len(SCREW_TYPES)]
-            # Release with the screw's head 1 cm above the compartment floor.
-            place = np.array([*cell.center[:2], cell.center[2] + 0.01 + (grasp[2] - p[2])])
+            # Release with the screw's head RELEASE_GAP above what lies under it: the compartment floor,
+            # or the screws already in it (lowering to the bare floor drives the arm into them).
+            reach = kind(slot).head_radius + 0.02  # the head and the opening fingers beside it
+            support = pile_top(scene, cell.center[:2], reach, cell.center[2], exclude=(scene.object_names.index(
+                SLOTS[slot]),))
+            place = np.array([*cell.center[:2], support + RELEASE_GAP + (grasp[2] - p[2])])
             perturb = None
             if failure is not None and not injected["done"]:
                 injected["done"] = True

@@ -70,7 +70,7 @@ def add_screw(spec: mujoco.MjSpec, name: str, kind: ScrewType, pos) -> None:
     body = spec.worldbody.add_body(name=name, pos=list(pos))
     body.add_freejoint(name=f"{name}_free")
     cyl = mujoco.mjtGeom.mjGEOM_CYLINDER
-    common = dict(condim=4, friction=[0.9, 0.01, 0.0005], solref=[0.004, 1.0], solimp=[0.95, 0.99, 0.001, 0.5, 2.0])
+    common = dict(condim=4, friction=[0.9, 0.01, 0.0005])  # contact stiffness: sim.objects.harden_contacts
     head_mass = kind.mass * 0.4
     body.add_geom(name=f"{name}_head", type=cyl, size=[kind.head_radius, kind.head_height / 2, 0],
                   pos=[0, 0, kind.head_height / 2], mass=head_mass, rgba=list(kind.rgba), **common)

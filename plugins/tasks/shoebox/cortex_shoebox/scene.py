@@ -97,7 +97,7 @@ def add_shoe(spec: mujoco.MjSpec, name: str, shoe: ShoeSpec, rgba) -> None:
     body = spec.worldbody.add_body(name=name, pos=[0, 0, 1])
     body.add_freejoint(name=f"{name}_free")
     box = mujoco.mjtGeom.mjGEOM_BOX
-    common = dict(condim=4, friction=[1.0, 0.01, 0.0005], solref=[0.004, 1.0], solimp=[0.95, 0.99, 0.001, 0.5, 2.0])
+    common = dict(condim=4, friction=[1.0, 0.01, 0.0005])  # contact stiffness: sim.objects.harden_contacts
     vol = {k: np.prod(v) for k, v in (("sole", shoe.sole), ("upper", shoe.upper), ("toe", shoe.toe))}
     total = sum(vol.values())
     body.add_geom(name=f"{name}_sole", type=box, size=list(shoe.sole), pos=[0, 0, shoe.sole[2]],
@@ -115,7 +115,7 @@ def add_paper(spec: mujoco.MjSpec, paper: PaperSpec) -> None:
     leaf on the crease hinge, a drape on the outer edge of each leaf."""
     box = mujoco.mjtGeom.mjGEOM_BOX
     rgba = [0.93, 0.92, 0.86, 1]
-    common = dict(condim=4, friction=[1.0, 0.01, 0.0005], solref=[0.004, 1.0], solimp=[0.95, 0.99, 0.001, 0.5, 2.0])
+    common = dict(condim=4, friction=[1.0, 0.01, 0.0005])  # contact stiffness: sim.objects.harden_contacts
     half_l, th = paper.length / 2, paper.half_thickness
     root = spec.worldbody.add_body(name="paper", pos=[0, 0, 1])
     root.add_freejoint(name="paper_free")

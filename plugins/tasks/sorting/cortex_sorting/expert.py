@@ -40,6 +40,8 @@ HOUSING_HALF = (0.0625, 0.03)
 """Gripper housing half extents along and across the closing direction (m)."""
 HOUSING_BOTTOM = 0.04
 """Housing underside above the TCP (m)."""
+HOUSING_CLEARANCE = 0.005
+"""The housing stays this far above an object's top while grasping it (m)."""
 TIP_DEPTH = 0.02
 """Finger tips below the TCP (m)."""
 WALL_THICKNESS = 0.01
@@ -73,12 +75,21 @@ def support_z(scene, slot: int) -> float:
     return float(scene.layout.table.top_z)
 
 
+def grasp_z(scene, slot: int, support: float, tip: float) -> float:
+    """TCP height of a top-down grasp: the object's centre, unless the finger tips would reach the support
+    (:func:`grasp_height`) or the housing the object's top (a bottle standing is taller than the fingers:
+    grasped at its centre, the housing presses 5 mm into its cap, with up to the arm's force)."""
+    p = position(scene, slot)
+    top = p[2] + half_height(scene, slot)
+    return max(grasp_height(p[2], support, tip), top - HOUSING_BOTTOM + HOUSING_CLEARANCE)
+
+
 def best_grasp(scene, slot: int) -> tuple[int, float, float, float]:
     """(slot, yaw, grasp width, finger clearance) of the best top-down grasp of an object."""
     p = position(scene, slot)
     near = neighbours(scene, slot, p)
-    grasp_z = grasp_height(p[2], support_z(scene, slot), tip_depth(scene))
-    scored = [(yaw, w, grasp_clearance(scene.layout, p[:2], yaw, w, grasp_z, near)) for yaw, w in grasp_options(scene, slot)]
+    z = grasp_z(scene, slot, support_z(scene, slot), tip_depth(scene))
+    scored = [(yaw, w, grasp_clearance(scene.layout, p[:2], yaw, w, z, near)) for yaw, w in grasp_options(scene, slot)]
     yaw, width, clearance = max(scored, key=lambda t: t[2])
     return slot, yaw, width, clearance
 
@@ -142,7 +153,7 @@ def nudge(scene, slot: int, clearance: float):
             if np.min(np.linalg.norm(near[:, :2] - start, axis=1) - near[:, 2]) < 0.02:
                 continue
         q = p[:2] + shift * u
-        gz = grasp_height(p[2], support, tip)
+        gz = grasp_z(scene, slot, support, tip)
         score = max(grasp_clearance(scene.layout, q, gy, w, gz, near) for gy, w in grasp_options(scene, slot))
         if best is None or score > best[0]:
             best = (score, np.array([*start, z]), np.array([*end, z]), yaw)
@@ -189,7 +200,8 @@ def wall_clearance(layout, xy, yaw: float, width: float, grasp_z: float) -> floa
     return float(best)
 
 
-def place_point(scene, target_bin, slot: int, width: float, yaw: float, tip: float, rng) -> np.ndarray:
+def place_point(scene, target_bin, slot: int, width: float, yaw: float, tip: float, rng,
+                held_above_centre: float = 0.0) -> np.ndarray:
     """TCP release point on the bin floor where the item lands clear of what already lies there.
 
     Candidate spots form a lattice over the bin floor, kept away from the walls by what opens
@@ -198,6 +210,8 @@ def place_point(scene, target_bin, slot: int, width: float, yaw: float, tip: flo
     already in the bin wins (the corners fill first and items stand on the floor, not on one
     another: an item released on a pile topples and may bounce out of the bin). The release is
     1 cm above the floor, or above whatever lies under the item's footprint if no spot is free.
+    ``held_above_centre`` is how far the TCP holds above the item's centre (a grasp raised for the
+    finger tips or the housing): the TCP goes that much higher, or the item is driven into the floor.
     """
     own = footprint(scene, slot)
     inside = [s for s in scene.task_state["active"] if s != slot and target_bin.contains(position(scene, s))]
@@ -228,7 +242,7 @@ def place_point(scene, target_bin, slot: int, width: float, yaw: float, tip: flo
     pile = [q[2] + half_height(scene, s) for s, q, r in zip(inside, pos, radii)
             if np.linalg.norm(q[:2] - xy) < r + own - 0.01]  # footprints are circumscribed circles
     bottom = max([floor, *pile]) + RELEASE_HEIGHT
-    return np.array([*xy, max(bottom + half_height(scene, slot), floor + tip + 0.004)])
+    return np.array([*xy, max(bottom + half_height(scene, slot) + held_above_centre, floor + tip + 0.004)])
 
 
 def half_height(scene, slot: int) -> float:
@@ -274,13 +288,13 @@ def expert(scene, rng, failure=None):
             p = position(scene, slot)
             support = support_z(scene, slot)
             grasp = p.copy()
-            grasp[2] = grasp_height(p[2], support, tip)
+            grasp[2] = grasp_z(scene, slot, support, tip)
             perturb = None
             if failure is not None and not injected["done"]:
                 injected["done"] = True
                 perturb = pick_place_perturbation(failure, rng, layout.bin_for(not cat.trash).center + [0, 0, 0.08])
             pre = pregrasp_command(width, gripper.stroke) if gripper else 0.0
-            place = place_point(scene, target_bin, slot, width, yaw, tip, rng)
+            place = place_point(scene, target_bin, slot, width, yaw, tip, rng, held_above_centre=grasp[2] - p[2])
             let_go = pregrasp_command(width, gripper.stroke, RELEASE_MARGIN) if gripper else 0.0
             yield from pick_place_moves(arm, n_arms, grasp, yaw, place,
                                         CLEARANCE_Z + table.top_z, perturb, pregrasp=pre, release=let_go,
