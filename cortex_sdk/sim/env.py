@@ -32,7 +32,7 @@ from cortex_sdk.control.actions import hold_chunk, to_absolute, to_relative
 from cortex_sdk.control.mapper import IKActionMapper, JointTrajectory
 from cortex_sdk.control.rotations import matrix_to_quat, matrix_to_rot6d, quat_to_matrix
 from cortex_sdk.errors import SimulationError
-from cortex_sdk.sim.integrity import IntegrityConfig, IntegrityMonitor, SimulationFault
+from cortex_sdk.sim.integrity import ROBOT_ENVIRONMENT, IntegrityConfig, IntegrityMonitor, SimulationFault
 from cortex_sdk.sim.interventions import DeadlockDetector, InterventionConfig, collision_reason
 from cortex_sdk.sim.scene import SCENE_CAMERA, SceneIndex, SimConfig, build_scene
 from cortex_sdk.sim.telemetry import ContactMonitor, StepTelemetry
@@ -380,9 +380,12 @@ class Simulation:
             joint_command=cmd.q.copy(), gripper_command=self._gripper_cmd.copy(),
         )
         if self.integrity.config.enabled:
-            record.fault = self.integrity.finish(self.data, self.time)
-            if record.fault is not None:
-                self.fault = self.fault or record.fault
+            fault = self.integrity.finish(self.data, self.time)
+            if (fault is not None and fault.contact == ROBOT_ENVIRONMENT and self.intervention_config.enabled
+                    and collision_reason(tele, self.intervention_config, self.task.thresholds.protective_stop)):
+                self.integrity.dismiss()  # the arm was driven into the environment: the collision below counts
+            elif fault is not None:
+                record.fault = self.fault = self.fault or fault
                 return record  # a broken simulation decides nothing more: the trial ends
         if self.intervention_config.enabled:
             record.intervention = self._check_interventions(tele, progress)

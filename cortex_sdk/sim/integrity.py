@@ -13,7 +13,9 @@ Checks (every physics step, limits in :class:`IntegrityConfig`):
 - **penetration**: a contact deeper than ``max_penetration_m`` (MuJoCo's
   contact distance ``dist < 0`` is the overlap of the two geoms) that
   involves an object (with the robot, the environment or another object)
-  or the robot against the environment. Contacts between robot links are
+  or the robot against the environment. The simulator counts the latter as
+  the collision it is where the same step raises one (a link through the
+  table, a protective stop): the controller drove the arm there. Contacts between robot links are
   left out: the collision meshes of neighbouring links overlap by
   construction (:class:`~cortex_sdk.sim.scene.SceneIndex`'s structural pairs)
   and arm-arm and self contact are collisions of the protocol already.
@@ -76,6 +78,8 @@ class SimulationFault:
     kind: str
     time_s: float
     detail: str
+    contact: str = ""
+    """For a penetration, its contact class (:data:`OBJECT` or :data:`ROBOT_ENVIRONMENT`)."""
 
     def __str__(self) -> str:
         return f"{self.kind} at {self.time_s:.2f} s: {self.detail}"
@@ -149,7 +153,7 @@ class IntegrityMonitor:
                     self._fault = SimulationFault(
                         "penetration", time_s,
                         f"{self._pair(int(g[i, 0]), int(g[i, 1]))} overlap by {1e3 * depth[i]:.1f} mm "
-                        f"> {1e3 * self.config.max_penetration_m:.1f} mm")
+                        f"> {1e3 * self.config.max_penetration_m:.1f} mm", contact=kind)
         if self._fault is None and len(self._objects):
             vel = data.cvel[self._objects]  # [angular, linear] at the body's centre of mass frame origin
             speed = np.linalg.norm(vel[:, 3:], axis=1)
@@ -184,6 +188,11 @@ class IntegrityMonitor:
     @property
     def fault(self) -> SimulationFault | None:
         return self._fault
+
+    def dismiss(self) -> None:
+        """Drop the step's fault: the simulator decided it was a protocol event (a robot driven into the
+        environment is a collision the harness counts and re-homes, not a broken simulation)."""
+        self._fault = None
 
 
 __all__ = ["IntegrityConfig", "IntegrityMonitor", "SimulationFault", "OBJECT", "ROBOT_ENVIRONMENT"]

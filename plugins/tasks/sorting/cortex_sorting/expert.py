@@ -26,6 +26,7 @@ from cortex_sdk.sim.expert import (
     park_positions,
     pick_place_moves,
     pick_place_perturbation,
+    pile_top,
     pregrasp_command,
     top_down_rotation,
 )
@@ -210,7 +211,7 @@ def place_point(scene, target_bin, slot: int, width: float, yaw: float, tip: flo
     already in the bin wins (the corners fill first and items stand on the floor, not on one
     another: an item released on a pile topples and may bounce out of the bin). The release is
     1 cm above the floor, or above whatever lies under the item's footprint if no spot is free.
-    ``held_above_centre`` is how far the TCP holds above the item's centre (a grasp raised for the
+    The finger tips stay above whatever lies under the fingers. ``held_above_centre`` is how far the TCP holds above the item's centre (a grasp raised for the
     finger tips or the housing): the TCP goes that much higher, or the item is driven into the floor.
     """
     own = footprint(scene, slot)
@@ -242,7 +243,14 @@ def place_point(scene, target_bin, slot: int, width: float, yaw: float, tip: flo
     pile = [q[2] + half_height(scene, s) for s, q, r in zip(inside, pos, radii)
             if np.linalg.norm(q[:2] - xy) < r + own - 0.01]  # footprints are circumscribed circles
     bottom = max([floor, *pile]) + RELEASE_HEIGHT
-    return np.array([*xy, max(bottom + half_height(scene, slot) + held_above_centre, floor + tip + 0.004)])
+    # The fingers beside the item reach as low as its bottom: they must clear what lies under them too,
+    # or the arm presses a neighbour into the floor (300 N measured) while lowering.
+    half_span = (width + RELEASE_MARGIN) / 2 + FINGER_HALF_THICKNESS
+    held = scene.object_names.index(SLOTS[slot])
+    under_fingers = max(pile_top(scene, xy + sign * half_span * closing_direction(yaw), FINGER_HALF_WIDTH + 0.004,
+                                 floor, exclude=(held,)) for sign in (1.0, -1.0))
+    return np.array([*xy, max(bottom + half_height(scene, slot) + held_above_centre, floor + tip + 0.004,
+                              under_fingers + tip + 0.004)])
 
 
 def half_height(scene, slot: int) -> float:
