@@ -376,8 +376,9 @@ class ProtectiveStop(Config):
       normal force, because a grasp's squeeze (up to the gripper's force
       per finger, from both sides) cancels inside the gripper as it does in a
       real wrist force sensor, while a press does not;
-    - object-environment: one object against one static body:
-      ``sum_i f_i`` > ``force_n`` (an item driven into a floor);
+    - object-environment: one object the robot touches against one static
+      body: ``sum_i f_i`` > ``force_n`` (an item driven into a floor; a
+      falling item's landing is no press of the robot's);
     - joint torque: an arm joint's actuator force at ``torque_fraction`` of
       its limit or more for ``torque_hold_s`` (the arm pushes on something it
       cannot move).

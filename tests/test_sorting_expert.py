@@ -9,9 +9,11 @@ import pytest
 from cortex_sdk import registry
 from cortex_sdk.contract import InterventionCause
 from cortex_sdk.sim.env import Simulation
+from cortex_sdk.sim.expert import closing_direction, pile_top
 from cortex_sdk.sim.objects import set_free_pose
 from cortex_sdk.sim.scene import SimConfig
-from cortex_sorting.expert import best_grasp, place_point, wall_clearance
+from cortex_sorting.expert import (FINGER_HALF_THICKNESS, FINGER_HALF_WIDTH, RELEASE_MARGIN, best_grasp, place_point,
+                                   wall_clearance)
 from cortex_sorting.scene import SLOTS, category, item_spec, storage
 
 BOTTLE = 0  # slot 0 is a bottle (an item: the right bin)
@@ -70,11 +72,17 @@ def test_items_placed_one_after_another_stand_on_the_bin_floor_while_it_has_room
         assert np.all(np.abs(release[:2] - target.center[:2]) <= target.inner_half - 0.02)
         # Released just above the floor, not on top of an earlier item.
         on_floor.append(bool(release[2] <= floor + spec.half_height + 0.011 + 1e-9))
+        # Never with a finger pressing on what lies beside it: the finger tips (0.02 below the TCP) clear
+        # everything under the open fingers.
+        fingers = release[:2] + np.array([[1.0], [-1.0]]) * ((width + RELEASE_MARGIN) / 2 + FINGER_HALF_THICKNESS) \
+            * closing_direction(yaw)
+        held = sim.object_names.index(SLOTS[s])
+        assert all(release[2] - 0.02 > pile_top(sim, f, FINGER_HALF_WIDTH, floor, exclude=(held,)) for f in fingers)
         set_free_pose(sim.model, sim.data, SLOTS[s], [*release[:2], floor + spec.half_height], [1, 0, 0, 0])
         mujoco.mj_forward(sim.model, sim.data)
-    # A trial has 10 to 15 objects, about six of them items: those all stand on the floor
-    # (the eighth may have to go on top when all eight item slots take part).
-    assert all(on_floor[:6]) and sum(on_floor) >= 7, on_floor
+    # A trial's 10 to 15 objects hold 3 to 8 items, 5 on average: five stand on the floor with room for the
+    # open fingers beside them; later ones go on top rather than with a finger on a standing neighbour.
+    assert all(on_floor[:5]), on_floor
 
 
 def test_expert_frees_a_bottle_lying_against_the_tote_wall_and_sorts_it(sim):

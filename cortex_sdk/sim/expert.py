@@ -319,8 +319,12 @@ def geom_world_half_extents(model, data, geoms: np.ndarray) -> np.ndarray:
     return out
 
 
-def pile_top(scene, center_xy: np.ndarray, radius: float, floor_z: float, exclude: tuple[int, ...] = ()) -> float:
+def pile_top(scene, center_xy: np.ndarray, radius: float, floor_z: float, exclude: tuple[int, ...] = (),
+             box: tuple[float, float, float] | None = None) -> float:
     """Height of the highest object surface over the disc of ``radius`` about ``center_xy``, or ``floor_z``.
+
+    With ``box = (half_x, half_y, angle)`` the footprint is that rectangle about ``center_xy``
+    instead, its x axis at ``angle`` from world x (a gripper housing); ``radius`` is then unused.
 
     An expert releases an item above this, not above the bare floor: a screw
     lowered to 1 cm above a compartment floor with three screws lying there
@@ -336,9 +340,16 @@ def pile_top(scene, center_xy: np.ndarray, radius: float, floor_z: float, exclud
         return float(floor_z)
     centre = scene.data.geom_xpos[geoms]
     half = geom_world_half_extents(scene.model, scene.data, geoms)
-    # The disc overlaps a box footprint where the distance from its centre to the box is below radius.
-    gap = np.maximum(np.abs(centre[:, :2] - np.asarray(center_xy)[:2]) - half[:, :2], 0.0)
-    over = np.linalg.norm(gap, axis=1) < radius
+    offset = centre[:, :2] - np.asarray(center_xy)[:2]
+    if box is None:
+        # The disc overlaps a box footprint where the distance from its centre to the box is below radius.
+        over = np.linalg.norm(np.maximum(np.abs(offset) - half[:, :2], 0.0), axis=1) < radius
+    else:
+        c, s = np.cos(box[2]), np.sin(box[2])
+        R = np.array([[c, -s], [s, c]])
+        local = offset @ R  # rows: offsets in the rectangle's frame
+        reach = np.abs(half[:, :2] @ R)  # each footprint's extent along the rectangle's axes (conservative)
+        over = np.all(np.abs(local) <= np.array(box[:2]) + reach, axis=1)
     tops = centre[over, 2] + half[over, 2]
     return float(max([floor_z, *tops[tops > floor_z - 0.05]])) if len(tops) else float(floor_z)
 

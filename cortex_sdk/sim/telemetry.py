@@ -30,7 +30,7 @@ robot-object one is a net force):
 - ``robot_object_pair_force``: largest net normal force of one arm on one
   object, all its bodies together (N);
 - ``object_env_pair_force``: largest summed normal force of one object
-  against one static body (N);
+  that the robot touches against one static body (N);
 - ``pressing``: the pair behind the largest of those three, by name;
 - ``torque_saturated_s``: longest run (s, up to this step) of an arm joint's
   actuator force at the saturation fraction of its limit or above, and
@@ -207,13 +207,17 @@ class ContactMonitor:
             if np.any(own):
                 t.self_force = max(t.self_force, float(force[own].max()))
         oe = ((obj[:, 0] >= 0) & static[:, 1]) | ((obj[:, 1] >= 0) & static[:, 0])
+        ro = (robot[:, 0] & (obj[:, 1] >= 0)) | (robot[:, 1] & (obj[:, 0] >= 0))
+        # Only an object the robot touches now: a robot drives it into the environment. A falling or toppling
+        # item's landing is an impact of its own (hard contacts make brief 200 N peaks), no robot's press.
+        pushed = np.unique(np.where(robot[:, 0], obj[:, 1], obj[:, 0])[ro])
+        oe &= np.isin(np.where(obj[:, 0] >= 0, obj[:, 0], obj[:, 1]), pushed)
         if np.any(oe):
             side = obj[:, 0] >= 0
             oent = np.where(side, obj[:, 0], obj[:, 1])
             sbody = np.where(side, body[:, 1], body[:, 0])
             value, o, b = self._pair_force(oe, oent, sbody, force, None, nbody)
             self._record_pair("object_env_pair_force", value, (self._entity_name("object", o), self._entity_name("static", b)))
-        ro = (robot[:, 0] & (obj[:, 1] >= 0)) | (robot[:, 1] & (obj[:, 0] >= 0))
         if np.any(ro):
             side = robot[:, 0]
             rent = np.where(side, self._robot_entity[g[:, 0]], self._robot_entity[g[:, 1]])

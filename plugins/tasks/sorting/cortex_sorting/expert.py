@@ -50,9 +50,12 @@ RELEASE_MARGIN = 0.01
 """The fingers open to the item's width plus this to let go (m): a narrow release fits more items in a bin."""
 RELEASE_HEIGHT = 0.01
 """Gap (m) between a released item and the floor (or pile) under it."""
-NUDGE_PRESS = 0.005
-"""How far (m) the closed fingers press into an object's top while rolling or dragging it."""
+NUDGE_PRESS = 0.002
+"""How far (m) the closed fingers press into an object's top while rolling or dragging it: with hard contacts
+the arm's servo turns each millimetre into about 30 N (5 mm tripped the 150 N protective stop)."""
 MAX_NUDGES = 3
+SETTLE_CHECKS = 8
+"""After a nudge, wait up to this many 0.2 s holds for the object to come to rest before planning its grasp."""
 """Nudges per object before the expert tries its best grasp anyway."""
 CLEARANCE_Z = 0.2
 """Carrying height above the table top (m)."""
@@ -76,21 +79,52 @@ def support_z(scene, slot: int) -> float:
     return float(scene.layout.table.top_z)
 
 
-def grasp_z(scene, slot: int, support: float, tip: float) -> float:
+def grasp_z(scene, slot: int, support: float, tip: float, yaw: float | None = None) -> float:
     """TCP height of a top-down grasp: the object's centre, unless the finger tips would reach the support
     (:func:`grasp_height`) or the housing the object's top (a bottle standing is taller than the fingers:
-    grasped at its centre, the housing presses 5 mm into its cap, with up to the arm's force)."""
+    grasped at its centre, the housing presses 5 mm into its cap, with up to the arm's force). With the
+    grasp's ``yaw``, the housing also clears every neighbour under its footprint (a can 5 cm beside the
+    object: 420 N on its top, measured)."""
     p = position(scene, slot)
     top = p[2] + half_height(scene, slot)
+    if yaw is not None:
+        d = closing_direction(yaw)
+        held = scene.object_names.index(SLOTS[slot])
+        top = pile_top(scene, p[:2], 0.0, top, exclude=(held,),
+                       box=(HOUSING_HALF[0], HOUSING_HALF[1], float(np.arctan2(d[1], d[0]))))
     return max(grasp_height(p[2], support, tip), top - HOUSING_BOTTOM + HOUSING_CLEARANCE)
+
+
+def fingers_land_free(scene, slot: int, yaw: float, width: float, z: float, tip: float) -> bool:
+    """Whether both open fingers descend to ``z - tip`` beside the object without landing on a neighbour
+    (checked on the neighbours' real extents: a leaning bottle reaches beyond its footprint circle)."""
+    p = position(scene, slot)
+    d = closing_direction(yaw)
+    offset = ((width + 0.025) / 2 + FINGER_HALF_THICKNESS) * d  # pregrasp_command's opening
+    held = scene.object_names.index(SLOTS[slot])
+    finger = (FINGER_HALF_THICKNESS, FINGER_HALF_WIDTH, float(np.arctan2(d[1], d[0])))
+    return all(pile_top(scene, p[:2] + sign * offset, 0.0, -np.inf, exclude=(held,), box=finger) < z - tip
+               for sign in (1.0, -1.0))
+
+
+def reaches(scene, slot: int, z: float, tip: float) -> bool:
+    """Whether finger tips at ``z - tip`` reach at least 1.5 cm down the object's side (a grasp raised
+    for the housing may leave them above a short object)."""
+    return z - tip <= position(scene, slot)[2] + half_height(scene, slot) - 0.015
 
 
 def best_grasp(scene, slot: int) -> tuple[int, float, float, float]:
     """(slot, yaw, grasp width, finger clearance) of the best top-down grasp of an object."""
     p = position(scene, slot)
     near = neighbours(scene, slot, p)
-    z = grasp_z(scene, slot, support_z(scene, slot), tip_depth(scene))
-    scored = [(yaw, w, grasp_clearance(scene.layout, p[:2], yaw, w, z, near)) for yaw, w in grasp_options(scene, slot)]
+    support, tip = support_z(scene, slot), tip_depth(scene)
+    scored = []
+    for yaw, w in grasp_options(scene, slot):
+        z = grasp_z(scene, slot, support, tip, yaw)
+        # A grasp whose fingers cannot reach the object under a tall neighbour's top, or would land on a
+        # neighbour, waits (other objects first, or a nudge).
+        feasible = reaches(scene, slot, z, tip) and fingers_land_free(scene, slot, yaw, w, z, tip)
+        scored.append((yaw, w, grasp_clearance(scene.layout, p[:2], yaw, w, z, near) if feasible else -1.0))
     yaw, width, clearance = max(scored, key=lambda t: t[2])
     return slot, yaw, width, clearance
 
@@ -211,7 +245,8 @@ def place_point(scene, target_bin, slot: int, width: float, yaw: float, tip: flo
     already in the bin wins (the corners fill first and items stand on the floor, not on one
     another: an item released on a pile topples and may bounce out of the bin). The release is
     1 cm above the floor, or above whatever lies under the item's footprint if no spot is free.
-    The finger tips stay above whatever lies under the fingers. ``held_above_centre`` is how far the TCP holds above the item's centre (a grasp raised for the
+    The finger tips stay above whatever lies under the fingers, the housing above whatever lies under
+    it (a standing neighbour is taller than the fingers are long). ``held_above_centre`` is how far the TCP holds above the item's centre (a grasp raised for the
     finger tips or the housing): the TCP goes that much higher, or the item is driven into the floor.
     """
     own = footprint(scene, slot)
@@ -227,8 +262,15 @@ def place_point(scene, target_bin, slot: int, width: float, yaw: float, tip: flo
     spots = target_bin.center[:2] + np.stack([gx.ravel(), gy.ravel()], axis=1) * span
     spots = spots + rng.uniform(-0.002, 0.002, spots.shape)
 
+    half_span = (width + RELEASE_MARGIN) / 2 + FINGER_HALF_THICKNESS
+    finger_offset = half_span * closing_direction(yaw)
+
     def gap(xy):
-        return min((float(np.linalg.norm(q[:2] - xy)) - r - own for q, r in zip(pos, radii)), default=1.0)
+        """Room between the item (and the fingers beside it) and the footprints already in the bin."""
+        item = min((float(np.linalg.norm(q[:2] - xy)) - r - own for q, r in zip(pos, radii)), default=1.0)
+        fingers = min((float(np.linalg.norm(q[:2] - (xy + sign * finger_offset))) - r - FINGER_HALF_WIDTH
+                       for q, r in zip(pos, radii) for sign in (1.0, -1.0)), default=1.0)
+        return min(item, fingers)
 
     tall = half_height(scene, slot) > target_bin.wall_height / 2
 
@@ -245,12 +287,13 @@ def place_point(scene, target_bin, slot: int, width: float, yaw: float, tip: flo
     bottom = max([floor, *pile]) + RELEASE_HEIGHT
     # The fingers beside the item reach as low as its bottom: they must clear what lies under them too,
     # or the arm presses a neighbour into the floor (300 N measured) while lowering.
-    half_span = (width + RELEASE_MARGIN) / 2 + FINGER_HALF_THICKNESS
     held = scene.object_names.index(SLOTS[slot])
-    under_fingers = max(pile_top(scene, xy + sign * half_span * closing_direction(yaw), FINGER_HALF_WIDTH + 0.004,
-                                 floor, exclude=(held,)) for sign in (1.0, -1.0))
+    under_fingers = max(pile_top(scene, xy + sign * finger_offset, FINGER_HALF_WIDTH + 0.004, floor, exclude=(held,))
+                        for sign in (1.0, -1.0))
+    angle = float(np.arctan2(finger_offset[1], finger_offset[0]))
+    under_housing = pile_top(scene, xy, 0.0, floor, exclude=(held,), box=(HOUSING_HALF[0], HOUSING_HALF[1], angle))
     return np.array([*xy, max(bottom + half_height(scene, slot) + held_above_centre, floor + tip + 0.004,
-                              under_fingers + tip + 0.004)])
+                              under_fingers + tip + 0.004, under_housing - HOUSING_BOTTOM + HOUSING_CLEARANCE)])
 
 
 def half_height(scene, slot: int) -> float:
@@ -286,6 +329,12 @@ def expert(scene, rng, failure=None):
                     yield from nudge_moves(arm, n_arms, start, end, push_yaw, CLEARANCE_Z + table.top_z,
                                            park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
                                                                scene.embodiment.limits.workspace))
+                    # A rolled cylinder keeps rolling: plan the grasp where it comes to rest, or a finger
+                    # descends onto it (300 N on its side, measured) where it was when the push ended.
+                    for _ in range(SETTLE_CHECKS):
+                        if scene.at_rest(SLOTS[slot]):
+                            break
+                        yield Move([None] * n_arms, [None] * n_arms, [0.0] * n_arms, dwell_s=0.2, label="settle")
                     continue
             cat = category(slot)
             target_bin = layout.bin_for(cat.trash)
@@ -296,7 +345,7 @@ def expert(scene, rng, failure=None):
             p = position(scene, slot)
             support = support_z(scene, slot)
             grasp = p.copy()
-            grasp[2] = grasp_z(scene, slot, support, tip)
+            grasp[2] = grasp_z(scene, slot, support, tip, yaw)
             perturb = None
             if failure is not None and not injected["done"]:
                 injected["done"] = True
