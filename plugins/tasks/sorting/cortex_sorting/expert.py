@@ -54,9 +54,11 @@ NUDGE_PRESS = 0.002
 """How far (m) the closed fingers press into an object's top while rolling or dragging it: with hard contacts
 the arm's servo turns each millimetre into about 30 N (5 mm tripped the 150 N protective stop)."""
 MAX_NUDGES = 3
+"""Nudges per object before the expert tries its best grasp anyway."""
 SETTLE_CHECKS = 8
 """After a nudge, wait up to this many 0.2 s holds for the object to come to rest before planning its grasp."""
-"""Nudges per object before the expert tries its best grasp anyway."""
+REPLAN_DRIFT = 0.01
+"""An object that moved this far (m) between planning its grasp and the descent is planned for again."""
 CLEARANCE_Z = 0.2
 """Carrying height above the table top (m)."""
 
@@ -353,10 +355,13 @@ def expert(scene, rng, failure=None):
             pre = pregrasp_command(width, gripper.stroke) if gripper else 0.0
             place = place_point(scene, target_bin, slot, width, yaw, tip, rng, held_above_centre=grasp[2] - p[2])
             let_go = pregrasp_command(width, gripper.stroke, RELEASE_MARGIN) if gripper else 0.0
-            yield from pick_place_moves(arm, n_arms, grasp, yaw, place,
-                                        CLEARANCE_Z + table.top_z, perturb, pregrasp=pre, release=let_go,
-                                        park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
-                                                            scene.embodiment.limits.workspace))
+            for move in pick_place_moves(arm, n_arms, grasp, yaw, place,
+                                         CLEARANCE_Z + table.top_z, perturb, pregrasp=pre, release=let_go,
+                                         park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
+                                                             scene.embodiment.limits.workspace)):
+                if move.label == "descend" and np.linalg.norm(position(scene, slot)[:2] - p[:2]) > REPLAN_DRIFT:
+                    break  # it rolled since the grasp was planned (a finger would land on it): plan afresh
+                yield move
 
     return ReplanningExpert(plan, scene, n_arms=n_arms, control_dt=scene.config.control_dt, max_moves_s=4.0)
 
