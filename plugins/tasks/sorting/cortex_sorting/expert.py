@@ -282,20 +282,29 @@ def place_point(scene, target_bin, slot: int, width: float, yaw: float, tip: flo
         g = gap(xy)
         return min(g, 0.02) + 0.5 * wall if tall else g
 
-    xy = spots[int(np.argmax([score(xy) for xy in spots]))]
     floor = float(target_bin.center[2])
-    pile = [q[2] + half_height(scene, s) for s, q, r in zip(inside, pos, radii)
-            if np.linalg.norm(q[:2] - xy) < r + own - 0.01]  # footprints are circumscribed circles
-    bottom = max([floor, *pile]) + RELEASE_HEIGHT
-    # The fingers beside the item reach as low as its bottom: they must clear what lies under them too,
-    # or the arm presses a neighbour into the floor (300 N measured) while lowering.
     held = scene.object_names.index(SLOTS[slot])
-    under_fingers = max(pile_top(scene, xy + sign * finger_offset, FINGER_HALF_WIDTH + 0.004, floor, exclude=(held,))
-                        for sign in (1.0, -1.0))
     angle = float(np.arctan2(finger_offset[1], finger_offset[0]))
-    under_housing = pile_top(scene, xy, 0.0, floor, exclude=(held,), box=(HOUSING_HALF[0], HOUSING_HALF[1], angle))
-    return np.array([*xy, max(bottom + half_height(scene, slot) + held_above_centre, floor + tip + 0.004,
-                              under_fingers + tip + 0.004, under_housing - HOUSING_BOTTOM + HOUSING_CLEARANCE)])
+    lowest = max(floor + RELEASE_HEIGHT + half_height(scene, slot) + held_above_centre, floor + tip + 0.004)
+
+    def release_z(xy) -> float:
+        pile = [q[2] + half_height(scene, s) for s, q, r in zip(inside, pos, radii)
+                if np.linalg.norm(q[:2] - xy) < r + own - 0.01]  # footprints are circumscribed circles
+        bottom = max([floor, *pile]) + RELEASE_HEIGHT
+        # The fingers beside the item reach as low as its bottom and the housing lies lower than a standing
+        # neighbour's top: both must clear what lies under them, or the arm presses a neighbour into the
+        # floor (300 N measured) while lowering.
+        under_fingers = max(pile_top(scene, xy + sign * finger_offset, FINGER_HALF_WIDTH + 0.004, floor,
+                                     exclude=(held,)) for sign in (1.0, -1.0))
+        under_housing = pile_top(scene, xy, 0.0, floor, exclude=(held,),
+                                 box=(HOUSING_HALF[0], HOUSING_HALF[1], angle))
+        return max(bottom + half_height(scene, slot) + held_above_centre, floor + tip + 0.004,
+                   under_fingers + tip + 0.004, under_housing - HOUSING_BOTTOM + HOUSING_CLEARANCE)
+
+    heights = [release_z(xy) for xy in spots]
+    # A spot where the item can go down to the floor beats any raised one; among those, the widest gap.
+    best = int(np.argmax([score(xy) - (1.0 if z > lowest + 1e-6 else 0.0) for xy, z in zip(spots, heights)]))
+    return np.array([*spots[best], heights[best]])
 
 
 def half_height(scene, slot: int) -> float:
