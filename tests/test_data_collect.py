@@ -96,7 +96,9 @@ def test_collected_dataset_has_the_documented_features(collected):
     poses = reader.column("observation.environment_state")
     start = reader.bounds[0][0]
     assert np.linalg.norm(poses[start, 3:6]) == pytest.approx(1.0, abs=1e-5)  # a unit rotation column
-    assert np.ptp(poses[:, 1]) > 0.1  # the item travels from the source bin to the target bin (0.4 m apart in y)
+    # The state follows the item: within the 3 s the clean episode's grasp lifts it out of the source bin
+    # (3.7 cm by 3 s; the rushed episode's press on it now trips the protective stop before it travels).
+    assert np.ptp(poses[:, 2]) > 0.02
     for channel in (*CHANNELS, "grasp", "drop"):
         assert feats[f"telemetry.{channel}"]["shape"] == [1]
         assert np.all(np.isfinite(reader.column(f"telemetry.{channel}")))

@@ -10,7 +10,8 @@
 Modules: :mod:`~cortex_sdk.sim.scene` (assembling the MuJoCo model),
 :mod:`~cortex_sdk.sim.env` (the simulated robot), :mod:`~cortex_sdk.sim.trial`
 (a seeded trial), :mod:`~cortex_sdk.sim.interventions` (the protocol's
-detectors), :mod:`~cortex_sdk.sim.telemetry` (contacts), :mod:`~cortex_sdk.sim.objects`
+detectors), :mod:`~cortex_sdk.sim.integrity` (simulation faults),
+:mod:`~cortex_sdk.sim.telemetry` (contacts), :mod:`~cortex_sdk.sim.objects`
 and :mod:`~cortex_sdk.sim.expert` (building blocks for task plugins).
 
 Names resolve on first use (PEP 562): importing one submodule does not load
@@ -27,6 +28,7 @@ _EXPORTS = {
     "Simulation": "cortex_sdk.sim.env", "Observation": "cortex_sdk.sim.env", "StepRecord": "cortex_sdk.sim.env",
     "SimConfig": "cortex_sdk.sim.scene", "SCENE_CAMERA": "cortex_sdk.sim.scene",
     "InterventionConfig": "cortex_sdk.sim.interventions",
+    "IntegrityConfig": "cortex_sdk.sim.integrity", "SimulationFault": "cortex_sdk.sim.integrity",
     "run_trial": "cortex_sdk.sim.trial", "Controller": "cortex_sdk.sim.trial",
 }
 __all__ = sorted(_EXPORTS)

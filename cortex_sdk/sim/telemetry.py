@@ -192,7 +192,8 @@ class ContactMonitor:
             rent = np.where(side, self._robot_entity[g[:, 0]], self._robot_entity[g[:, 1]])
             sbody = np.where(side, body[:, 1], body[:, 0])
             value, r, b = self._pair_force(re, rent, sbody, force, None, nbody)
-            self._record_pair("robot_env_pair_force", value, (self._entity_name("robot", r), self._entity_name("static", b)))
+            self._record_pair("robot_env_pair_force", value,
+                              (self._entity_name("robot", r), self._entity_name("static", b)))
             t.robot_env_force = max(t.robot_env_force, float(force[re].max()))
             link = (robot[:, 0] & ~grip[:, 0] & static[:, 1]) | (robot[:, 1] & ~grip[:, 1] & static[:, 0])
             t.link_env_contact |= bool(np.any(link & (force > 1.0)))
@@ -217,7 +218,8 @@ class ContactMonitor:
             oent = np.where(side, obj[:, 0], obj[:, 1])
             sbody = np.where(side, body[:, 1], body[:, 0])
             value, o, b = self._pair_force(oe, oent, sbody, force, None, nbody)
-            self._record_pair("object_env_pair_force", value, (self._entity_name("object", o), self._entity_name("static", b)))
+            self._record_pair("object_env_pair_force", value,
+                              (self._entity_name("object", o), self._entity_name("static", b)))
         if np.any(ro):
             side = robot[:, 0]
             rent = np.where(side, self._robot_entity[g[:, 0]], self._robot_entity[g[:, 1]])
@@ -226,7 +228,8 @@ class ContactMonitor:
             # contact of a pair pushes the same way and a squeeze from both sides cancels.
             normal = con.frame[:ncon, :3][active] * np.where(side, 1.0, -1.0)[:, None]
             value, r, o = self._pair_force(ro, rent, oent, force, normal, max(len(self._object_names), 1))
-            self._record_pair("robot_object_pair_force", value, (self._entity_name("robot", r), self._entity_name("object", o)))
+            self._record_pair("robot_object_pair_force", value,
+                              (self._entity_name("robot", r), self._entity_name("object", o)))
             t.object_robot_force = max(t.object_robot_force, float(force[ro].max()))
             for (g0, g1), o0, o1 in zip(g[ro], obj[ro][:, 0], obj[ro][:, 1]):
                 for geom, other_obj in ((g0, o1), (g1, o0)):

@@ -248,8 +248,10 @@ def place_point(scene, target_bin, slot: int, width: float, yaw: float, tip: flo
     another: an item released on a pile topples and may bounce out of the bin). The release is
     1 cm above the floor, or above whatever lies under the item's footprint if no spot is free.
     The finger tips stay above whatever lies under the fingers, the housing above whatever lies under
-    it (a standing neighbour is taller than the fingers are long). ``held_above_centre`` is how far the TCP holds above the item's centre (a grasp raised for the
-    finger tips or the housing): the TCP goes that much higher, or the item is driven into the floor.
+    it (a standing neighbour is taller than the fingers are long); spots where the item still goes
+    down to the floor come first. ``held_above_centre`` is how far the TCP holds above the item's
+    centre (a grasp raised for the finger tips or the housing): the TCP goes that much higher, or
+    the item is driven into the floor.
     """
     own = footprint(scene, slot)
     inside = [s for s in scene.task_state["active"] if s != slot and target_bin.contains(position(scene, s))]
