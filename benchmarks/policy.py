@@ -16,6 +16,18 @@ For ``RUN/<method>`` (a finetune checkpoint of ``cortex train``) on its task and
   (no learning): the fraction that succeeds. What it cannot reproduce, no policy will.
 - ``head_samples_per_s``: the reactive head's training rate on cached latents (batch 256).
 
+With ``--method cortex`` (a plan-and-act checkpoint), two planning diagnostics on the held-out successful
+episodes, per subtask (the task's labels), and their worst or median over subtasks:
+
+- ``world_model_error_vs_no_change``: at the rollout token's step ``h = goal_step`` (the end of the
+  action chunk), ``mean ||z_hat_{t+h} - z_{t+h}|| / mean ||z_t - z_{t+h}||``, where ``z_hat`` is one
+  world-model sample and ``z`` the encoder's latents of the recorded frames. Below 1 the world model
+  predicts better than "nothing changes"; issue 17's aim is at most 0.5 in every subtask.
+- ``candidate_spread_vs_noise_spread``: at each frame, the RMS spread (cm) of the chunk endpoint (arm
+  0's position after the last action) over ``k = 8`` candidate futures, each conditioning the head with
+  the same action noise, against the spread over 8 action-noise draws (temperature 1) with the first
+  candidate alone. Above 1 the choice of future moves the action more than the noise does; the aim is 2.
+
 Writes ``benchmarks/results/policy.json`` (with the machine's load: the 2 shared cores are noisy).
 """
 
@@ -131,6 +143,119 @@ def chunk_error(run: Path, method: str) -> dict:
             "grasp_cm": round(float(err[grasp_mask].mean()) * 100, 3) if bool(grasp_mask.any()) else None}
 
 
+def _held_out_latents(run: Path, method: str, max_frames: int):
+    """The model, its action normaliser and, for up to ``max_frames`` frames of held-out successful episodes:
+    latents ``z_t``, contexts, direct observations, subtask labels and the latent ``goal_step * wm_stride``
+    frames later (frames without one in their episode are dropped)."""
+    from cortex_sdk.training import load_action_normalizer, load_model
+    from cortex_sdk.training.data import TrainingData, observation_batch
+
+    model, c = load_model(run / method)
+    model.eval()
+    actions = load_action_normalizer(c)
+    data = TrainingData(c.record["dataset"]["root"], model.config, 0.1, 0)
+    windows = data.val if data.val is not None else data.train
+    clean = [e for e in windows.episodes if data.reader.episodes[e].get("success")]
+    ahead = model.config.goal_step * model.config.wm_stride
+    out = {k: [] for k in ("z", "s", "direct", "subtask", "future", "embodiment")}
+    with torch.no_grad():
+        for e in clean:
+            lo, hi = data.reader.bounds[e]
+            rows = np.arange(lo, hi)
+            pos = np.searchsorted(windows.index, rows)
+            keep = (pos < len(windows.index)) & (windows.index[np.minimum(pos, len(windows.index) - 1)] == rows)
+            pos = pos[keep]
+            if len(pos) <= ahead:
+                continue
+            batch = windows.__getitems__(pos.tolist())
+            obs = observation_batch(batch, model.config)
+            z, l_t = model.encode(obs)
+            s, _ = model.context(z, l_t)
+            direct = model.encoder.direct_observation(obs) if model.config.direct_dim else None
+            index = {int(i): j for j, i in enumerate(batch["index"].tolist())}
+            src = [j for j, i in enumerate(batch["index"].tolist()) if int(i) + ahead in index]
+            dst = [index[int(batch["index"][j]) + ahead] for j in src]
+            out["z"].append(z[src])
+            out["s"].append(s[src])
+            out["future"].append(z[dst])
+            out["subtask"].append(batch["subtask_index"][src])
+            out["direct"].append(None if direct is None else direct[src])
+            out["embodiment"] += [list(obs.embodiment_names())[j] for j in src]
+    cat = {k: torch.cat(v) for k, v in out.items() if k not in ("direct", "embodiment")}
+    cat["direct"] = None if out["direct"][0] is None else torch.cat(out["direct"])
+    n = len(cat["z"])
+    pick = np.linspace(0, n - 1, min(n, max_frames)).round().astype(int)
+    sample = {k: (None if v is None else v[pick]) for k, v in cat.items()}
+    sample["embodiment"] = [out["embodiment"][i] for i in pick]
+    return model, actions, sample, len(clean)
+
+
+def _per_subtask(values: dict[int, list[float]]) -> dict[str, float]:
+    return {str(k): round(float(np.mean(v)), 3) for k, v in sorted(values.items())}
+
+
+def world_model_error(run: Path, method: str, frames: int = 1500) -> dict:
+    """Imagined vs real latent at the chunk's end, against the no-change distance, per subtask."""
+    model, _, d, episodes = _held_out_latents(run, method, frames)
+    if model.world_model is None:
+        return {"skipped": f"{method} has no world model"}
+    h = model.config.goal_step
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        imagined = model.world_model.sample(d["z"], d["s"], 1, horizon=h, generator=gen)[:, 0, h - 1]
+    err = torch.linalg.norm(imagined - d["future"], dim=-1)
+    still = torch.linalg.norm(d["z"] - d["future"], dim=-1)
+    ratio, err_by, still_by = {}, {}, {}
+    for k in sorted(set(d["subtask"].tolist())):
+        m = d["subtask"] == k
+        if int(m.sum()) < 10:
+            continue
+        err_by[k], still_by[k] = [float(err[m].mean())], [float(still[m].mean())]
+        ratio[k] = [err_by[k][0] / max(still_by[k][0], 1e-9)]
+    return {"episodes": episodes, "frames": int(len(err)), "horizon_frames": h * model.config.wm_stride,
+            "ratio_by_subtask": _per_subtask(ratio), "imagined_error_by_subtask": _per_subtask(err_by),
+            "no_change_by_subtask": _per_subtask(still_by),
+            "worst": round(max(v[0] for v in ratio.values()), 3), "all": round(float(err.mean() / still.mean()), 3)}
+
+
+def candidate_spread(run: Path, method: str, k: int = 8, frames: int = 300) -> dict:
+    """Endpoint spread over k candidate futures (shared action noise) against k action-noise draws."""
+    model, actions, d, episodes = _held_out_latents(run, method, frames)
+    if model.world_model is None:
+        return {"skipped": f"{method} has no world model"}
+    cfg = model.config
+    gen = torch.Generator().manual_seed(0)
+    b = len(d["z"])
+    rep = lambda t: None if t is None else t.repeat_interleave(k, 0)  # noqa: E731
+    emb = [e for e in d["embodiment"] for _ in range(k)]
+    with torch.no_grad():
+        goals = model.world_model.sample(d["z"], d["s"], k, horizon=cfg.goal_step, generator=gen)[:, :, -1]
+        shape = (b, cfg.action_horizon, model.policy.action_masks.shape[1])
+        shared = torch.randn(shape, generator=gen).repeat_interleave(k, 0)
+        by_goal = model.policy.sample(rep(d["z"]), rep(d["s"]), emb, goal=goals.reshape(b * k, -1), indicator=1.0,
+                                      noise=shared, observation=rep(d["direct"]))
+        own = torch.randn((b * k, *shape[1:]), generator=gen)
+        by_noise = model.policy.sample(rep(d["z"]), rep(d["s"]), emb, goal=rep(goals[:, 0]), indicator=1.0,
+                                       noise=own, observation=rep(d["direct"]))
+
+    def spread(chunks: torch.Tensor) -> torch.Tensor:
+        end = actions.unnormalize(chunks)[:, -1, :3].reshape(b, k, 3)
+        return (end - end.mean(1, keepdim=True)).pow(2).sum(-1).mean(1).sqrt() * 100
+
+    cand, noise = spread(by_goal), spread(by_noise)
+    ratio, cand_by, noise_by = {}, {}, {}
+    for s in sorted(set(d["subtask"].tolist())):
+        m = d["subtask"] == s
+        if int(m.sum()) < 5:
+            continue
+        cand_by[s], noise_by[s] = [float(cand[m].mean())], [float(noise[m].mean())]
+        ratio[s] = [cand_by[s][0] / max(noise_by[s][0], 1e-9)]
+    return {"k": k, "episodes": episodes, "frames": b, "ratio_by_subtask": _per_subtask(ratio),
+            "candidate_spread_cm_by_subtask": _per_subtask(cand_by), "noise_spread_cm_by_subtask": _per_subtask(noise_by),
+            "median": round(float(np.median([v[0] for v in ratio.values()])), 3),
+            "all": round(float(cand.mean() / noise.mean()), 3)}
+
+
 def replay(task_name: str, embodiment_name: str, seeds: list[int], work: Path) -> dict:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     from test_runtime_replay import _Replay, _TickedDeployment
@@ -184,6 +309,7 @@ def main() -> None:
     parser.add_argument("--seed-start", type=int, default=50000, help="first validation seed")
     parser.add_argument("--replay", type=int, default=20, help="clean episodes to replay (0: skip)")
     parser.add_argument("--replay-seed-start", type=int, default=0)
+    parser.add_argument("--only", default=None, help="comma-separated diagnostics to run (default: all)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -206,7 +332,12 @@ def main() -> None:
                          ("replay", lambda: replay(task, embodiment, list(range(
                              args.replay_seed_start, args.replay_seed_start + args.replay)), work)
                           if args.replay else {"skipped": True}),
-                         ("head_samples_per_s", lambda: head_rate(args.run, work))):
+                         ("head_samples_per_s", lambda: head_rate(args.run, work)),
+                         *((("world_model_error_vs_no_change", lambda: world_model_error(args.run, args.method)),
+                            ("candidate_spread_vs_noise_spread", lambda: candidate_spread(args.run, args.method)))
+                           if args.method == "cortex" else ())):
+            if args.only and name not in args.only.split(","):
+                continue
             start = time.perf_counter()
             results[name] = fn()
             timings[name] = round(time.perf_counter() - start, 1)
