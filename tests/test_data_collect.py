@@ -105,6 +105,8 @@ def test_collected_dataset_has_the_documented_features(collected):
     progress = reader.column("progress")
     assert np.all((progress >= 0) & (progress <= 1)) and progress.max() > 0.1  # the gripper approached the item
     assert reader.info["robot_type"] == "single_ur"
+    # The nominal scene (no --randomize): no variation recorded.
+    assert [e["cortex/randomization"] for e in reader.episodes] == [None] * 3
     # Camera frames decode and show a scene, not a blank image.
     frames = reader.episode_frames("observation.images.scene", 0)
     assert frames.shape == (reader.episodes[0]["length"], 96, 96, 3) and frames.std() > 10

@@ -152,3 +152,21 @@ def host(text: str) -> str:
         raise argparse.ArgumentTypeError(f"host {text!r} does not resolve on this machine; give an IP address "
                                          "such as 127.0.0.1") from None
     return text
+
+
+def randomize_level(text: str) -> str:
+    """A robustness variation level (:data:`cortex_sdk.sim.randomize.LEVELS`), refused with its config message."""
+    from cortex_sdk.errors import ConfigError
+    from cortex_sdk.sim.randomize import check_level
+
+    try:
+        return check_level(text, "--randomize")
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_randomize_flag(parser: argparse.ArgumentParser) -> None:
+    """``--randomize none|light|full`` for the verbs that build simulations (sim run, collect, eval)."""
+    parser.add_argument("--randomize", type=randomize_level, default="none", metavar="none|light|full",
+                        help="robustness variation drawn from each seed: friction, masses, colours, lighting, "
+                             "camera poses (default none: the nominal scene)")

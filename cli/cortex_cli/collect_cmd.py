@@ -29,6 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", type=types.out_dir, required=True, help="dataset directory (created, or appended to)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     parser.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    types.add_randomize_flag(parser)
     parser.set_defaults(handler=_collect)
 
 
@@ -38,7 +39,7 @@ def _collect(args: argparse.Namespace) -> int:
     config = CollectConfig(
         task=args.task, embodiment=args.embodiment, episodes=args.episodes, out=str(args.out),
         failure_rate=args.failure_rate, workers=args.workers, seed=args.seed, time_limit_s=args.time_limit,
-        camera_size=args.camera_size, action_noise=args.action_noise,
+        camera_size=args.camera_size, action_noise=args.action_noise, randomize=args.randomize,
     )
     result = collect(config, progress=not args.no_progress)
     if args.json:

@@ -94,6 +94,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", type=Path, help="output directory")
     parser.add_argument("--quiet", action="store_true", help="no per-trial progress lines")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
+    types.add_randomize_flag(parser)
     parser.set_defaults(handler=_handle)
 
 
@@ -144,7 +145,7 @@ def _handle(args: argparse.Namespace) -> int:
             seed_start=_eval_defaults()["seed_start"] if args.seed_start is None else args.seed_start,
             time_limit_s=args.time_limit, camera_size=args.camera_size, videos=not args.no_videos,
             failure=args.failure, threads=args.threads, blend=args.blend, action_temperature=args.temperature,
-            weights=args.weights)
+            weights=args.weights, randomize=args.randomize)
         results = run_evaluation(config, progress=not args.quiet)
         if config.checkpoint is not None:
             print(f"note: evaluated the {weights_words(args.weights)} of {config.checkpoint}", file=sys.stderr)

@@ -25,6 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--time-limit", type=types.positive_float, default=None, help="seconds (default: the task's limit)")
     run.add_argument("--video", type=types.out_file, default=None, help="write the scene camera to this MP4")
     run.add_argument("--json", action="store_true", help="print the result as JSON")
+    types.add_randomize_flag(run)
     run.set_defaults(handler=_run)
 
 
@@ -32,7 +33,7 @@ def _run(args: argparse.Namespace) -> int:
     task = registry.load_task(args.task)
     embodiment = registry.load_embodiment(args.embodiment)
     task.check_failure(args.failure)
-    sim = Simulation(embodiment, task, SimConfig(render=False))
+    sim = Simulation(embodiment, task, SimConfig(render=False, randomize=args.randomize))
     writer = None
     on_step = None
     if args.video is not None:

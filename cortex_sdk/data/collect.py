@@ -69,6 +69,9 @@ class CollectConfig(Config):
     translation (per arm, N(0, action_noise^2) per axis, the same for the whole chunk) while the dataset
     records the expert's own chunk: the demonstrations then show how the expert recovers from small
     deviations, the states a cloned policy drifts into and clean demonstrations never visit."""
+    randomize: str = "none"
+    """Robustness variation per episode (:mod:`cortex_sdk.sim.randomize`): ``none``, ``light`` or ``full``; what
+    each episode drew is its ``cortex/randomization`` in ``meta/episodes``."""
 
     def __post_init__(self) -> None:
         require(isinstance(self.episodes, int) and self.episodes >= 1,
@@ -84,6 +87,9 @@ class CollectConfig(Config):
                 f"collect.camera_size = {self.camera_size} must be an even number in 16..1024")
         require(bool(str(self.out).strip()), "collect.out is empty; give the dataset directory")
         require(0.0 <= self.action_noise <= 0.05, f"collect.action_noise = {self.action_noise} m must lie in [0, 0.05]")
+        from cortex_sdk.sim.randomize import check_level
+
+        check_level(self.randomize, "collect.randomize")
 
 
 @dataclasses.dataclass
@@ -170,7 +176,8 @@ def _worker_main(worker: int, config_data: dict[str, Any], jobs: Any, results: A
         embodiment, task = _build(config)
         # The state observation mode also records the object poses (observation.environment_state).
         sim = Simulation(embodiment, task, SimConfig(render=True, camera_width=config.camera_size,
-                                                     camera_height=config.camera_size, observation_mode="state"))
+                                                     camera_height=config.camera_size, observation_mode="state",
+                                                     randomize=config.randomize))
         writer = DatasetWriter(config.out)  # the parent created the dataset; its spec is on disk
         expected = collection_spec(embodiment, task, config.camera_size, sim.object_names).features()
         if writer.spec.features() != expected or set(sim.cameras) != set(camera_names(embodiment)):

@@ -179,7 +179,8 @@ def record_episode(sim: Any, writer: Any, plan: EpisodePlan, time_limit_s: float
         except Exception:  # noqa: BLE001 - keep the original error; repair drops the folder later
             pass
         raise
-    writer.end_episode(outcome, interventions=list(sim.interventions), failure_cause=plan.failure, seed=plan.seed)
+    writer.end_episode(outcome, interventions=list(sim.interventions), failure_cause=plan.failure, seed=plan.seed,
+                       randomization=None if sim.variation is None else sim.variation.to_dict())
     return EpisodeSummary(
         index=plan.index, seed=plan.seed, failure=plan.failure, frames=frames, success=bool(outcome.success),
         credit=float(outcome.credit), detail=outcome.detail,

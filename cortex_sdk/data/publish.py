@@ -22,6 +22,7 @@ info.json and stats.json are derived from it and the recording spec.
 from __future__ import annotations
 
 import fcntl
+import json
 import os
 import shutil
 from collections.abc import Iterator, Sequence
@@ -297,6 +298,7 @@ def _publish(root: Path, info: dict, spec: DatasetSpec, rows: list[dict[str, Any
             "failure_cause": rec["failure_cause"],
             "cortex/uid": rec["uid"],
             "cortex/seed": rec.get("seed"),
+            "cortex/randomization": None if rec.get("randomization") is None else json.dumps(rec["randomization"]),
         })
 
     fmt.record_digests(root, written, keep=_referenced_files(info, rows))
@@ -316,7 +318,7 @@ _EPISODE_TYPES = {
     "meta/episodes/chunk_index": pa.int64(), "meta/episodes/file_index": pa.int64(),
     "embodiment": pa.string(), "success": pa.bool_(), "credit": pa.float64(), "interventions": pa.int64(),
     "intervention_causes": pa.list_(pa.string()), "failure_cause": pa.string(), "cortex/uid": pa.string(),
-    "cortex/seed": pa.int64(),
+    "cortex/seed": pa.int64(), "cortex/randomization": pa.string(),
 }
 
 

@@ -269,6 +269,7 @@ class DatasetWriter:
         interventions: Sequence[Intervention] = (),
         failure_cause: str | None = None,
         seed: int | None = None,
+        randomization: dict[str, Any] | None = None,
     ) -> int:
         """Commit the episode (crash-safe from here on); returns its number of frames.
 
@@ -276,7 +277,8 @@ class DatasetWriter:
         e.g. imported demonstrations); ``failure_cause`` names what went wrong
         (the injected failure mode, or the cause of the end); ``seed`` the
         simulation seed the episode was reset with (``cortex/seed``: which seeds a
-        policy was trained on, so evaluation can keep clear of them).
+        policy was trained on, so evaluation can keep clear of them); ``randomization`` the robustness
+        variation that seed drew (``cortex/randomization``, JSON text; None for the nominal scene).
         """
         ep = self._episode
         if ep is None:
@@ -316,6 +318,7 @@ class DatasetWriter:
             "intervention_causes": [i.cause.value for i in interventions],
             "failure_cause": failure_cause,
             "seed": None if seed is None else int(seed),
+            "randomization": randomization,
             "stats": stats_to_json(stats),
         }
         fmt.atomic_write_json(ep.folder / "episode.json", record)

@@ -86,6 +86,8 @@ class EvalConfig(Config):
     """Torch threads per worker."""
     weights: str = "ema"
     """Which weights of the checkpoint act: ``ema`` (default) or ``model`` (the raw ones); never swapped silently."""
+    randomize: str = "none"
+    """Robustness variation per trial (:mod:`cortex_sdk.sim.randomize`): ``none``, ``light`` or ``full``."""
 
     def __post_init__(self) -> None:
         require(self.method in METHODS, f"eval.method = {self.method!r} must be one of {', '.join(METHODS)}")
@@ -97,6 +99,9 @@ class EvalConfig(Config):
         require(self.camera_size >= 16, f"eval.camera_size = {self.camera_size} must be >= 16 px")
         require(self.threads >= 1, "eval.threads must be >= 1")
         require(self.weights in ("ema", "model"), f"eval.weights = {self.weights!r} must be 'ema' or 'model'")
+        from cortex_sdk.sim.randomize import check_level
+
+        check_level(self.randomize, "eval.randomize")
         if self.ks is not None:
             self.ks = tuple(int(k) for k in self.ks)
             require(len(self.ks) > 0 and all(k >= 1 for k in self.ks),
@@ -193,7 +198,7 @@ def _expert_trial(config: EvalConfig, seed: int) -> TrialRecord:
     from cortex_sdk.sim.trial import run_trial
 
     task, embodiment = _plugins(config)
-    sim = _cached("sim", lambda: Simulation(embodiment, task, SimConfig(render=False)))
+    sim = _cached("sim", lambda: Simulation(embodiment, task, SimConfig(render=False, randomize=config.randomize)))
     writer = on_step = None
     video = _video_path(config, "expert", None, seed) if config.videos else None
     if video is not None:
@@ -226,7 +231,8 @@ def _policy_trial(config: EvalConfig, k: int | None, seed: int) -> TrialRecord:
 
     torch.set_num_threads(config.threads)
     task, embodiment = _plugins(config)
-    backend = _cached("backend", lambda: SimBackend(embodiment, task, camera_size=config.camera_size))
+    backend = _cached("backend", lambda: SimBackend(embodiment, task, camera_size=config.camera_size,
+                                                    randomize=config.randomize))
     policy = _cached(f"policy:{k}", lambda: LocalPolicy.from_checkpoint(
         config.checkpoint, task, seed=seed, k=k, action_temperature=config.action_temperature, weights=config.weights))
     policy.generator.manual_seed(seed)  # each trial's decisions depend on its seed only, not on the worker's history
@@ -250,7 +256,8 @@ def _policy_trial(config: EvalConfig, k: int | None, seed: int) -> TrialRecord:
         interventions=list(backend.sim.interventions), decisions=int(report["decisions"]),
         ms_per_decision=None if latency is None else float(latency), deadline_misses=int(report["deadline_misses"]),
         detail=str(report.get("detail", "")), wall_time_s=float(report.get("wall_s", 0.0)),
-        video=None if video is None else str(video), log=str(log))
+        video=None if video is None else str(video), log=str(log),
+        randomization=None if backend.sim.variation is None else backend.sim.variation.to_dict())
 
 
 def _run_spec(spec: tuple[dict[str, Any], int | None, int]) -> dict[str, Any]:

@@ -47,6 +47,9 @@ class TrialRecord:
     """Stream safety events (clearance guard, limits) by kind, where the trial ran in the simulation."""
     video: str | None = None
     log: str | None = None
+    randomization: dict[str, Any] | None = None
+    """The robustness variation the trial's seed drew (:meth:`cortex_sdk.sim.randomize.Variation.to_dict`);
+    None for the nominal scene (``randomize = none``)."""
 
     @property
     def interventions_by_cause(self) -> dict[str, int]:

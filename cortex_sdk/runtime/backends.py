@@ -65,7 +65,7 @@ class SimBackend:
 
     name = "sim"
 
-    def __init__(self, embodiment: Embodiment, task: Task, camera_size: int = 96) -> None:
+    def __init__(self, embodiment: Embodiment, task: Task, camera_size: int = 96, randomize: str = "none") -> None:
         from cortex_sdk.sim.env import Simulation
         from cortex_sdk.sim.scene import SimConfig
 
@@ -74,7 +74,8 @@ class SimBackend:
         # Policy frames are rendered on demand (once per decision), not every tick.
         # The object poses ride along in every observation (cheap); only a state-mode checkpoint reads them.
         self.sim = Simulation(embodiment, task, SimConfig(render=False, camera_width=camera_size,
-                                                           camera_height=camera_size, observation_mode="state"))
+                                                           camera_height=camera_size, observation_mode="state",
+                                                           randomize=randomize))
         self.control_dt = self.sim.config.control_dt
         self.mapper = self.sim.mapper
 

@@ -30,6 +30,7 @@ from cortex_sdk.control.mapper import IKActionMapper, JointTrajectory
 from cortex_sdk.control.rotations import matrix_to_quat, matrix_to_rot6d, quat_to_matrix
 from cortex_sdk.errors import SimulationError
 from cortex_sdk.sim.interventions import DeadlockDetector, InterventionConfig, collision_reason
+from cortex_sdk.sim.randomize import SceneRandomizer, Variation
 from cortex_sdk.sim.scene import SCENE_CAMERA, SceneIndex, SimConfig, build_scene
 from cortex_sdk.sim.telemetry import ContactMonitor, StepTelemetry
 
@@ -125,6 +126,9 @@ class Simulation:
         self.model, self.table, robot_bodies, self.layout = build_scene(embodiment, task, self.config)
         self.data = mujoco.MjData(self.model)
         self.index = SceneIndex.build(self.model, embodiment, robot_bodies)
+        self.randomizer = SceneRandomizer(self.model, self.index, self.config.randomize)
+        self.variation: Variation | None = None
+        """What the last reset drew (``SimConfig.randomize``); None at level ``none``."""
         self.n_arms = len(embodiment.arms)
         self.monitor = ContactMonitor(self.model, self.index, self.n_arms)
         self.mapper = _mapper_at_rates(embodiment.action_mapper(), self.config)
@@ -170,7 +174,12 @@ class Simulation:
         return float(self.data.time)
 
     def reset(self, seed: int) -> Observation:
-        """Seeded reset: robot at home, task randomised, a prompt drawn, counters cleared."""
+        """Seeded reset: robot at home, task randomised, a prompt drawn, counters cleared.
+
+        The robustness variation (``SimConfig.randomize``) is drawn first, from its own stream of
+        ``seed``; the task's layout and prompt come from ``self.rng`` as at level ``none``.
+        """
+        self.variation = self.randomizer.apply(self.data, seed)
         self.rng = np.random.default_rng(seed)
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[self.index.robot_qpos] = self.home

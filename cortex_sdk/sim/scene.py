@@ -24,6 +24,7 @@ import numpy as np
 from cortex_sdk.config import Config, require
 from cortex_sdk.contract import Embodiment, SceneLayout, TableLayout, Task
 from cortex_sdk.errors import SimulationError
+from cortex_sdk.sim.randomize import RandomizeLevel, check_level
 
 TABLE_TOP_Z = 0.0
 TABLE_BODY = "table"
@@ -50,8 +51,12 @@ class SimConfig(Config):
     table_margin: float = 0.15
     table_thickness: float = 0.04
     table_height: float = 0.75
+    randomize: RandomizeLevel = "none"
+    """Robustness variation drawn at every reset (:mod:`cortex_sdk.sim.randomize`): ``none`` (the nominal
+    scene, untouched), ``light`` or ``full``."""
 
     def __post_init__(self) -> None:
+        check_level(self.randomize, "sim.randomize")
         require(self.control_hz > 0, f"sim.control_hz = {self.control_hz} must be > 0")
         require(self.physics_substeps >= 1, "sim.physics_substeps must be >= 1")
         require(isinstance(self.replan_ticks, int) and self.replan_ticks >= 1,

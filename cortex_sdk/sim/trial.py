@@ -78,4 +78,5 @@ def run_trial(
         credit=float(outcome.credit), completion_time_s=float(min(sim.time, limit)), interventions=list(sim.interventions),
         decisions=len(decision_s), ms_per_decision=1e3 * sum(decision_s) / len(decision_s) if decision_s else None,
         safety_events=events, detail=outcome.detail, wall_time_s=time.perf_counter() - wall,
+        randomization=sim.variation.to_dict() if sim.variation is not None else None,
     )
