@@ -48,6 +48,7 @@ _HOMES: dict[str, tuple[str, ...]] = {
     "cortex_sdk.sim.env": ("Simulation", "Observation"),
     "cortex_sdk.sim.scene": ("SimConfig",),
     "cortex_sdk.sim.trial": ("run_trial",),
+    "cortex_sdk.sim.gym_env": ("make_env",),
     "cortex_sdk.models.config": ("ModelConfig",),
     "cortex_sdk.models.model": ("CortexModel",),
     "cortex_sdk.planning": ("Planner", "PlannerConfig", "Decision"),

@@ -9,7 +9,8 @@
 
 Modules: :mod:`~cortex_sdk.sim.scene` (assembling the MuJoCo model),
 :mod:`~cortex_sdk.sim.env` (the simulated robot), :mod:`~cortex_sdk.sim.trial`
-(a seeded trial), :mod:`~cortex_sdk.sim.interventions` (the protocol's
+(a seeded trial), :mod:`~cortex_sdk.sim.gym_env` (the gymnasium API, :func:`make_env`),
+:mod:`~cortex_sdk.sim.randomize` (robustness variation), :mod:`~cortex_sdk.sim.interventions` (the protocol's
 detectors), :mod:`~cortex_sdk.sim.telemetry` (contacts), :mod:`~cortex_sdk.sim.objects`
 and :mod:`~cortex_sdk.sim.expert` (building blocks for task plugins).
 
@@ -28,6 +29,8 @@ _EXPORTS = {
     "SimConfig": "cortex_sdk.sim.scene", "SCENE_CAMERA": "cortex_sdk.sim.scene",
     "InterventionConfig": "cortex_sdk.sim.interventions",
     "run_trial": "cortex_sdk.sim.trial", "Controller": "cortex_sdk.sim.trial",
+    "make_env": "cortex_sdk.sim.gym_env", "CortexEnv": "cortex_sdk.sim.gym_env",
+    "Variation": "cortex_sdk.sim.randomize",
 }
 __all__ = sorted(_EXPORTS)
 
