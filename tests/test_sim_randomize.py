@@ -178,3 +178,22 @@ def test_sim_run_reports_the_draw_and_collection_records_it(tmp_path):
     episode = open_dataset(out).episodes[0]
     assert episode["cortex/seed"] == 2
     assert json.loads(episode["cortex/randomization"]) == reported
+
+
+def test_eval_records_each_trials_draw_and_combine_keeps_levels_apart(tmp_path):
+    from cortex_sdk.evaluation import EvalConfig, combine, run_evaluation
+
+    runs = {}
+    for level in ("none", "light"):
+        out = tmp_path / level
+        run_evaluation(EvalConfig(task="pick_place", embodiment="single_ur", out=str(out), method="expert",
+                                  trials=2, time_limit_s=0.3, videos=False, randomize=level), progress=False)
+        runs[level] = json.loads((out / "results.json").read_text())
+    assert runs["none"]["config"]["randomize"] == "none"
+    assert [t["randomization"] for t in runs["none"]["trials"]] == [None, None]
+    light = runs["light"]["trials"]
+    assert [t["randomization"]["seed"] for t in light] == [t["seed"] for t in light]
+    assert light[0]["randomization"] != light[1]["randomization"]
+    with pytest.raises(ConfigError, match="different --randomize levels"):
+        combine([tmp_path / "none", tmp_path / "light"])
+    assert combine([tmp_path / "light", tmp_path / "light"])["randomize"] == "light"

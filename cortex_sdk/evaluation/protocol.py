@@ -260,10 +260,19 @@ def _policy_trial(config: EvalConfig, k: int | None, seed: int) -> TrialRecord:
         randomization=None if backend.sim.variation is None else backend.sim.variation.to_dict())
 
 
+_PER_RUN = ("out", "trials", "seed_start", "workers", "videos")
+"""EvalConfig fields that do not change what the cached plugins, simulation and policies are."""
+
+
 def _run_spec(spec: tuple[dict[str, Any], int | None, int]) -> dict[str, Any]:
     """Worker entry point: ``(config dict, k, seed)`` -> trial record dict (plain data crosses processes)."""
     config_dict, k, seed = spec
     config = EvalConfig.from_dict(config_dict)
+    # One process may run several evaluations (workers = 1): what it built for another one is not reused.
+    builds = {name: value for name, value in config_dict.items() if name not in _PER_RUN}
+    if _WORKER.get("builds") != builds:
+        _WORKER.clear()
+        _WORKER["builds"] = builds
     record = _expert_trial(config, seed) if config.method == "expert" else _policy_trial(config, k, seed)
     return record.to_dict()
 

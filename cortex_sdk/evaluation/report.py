@@ -271,9 +271,15 @@ def combine(paths: list[str | Path], out: str | Path | None = None) -> dict[str,
     where = {(r["task"], r["embodiment"]) for r in runs}
     if len(where) != 1:
         raise ConfigError(f"cannot combine evaluations of different tasks/embodiments: {sorted(where)}")
+    # Robustness variation is its own axis: rates under different levels do not share a table.
+    levels = {str(p): r.get("config", {}).get("randomize", "none") for p, r in zip(paths, runs)}
+    if len(set(levels.values())) != 1:
+        raise ConfigError(f"cannot combine evaluations under different --randomize levels {levels}; "
+                          "combine the runs of one level at a time")
     trials = [TrialRecord.from_dict(t) for r in runs for t in r["trials"]]
     task, embodiment = next(iter(where))
-    meta = {"task": task, "embodiment": embodiment, "method": "combined", "sources": [str(p) for p in paths]}
+    meta = {"task": task, "embodiment": embodiment, "method": "combined", "sources": [str(p) for p in paths],
+            "randomize": next(iter(levels.values()))}
     if out is not None:
         return write_outputs(meta, trials, out)
     return {**meta, "groups": aggregate(trials), "trials": [t.to_dict() for t in trials]}
