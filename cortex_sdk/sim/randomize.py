@@ -13,7 +13,9 @@ A draw is a function of the trial's seed alone: :meth:`SceneRandomizer.apply`
 restores the model's nominal values, then draws from its own stream
 ``default_rng([seed, VARIATION_STREAM])``. The task's stream
 (``Simulation.rng``) is left alone, so a seed lays out the same scene at every
-level and only its physics and appearance vary. What was drawn is a
+level and only its physics and appearance vary. The draws come in a fixed order
+with the same uniform numbers at every level, so a seed's ``full`` variation is
+its ``light`` one scaled up (the levels are points on one axis). What was drawn is a
 :class:`Variation`, recorded in the trial's record and in the collected
 episode's metadata (``cortex/randomization``).
 
