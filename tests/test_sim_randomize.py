@@ -197,3 +197,20 @@ def test_eval_records_each_trials_draw_and_combine_keeps_levels_apart(tmp_path):
     with pytest.raises(ConfigError, match="different --randomize levels"):
         combine([tmp_path / "none", tmp_path / "light"])
     assert combine([tmp_path / "light", tmp_path / "light"])["randomize"] == "light"
+
+
+def test_a_draw_does_not_depend_on_the_previous_trial():
+    """The shoebox moves its static box between trials and hangs the lid on it by two connect constraints,
+    whose anchors mj_setConst would recompute where the previous trial's box stood: the lid and the paper on
+    it were torn away at the next reset ('the packing paper fell out of reach' at t = 0.03 s, 4 of 5 trials)."""
+    from cortex_shoebox.failures import problems
+
+    task, arm = registry.load_task("shoebox"), registry.load_embodiment("dual_ur")
+    fresh = Simulation(arm, task, SimConfig(render=False, randomize="light"))
+    fresh.reset(6)
+    after = Simulation(arm, task, SimConfig(render=False, randomize="light"))
+    after.reset(7)
+    after.reset(6)
+    assert problems(after) == [] and problems(fresh) == []
+    np.testing.assert_array_equal(after.data.qpos, fresh.data.qpos)
+    np.testing.assert_array_equal(after.model.eq_data, fresh.model.eq_data)

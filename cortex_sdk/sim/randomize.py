@@ -153,9 +153,17 @@ class SceneRandomizer:
         self.light_names = tuple(model.light(i).name or f"light{i}" for i in range(model.nlight))
         self.camera_names = tuple(model.camera(i).name or f"camera{i}" for i in range(model.ncam))
         self._nominal = {name: getattr(model, name).copy() for name in self._FIELDS}
+        self._compiled = {name: getattr(model, name).copy() for name in self._CONFIGURATION_CONSTANTS}
 
     _FIELDS = ("geom_friction", "body_mass", "body_inertia", "geom_rgba", "light_diffuse", "light_pos",
                "cam_pos", "cam_quat")
+    """What a draw writes (restored to the nominal values before each draw)."""
+    _CONFIGURATION_CONSTANTS = ("eq_data", "cam_pos0", "cam_poscom0", "cam_mat0", "light_pos0", "light_poscom0",
+                                "light_dir0")
+    """What ``mj_setConst`` recomputes from body poses at ``qpos0`` rather than from masses. A task moves its
+    static fixtures between trials (``set_static_pose``), so recomputed they would depend on the previous
+    seed's layout: a lid's hinge (``connect`` anchors in ``eq_data``) re-anchored where the last trial's box
+    stood tears the lid, and the paper lying on it, away at the next reset. They keep their compiled values."""
 
     def restore(self) -> None:
         for name, value in self._nominal.items():
@@ -203,6 +211,8 @@ class SceneRandomizer:
             m.cam_quat[i] = _rotated(m.cam_quat[i], np.radians(tilt))
             cameras[name] = {"shift_m": shift.tolist(), "tilt_deg": tilt.tolist()}
         mujoco.mj_setConst(m, data)  # inverse weights and other constants follow the new masses
+        for name, value in self._compiled.items():
+            getattr(m, name)[:] = value
         return Variation(level=self.level, seed=int(seed), friction=friction, mass=mass, colour=colour,
                          lights=lights, cameras=cameras)
 
