@@ -95,7 +95,8 @@ def test_full_changes_friction_mass_colour_and_camera_measurably(full_sim, nomin
     item_geoms = np.flatnonzero(full_sim.index.object_of_geom == 0)
     table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table_top")
     # The model holds exactly what the record says was drawn, within the level's ranges.
-    np.testing.assert_allclose(m.geom_friction[item_geoms, 0], nominal.geom_friction[item_geoms, 0] * v.friction["item"])
+    np.testing.assert_allclose(m.geom_friction[item_geoms, 0],
+                               nominal.geom_friction[item_geoms, 0] * v.friction["item"])
     np.testing.assert_allclose(m.geom_friction[table, 0], nominal.geom_friction[table, 0] * v.friction["environment"])
     np.testing.assert_allclose(m.body_mass[item], nominal.body_mass[item] * v.mass["item"])
     np.testing.assert_allclose(m.body_inertia[item], nominal.body_inertia[item] * v.mass["item"])

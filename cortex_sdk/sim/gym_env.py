@@ -107,7 +107,8 @@ class CortexEnv(gymnasium.Env):
         self.horizon = horizon
         self.time_limit_s = float(time_limit_s or task.thresholds.time_limit_s)
         n_arms = len(embodiment.arms)
-        self.action_space = _action_space(n_arms, horizon, float(getattr(self.sim.mapper.config, "max_translation", 1.0)))
+        max_translation = float(getattr(self.sim.mapper.config, "max_translation", 1.0))
+        self.action_space = _action_space(n_arms, horizon, max_translation)
         state_dim = self.sim.observe(render=False).state_vector().shape  # from the function that builds it
         keys: dict[str, spaces.Space] = {
             "state": spaces.Box(-np.inf, np.inf, state_dim, np.float32),

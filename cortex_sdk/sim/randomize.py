@@ -84,7 +84,8 @@ class VariationRanges:
             require(0.0 <= value < 1.0, f"variation range {name} = {value} must lie in [0, 1): a factor stays positive")
         for name in ("colour", "light_shift_m", "camera_shift_m", "camera_tilt_deg"):
             value = getattr(self, name)
-            require(math.isfinite(value) and value >= 0.0, f"variation range {name} = {value} must be a finite number >= 0")
+            require(math.isfinite(value) and value >= 0.0,
+                    f"variation range {name} = {value} must be a finite number >= 0")
 
 
 RANGES: dict[str, VariationRanges | None] = {
