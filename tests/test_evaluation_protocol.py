@@ -14,8 +14,9 @@ from cortex_sdk.contract import ACTION_DIM, ARM_ACTION_DIM
 from cortex_sdk.errors import ConfigError
 from cortex_sdk.evaluation import (
     EvalConfig, TrialRecord, aggregate, combine, markdown_table, plot_ms_vs_k, plot_success_vs_k, run_evaluation,
-    table_row, training_seeds,
+    table_row, training_seeds, wilson_interval,
 )
+from cortex_sdk.evaluation.report import TABLE_HEADERS
 from cortex_sdk.sim.env import Simulation
 from cortex_sdk.sim.trial import run_trial
 from cortex_sdk.sim.scene import SimConfig
@@ -44,12 +45,16 @@ def _check_agreement(results: dict, out: Path) -> None:
     for group, cells in zip(on_disk["groups"], _cells(table)):
         assert cells == table_row(group)
         assert cells[0] == group["label"] and int(cells[1]) == group["trials"]
-        s = group["success"]
-        assert _numbers(cells[2]) == [round(s["value"], 2), round(s["low"], 2), round(s["high"], 2)]
-        assert _numbers(cells[3])[0] == round(group["credit"]["value"], 2)
-        assert _numbers(cells[5])[0] == group["interventions"] == sum(group["interventions_by_cause"].values())
+        col = {name: cells[TABLE_HEADERS.index(name)] for name in TABLE_HEADERS}
+        for key, name in (("success", "Success"), ("success_without_intervention", "Success w/o intervention")):
+            s = group[key]
+            assert _numbers(col[name]) == [round(s["value"], 2), round(s["low"], 2), round(s["high"], 2)]
+        assert group["successes_without_intervention"] <= group["successes"]
+        assert _numbers(col["Credit"])[0] == round(group["credit"]["value"], 2)
+        assert (_numbers(col["Human Interventions"])[0] == group["interventions"]
+                == sum(group["interventions_by_cause"].values()))
         if group["ms_per_decision"]["value"] is not None:
-            assert _numbers(cells[6])[0] == round(group["ms_per_decision"]["value"], 1)
+            assert _numbers(col["ms / decision"])[0] == round(group["ms_per_decision"]["value"], 1)
     for name in on_disk["files"]["plots"]:
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # The plotted points are the JSON's values.
@@ -138,7 +143,32 @@ def test_an_intervention_is_counted_under_its_cause():
     assert group["interventions_by_cause"] == {"collision": n, "deadlock": 0, "unrecoverable": 0}
     assert group["trials_with_intervention"] == 1
     assert group["interventions_per_trial"]["value"] == pytest.approx(n / 2)
-    assert table_row(group)[5] == f"{n} (collision {n})"
+    assert table_row(group)[TABLE_HEADERS.index("Human Interventions")] == f"{n} (collision {n})"
+
+
+def test_a_rescued_success_is_a_success_but_not_one_without_intervention():
+    """The report keeps success and success without intervention apart, each with its Wilson interval."""
+    task, embodiment = registry.load_task("pick_place"), registry.load_embodiment("single_ur")
+    sim = Simulation(embodiment, task, SimConfig(render=False))
+    try:
+        rescued = run_trial(sim, _into_the_table, seed=100001, time_limit_s=4.0, method="expert")
+    finally:
+        sim.close()
+    assert rescued.interventions
+    rescued.success = True  # as if the task had been finished after the re-home: its interventions stay
+    clean = TrialRecord(method="expert", seed=2, success=True, credit=1.0, completion_time_s=5.0, interventions=[],
+                        decisions=3)
+    failed = TrialRecord(method="expert", seed=3, success=False, credit=0.0, completion_time_s=9.0, interventions=[],
+                         decisions=3)
+    assert rescued.to_dict()["success_without_intervention"] is False
+    assert clean.to_dict()["success_without_intervention"] is True
+    (group,) = aggregate([rescued, clean, failed])
+    assert group["success"] == wilson_interval(2, 3).to_dict()
+    assert group["successes_without_intervention"] == 1
+    assert group["success_without_intervention"] == wilson_interval(1, 3).to_dict()
+    row = table_row(group)
+    assert row[TABLE_HEADERS.index("Success")].startswith("0.67 [")
+    assert row[TABLE_HEADERS.index("Success w/o intervention")].startswith("0.33 [")
 
 
 def test_eval_seeds_must_be_disjoint_from_training_seeds(tmp_path):

@@ -147,7 +147,7 @@ def record_episode(sim: Any, writer: Any, plan: EpisodePlan, time_limit_s: float
     noise = np.random.default_rng([plan.seed, 0xDA27])  # its own stream: the scene's randomisation is untouched
     n_arms = len(sim.embodiment.arms)
     try:
-        outcome = task.outcome(sim)
+        outcome = sim.outcome()
         while not outcome.success and sim.time < limit:
             chunk = controller(obs)
             before = [obs]  # the observation before each executed tick (plus the one after the last)
@@ -172,7 +172,7 @@ def record_episode(sim: Any, writer: Any, plan: EpisodePlan, time_limit_s: float
                 writer.add_frame(frame)
                 frames += 1
             obs = before[-1]
-            outcome = task.outcome(sim)
+            outcome = sim.outcome()
     except BaseException:
         try:
             writer.cancel_episode()

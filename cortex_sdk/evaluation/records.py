@@ -52,11 +52,17 @@ class TrialRecord:
     def interventions_by_cause(self) -> dict[str, int]:
         return count_causes(self.interventions)
 
+    @property
+    def success_without_intervention(self) -> bool:
+        """Succeeded with no human intervention at all: a rescued success does not count here."""
+        return bool(self.success and not self.interventions)
+
     def to_dict(self) -> dict[str, Any]:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["interventions"] = [i.to_dict() for i in self.interventions]
         d["safety_events"] = dict(self.safety_events)
         d["intervention_count"] = len(self.interventions)
+        d["success_without_intervention"] = self.success_without_intervention
         d["interventions_by_cause"] = self.interventions_by_cause
         return d
 

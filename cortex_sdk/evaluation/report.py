@@ -10,7 +10,10 @@ k.
 
 Columns:
 
-* **Success**: the fraction of trials the task's outcome calls a success,
+* **Success**: the fraction of trials the task's outcome calls a success
+  (the strict check, held: :mod:`cortex_sdk.sim.success`), Wilson 95 % interval.
+* **Success w/o intervention**: the fraction of trials that succeeded with
+  no human intervention at all (a rescued trial is a success, not this one),
   Wilson 95 % interval.
 * **Credit**: mean fractional credit (the paper's "mean score" for
   pick-and-place, per-operation success for sorting and screws), t interval.
@@ -36,10 +39,10 @@ from cortex_sdk.evaluation.records import TrialRecord, count_causes
 from cortex_sdk.evaluation.stats import Estimate, mean_interval, wilson_interval
 
 METHOD_LABELS = {"cortex": "Cortex", "reactive": "Reactive baseline", "expert": "Scripted expert"}
-DIGITS = {"success": 2, "credit": 2, "completion_time_s": 1, "ms_per_decision": 1}
+DIGITS = {"success": 2, "success_without_intervention": 2, "credit": 2, "completion_time_s": 1, "ms_per_decision": 1}
 """Decimal places of each quantity in the table (JSON keeps 4)."""
-TABLE_HEADERS = ("Model", "Trials", "Success", "Credit", "Avg. Completion Time", "Human Interventions",
-                 "ms / decision")
+TABLE_HEADERS = ("Model", "Trials", "Success", "Success w/o intervention", "Credit", "Avg. Completion Time",
+                 "Human Interventions", "ms / decision")
 
 
 def group_label(method: str, k: int | None) -> str:
@@ -57,6 +60,7 @@ def aggregate(trials: list[TrialRecord]) -> list[dict[str, Any]]:
     for method, k in keys:
         ts = [t for t in trials if t.method == method and t.k == k]
         wins = [t for t in ts if t.success]
+        clean = [t for t in ts if t.success_without_intervention]
         ms = [t.ms_per_decision for t in ts if t.ms_per_decision is not None]
         events = [e for t in ts for e in t.interventions]
         groups.append({
@@ -64,6 +68,8 @@ def aggregate(trials: list[TrialRecord]) -> list[dict[str, Any]]:
             "seeds": [t.seed for t in ts],
             "successes": len(wins),
             "success": wilson_interval(len(wins), len(ts)).to_dict(),
+            "successes_without_intervention": len(clean),
+            "success_without_intervention": wilson_interval(len(clean), len(ts)).to_dict(),
             "credit": mean_interval([t.credit for t in ts], bounds=(0.0, 1.0)).to_dict(),
             "completion_time_s": mean_interval([t.completion_time_s for t in wins], bounds=(0.0, math.inf)).to_dict(),
             "completion_time_all_s": mean_interval([t.completion_time_s for t in ts], bounds=(0.0, math.inf)).to_dict(),
@@ -95,7 +101,9 @@ def _causes(group: dict[str, Any]) -> str:
 
 def table_row(group: dict[str, Any]) -> list[str]:
     return [group["label"], str(group["trials"]),
-            _fmt(group["success"], DIGITS["success"]), _fmt(group["credit"], DIGITS["credit"]),
+            _fmt(group["success"], DIGITS["success"]),
+            _fmt(group["success_without_intervention"], DIGITS["success_without_intervention"]),
+            _fmt(group["credit"], DIGITS["credit"]),
             _fmt(group["completion_time_s"], DIGITS["completion_time_s"], " s"), _causes(group),
             _fmt(group["ms_per_decision"], DIGITS["ms_per_decision"])]
 
@@ -309,12 +317,14 @@ def results_twin(sources: dict[str, str | Path], train_seeds: list[int] | None =
         codes.add(code.get("commit", "")[:7] + ("+uncommitted" if code.get("uncommitted") else "")
                   if isinstance(code, dict) else str(code))
         eval_seeds.update(t.seed for t in trials)
-        clean = sum(1 for t in trials if t.success and not t.interventions)
+        clean = sum(1 for t in trials if t.success_without_intervention)
         ms = [t.ms_per_decision for t in trials if t.ms_per_decision is not None]
         interval = wilson_interval(sum(t.success for t in trials), len(trials)).to_dict()
+        clean_interval = wilson_interval(clean, len(trials)).to_dict()
         methods[name] = {
             "trials": len(trials), "success": interval["value"], "success_ci": [interval["low"], interval["high"]],
-            "success_without_intervention": round(clean / len(trials), 4),
+            "success_without_intervention": clean_interval["value"],
+            "success_without_intervention_ci": [clean_interval["low"], clean_interval["high"]],
             "credit": round(float(np.mean([t.credit for t in trials])), 4),
             "interventions": sum(len(t.interventions) for t in trials),
             "ms_per_decision": round(float(np.mean(ms)), 2) if ms else None,

@@ -107,7 +107,8 @@ class SimBackend:
                     progress=record.progress)
 
     def outcome(self) -> Outcome:
-        return self.task.outcome(self.sim)
+        """The task's strict check, success once it has held (:meth:`Simulation.outcome`)."""
+        return self.sim.outcome()
 
     def render(self, camera: str, width: int, height: int) -> np.ndarray:
         return self.sim.render(camera, width, height)

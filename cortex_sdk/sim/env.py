@@ -30,6 +30,7 @@ from cortex_sdk.control.mapper import IKActionMapper, JointTrajectory
 from cortex_sdk.control.rotations import matrix_to_quat, matrix_to_rot6d, quat_to_matrix
 from cortex_sdk.errors import SimulationError
 from cortex_sdk.sim.interventions import DeadlockDetector, InterventionConfig, collision_reason
+from cortex_sdk.sim.success import SuccessHold
 from cortex_sdk.sim.scene import SCENE_CAMERA, SceneIndex, SimConfig, build_scene
 from cortex_sdk.sim.telemetry import ContactMonitor, StepTelemetry
 
@@ -153,6 +154,8 @@ class Simulation:
         self._plan: JointTrajectory | None = None
         """The chunk being executed (see :meth:`load`) and the ticks it has run."""
         self._plan_ticks = 0
+        self.success_hold = SuccessHold()
+        self._outcome: Outcome | None = None
 
     # ------------------------------------------------------------------ set-up
 
@@ -188,6 +191,8 @@ class Simulation:
         self._was_held = set()
         self._released = {}
         self._settle(0.3)
+        self.success_hold.reset()
+        self._outcome = self.success_hold.update(self.time, self.task.outcome(self))
         return self.observe()
 
     def _settle(self, seconds: float) -> None:
@@ -241,6 +246,17 @@ class Simulation:
     def at_rest(self, name: str, speed: float = 0.05) -> bool:
         """Whether object ``name`` moves slower than ``speed`` (m/s and rad/s)."""
         return bool(np.linalg.norm(self.data.body(name).cvel) < speed)
+
+    def outcome(self) -> Outcome:
+        """The trial's outcome after the last step: the task's, success only once it has held (sim/success.py).
+
+        The task's :meth:`~cortex_sdk.contract.Task.outcome` says whether the scene
+        satisfies it now; a trial ends on this one, which waits for that to hold
+        :data:`~cortex_sdk.sim.success.HOLD_S` without a break.
+        """
+        if self._outcome is None:
+            raise SimulationError("no outcome before the first reset; call reset(seed) first")
+        return self._outcome
 
     def object_pose(self, name: str) -> np.ndarray:
         body = self.data.body(name)
@@ -358,6 +374,7 @@ class Simulation:
         self._plan_ticks += 1
         self._detect_drops(tele)
         progress = float(self.task.progress(self))
+        self._outcome = self.success_hold.update(self.time, self.task.outcome(self))
         record = StepRecord(
             time_s=self.time, progress=progress, subtask=int(self.task.subtask_index(self)), telemetry=tele,
             joint_command=cmd.q.copy(), gripper_command=self._gripper_cmd.copy(),

@@ -226,6 +226,7 @@ def pick_place_moves(
     park: list[np.ndarray | None] | None = None,
     grip: float = 1.0,
     release: float | None = None,
+    place_yaw: float | None = None,
 ) -> Generator[Move, Observation, None]:
     """Moves for one arm to pick at ``grasp_position`` (TCP point) and release at ``place_position``.
 
@@ -235,15 +236,17 @@ def pick_place_moves(
     hand clears neighbours and bin walls: see :func:`pregrasp_command`);
     ``grip`` is the command while holding (below 1 for a lighter squeeze);
     ``release`` the command that lets go (default ``pregrasp``; a narrower
-    opening lets a task place items closer to walls and neighbours).
+    opening lets a task place items closer to walls and neighbours);
+    ``place_yaw`` turns the tool on the way to the target (default: it keeps ``yaw``).
     Yields the eight stages: above item, descend, close, lift, above target,
     descend, open, retreat.
     """
     p = perturbation or Perturbation()
-    R = top_down_rotation(yaw)
+    R_pick = top_down_rotation(yaw)
+    R_place = R_pick if place_yaw is None else top_down_rotation(place_yaw)
     fast = p.speed_scale
 
-    def move(pos, grip, speed=0.3, dwell=0.0, tol=0.008, label="", idle=None):
+    def move(pos, grip, speed=0.3, dwell=0.0, tol=0.008, label="", idle=None, R=R_pick):
         positions = list(idle) if idle is not None else [None] * n_arms
         rotations = [None] * n_arms
         grips = [0.0] * n_arms
@@ -271,12 +274,12 @@ def pick_place_moves(
         midway = (above + above_target) / 2
         yield move(midway, grip, speed=0.3, tol=0.02, label="transport")
         yield move(midway, 0.0, speed=0.05, dwell=0.4, tol=0.03, label="release early")
-    yield move(above_target, grip, speed=0.3, tol=0.015, label="transport")
-    yield move(target, grip, speed=0.15, tol=0.01, label="lower")
+    yield move(above_target, grip, speed=0.3, tol=0.015, label="transport", R=R_place)
+    yield move(target, grip, speed=0.15, tol=0.01, label="lower", R=R_place)
     # Release to the approach opening, not wide open: open fingers near a bin wall would press on it.
     let_go = pregrasp if release is None else release
-    yield move(target, let_go, speed=0.05, dwell=0.4, tol=0.03, label="release")
-    yield move(above_target, let_go, speed=0.3, tol=0.02, label="retreat")
+    yield move(target, let_go, speed=0.05, dwell=0.4, tol=0.03, label="release", R=R_place)
+    yield move(above_target, let_go, speed=0.3, tol=0.02, label="retreat", R=R_place)
 
 
 def park_positions(ee_positions: np.ndarray, active: int, workspace, push: float = 0.15, lift: float = 0.05

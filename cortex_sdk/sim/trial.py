@@ -6,7 +6,10 @@ resets with its seed, asks the controller for a chunk, executes
 ``SimConfig.replan_ticks`` rows of it (interventions, applied inside the
 simulation, end a chunk early), and repeats until the task's
 :meth:`~cortex_sdk.contract.Task.outcome` reports success or robot time
-reaches the limit. The result is the protocol's
+reaches the limit. Success is the simulation's :meth:`~cortex_sdk.sim.env.Simulation.outcome`:
+the task's strict check, held without a break for
+:data:`~cortex_sdk.sim.success.HOLD_S` (checked every tick, so the trial
+ends at the first chunk boundary after the hold completes). The result is the protocol's
 :class:`~cortex_sdk.evaluation.records.TrialRecord`.
 
 A controller is any callable ``controller(obs) -> chunk`` returning a
@@ -62,7 +65,7 @@ def run_trial(
     controller = controller_factory(sim)
     decision_s: list[float] = []
     events: dict[str, int] = {}
-    outcome = sim.task.outcome(sim)
+    outcome = sim.outcome()
     while not outcome.success and sim.time < limit:
         start = time.perf_counter()
         chunk = controller(obs)
@@ -72,7 +75,7 @@ def run_trial(
         for e in result.trajectory.events:
             events[e.kind] = events.get(e.kind, 0) + 1
         obs = sim.observe()
-        outcome = sim.task.outcome(sim)
+        outcome = sim.outcome()
     return TrialRecord(
         method=method, task=sim.task.name, embodiment=sim.embodiment.name, seed=seed, success=bool(outcome.success),
         credit=float(outcome.credit), completion_time_s=float(min(sim.time, limit)), interventions=list(sim.interventions),

@@ -3,8 +3,8 @@
 Stages (monotone over a trial: the best one reached is kept in
 ``scene.task_state["best"]``): 0 free; 1 ``grasped`` (both fingers on the
 item and the item lifted 3 cm off the source-bin floor); 2 ``transported``
-(held above the target bin); 3 ``placed`` (resting inside the target bin,
-released). Credit is ``min(best, 2) / 3`` until placed, then 1.
+(held above the target bin); 3 ``placed`` (wholly inside the target bin,
+above its floor, at rest and released: :func:`cortex_sdk.sim.success.placed`). Credit is ``min(best, 2) / 3`` until placed, then 1.
 
 Progress in [0, 1] is dense: ``0.35 (1 - d / 0.5)`` for the gripper's
 distance ``d`` to the item before the grasp, ``0.4 + 0.5 (1 - d / d0)`` for
@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from cortex_sdk.contract import Outcome
+from cortex_sdk.sim.success import placed
 
 from cortex_pick_place.scene import ITEM
 
@@ -31,7 +32,7 @@ def stage(scene) -> int:
     p = item_position(scene)
     held = scene.held(ITEM.name)
     lifted = p[2] > source.center[2] + ITEM.half_height + 0.03
-    if not held and target.contains(p, margin=0.005) and scene.at_rest(ITEM.name):
+    if placed(scene, ITEM.name, target):
         now = 3
     elif held and lifted and target.contains([p[0], p[1], target.center[2]]):
         now = 2

@@ -1,8 +1,9 @@
 """Screws credit, progress and subtasks.
 
-Credit (success per placement): the fraction of active screws resting,
-released, in their own compartment (the one whose index is the screw's type);
-success when all are. Progress adds half a screw while one is held.
+Credit (success per placement): the fraction of active screws placed in
+their own compartment (the one whose index is the screw's type): wholly
+inside its walls, above its floor, at rest, released
+(:func:`cortex_sdk.sim.success.placed`); success when all are. Progress adds half a screw while one is held.
 Subtasks: ``pick`` (nothing held) and ``place`` (a screw held).
 """
 
@@ -11,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from cortex_sdk.contract import Outcome
+from cortex_sdk.sim.success import placed as placed_in
 
 from cortex_screws.scene import SCREW_TYPES, SLOTS, kind
 
@@ -37,11 +39,27 @@ def compartment(scene, slot: int) -> int:
 
 
 def placed(scene, slot: int) -> bool:
+    """The screw placed in its own compartment (the strict check)."""
+    return placed_in(scene, SLOTS[slot], scene.layout.toolbox.compartments[slot % len(SCREW_TYPES)])
+
+
+def delivered(scene, slot: int) -> bool:
+    """The screw released with its centre in its own compartment: the expert's bookkeeping, not success.
+
+    The expert does not pick such a screw again (one still settling would
+    otherwise be fetched back out); whether it counts is :func:`placed`'s call.
+    """
     return compartment(scene, slot) == slot % len(SCREW_TYPES) and not scene.held(SLOTS[slot])
 
 
 def remaining(scene) -> list[int]:
+    """Active screws not placed (strict)."""
     return [s for s in scene.task_state["active"] if not placed(scene, s)]
+
+
+def undelivered(scene) -> list[int]:
+    """Active screws the expert still has to move (:func:`delivered`)."""
+    return [s for s in scene.task_state["active"] if not delivered(scene, s)]
 
 
 def progress(scene) -> float:

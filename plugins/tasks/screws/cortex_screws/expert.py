@@ -15,7 +15,7 @@ import numpy as np
 
 from cortex_sdk.sim.expert import Move, ReplanningExpert, pick_place_moves
 
-from cortex_screws.checks import position, remaining
+from cortex_screws.checks import position, undelivered
 from cortex_screws.failures import perturbation
 from cortex_screws.scene import SCREW_TYPES, kind
 
@@ -45,7 +45,7 @@ def expert(scene, rng, failure=None) -> ReplanningExpert:
 
     def plan():
         while True:
-            left = remaining(scene)
+            left = undelivered(scene)
             if not left:
                 return
             # Nearest to the toolbox first: the arm's path never sweeps over a waiting screw.

@@ -1,11 +1,12 @@
 """Shoebox steps, progress, subtasks and outcome.
 
 Steps, in order (each reshapes the scene for the next): ``open_lid`` (the lid
-past :data:`LID_OPEN`, where it falls open onto its stop; lifting or
-pressing at the hinge side does nothing), ``remove_paper`` (every segment of
-the paper in the left bin, released), ``shoe_1`` and ``shoe_2`` (each shoe
-resting in the right bin). Success only when all four are done; credit is
-the fraction done.
+past :data:`LID_OPEN`, where it falls open onto its stop, and let go;
+lifting or pressing at the hinge side does nothing), ``remove_paper`` (every
+segment of the paper wholly inside the left bin's walls, above its floor, at
+rest, and not pinched), ``shoe_1`` and ``shoe_2`` (each shoe placed in the
+right bin: :func:`cortex_sdk.sim.success.placed`). Success only when all four
+are done; credit is the fraction done.
 
 Progress in [0, 1]: 0.25 per step done, plus a part of the current step:
 the lid's angle (or, while it is shut, how near a gripper is to its tab);
@@ -18,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from cortex_sdk.contract import Outcome
+from cortex_sdk.sim.success import at_rest, inside, placed
 
 from cortex_shoebox.scene import PAPER_SEGMENTS, SHOES, to_world
 
@@ -30,7 +32,8 @@ def lid_angle(scene) -> float:
 
 
 def lid_open(scene) -> bool:
-    return bool(lid_angle(scene) > LID_OPEN)
+    """The lid past :data:`LID_OPEN` and no gripper holding it there."""
+    return bool(lid_angle(scene) > LID_OPEN) and not scene.held(scene.layout.box.lid)
 
 
 def _geoms_of(scene, bodies) -> set[int]:
@@ -69,7 +72,22 @@ def paper_creased(scene) -> bool:
 
 
 def paper_out(scene) -> bool:
-    """Every segment of the sheet inside the left bin's walls (a folded sheet may stand up in it)."""
+    """Every segment of the sheet wholly inside the left bin's walls, above its floor, at rest; not pinched.
+
+    A folded sheet may stand up in the bin, but no segment may reach over a wall.
+    """
+    b = scene.layout.paper_bin
+    return (all(inside(scene.model, scene.data, seg, b) and at_rest(scene.model, scene.data, seg)
+                for seg in PAPER_SEGMENTS) and not paper_pinched(scene))
+
+
+def paper_delivered(scene) -> bool:
+    """Every segment's centre inside the left bin's walls, the sheet not pinched: the expert's bookkeeping.
+
+    Looser than :func:`paper_out` (a sheet still settling, or one segment
+    over a wall, passes): the expert and the stuck-sheet check use it to
+    tell a sheet that was carried over from one that was not.
+    """
     b = scene.layout.paper_bin
     for seg in PAPER_SEGMENTS:
         g = scene.data.geom(f"{seg}_geom")
@@ -80,14 +98,26 @@ def paper_out(scene) -> bool:
 
 
 def shoe_out(scene, shoe: str) -> bool:
+    """The shoe placed in the right bin (the strict check)."""
+    return placed(scene, shoe, scene.layout.shoe_bin)
+
+
+def shoe_delivered(scene, shoe: str) -> bool:
+    """The shoe's centre in the right bin, released and nearly still: the expert's bookkeeping, not success."""
     return (scene.layout.shoe_bin.contains(scene.data.body(shoe).xpos, margin=0.0) and not scene.held(shoe)
             and scene.at_rest(shoe, 0.1))
 
 
 def steps(scene) -> list[bool]:
-    """Done flags of the four steps, in order."""
+    """Done flags of the four steps, in order (the strict checks)."""
     shoes = sorted(shoe_out(scene, s) for s in SHOES)[::-1]
     return [bool(lid_open(scene)), bool(paper_out(scene)), bool(shoes[0]), bool(shoes[1])]
+
+
+def delivered_steps(scene) -> list[bool]:
+    """The expert's view of the four steps: what it has carried out, settled or not (no success)."""
+    shoes = sorted(shoe_delivered(scene, s) for s in SHOES)[::-1]
+    return [bool(lid_angle(scene) > LID_OPEN), bool(paper_delivered(scene)), bool(shoes[0]), bool(shoes[1])]
 
 
 def progress(scene) -> float:

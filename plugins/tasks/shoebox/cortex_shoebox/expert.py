@@ -16,7 +16,7 @@ import numpy as np
 from cortex_sdk.control.rotations import axis_angle_to_matrix
 from cortex_sdk.sim.expert import Move, Perturbation, ReplanningExpert, pick_place_moves, pregrasp_command, top_down_rotation
 
-from cortex_shoebox.checks import paper_crease, shoe_out, steps
+from cortex_shoebox.checks import delivered_steps, paper_crease, shoe_delivered
 from cortex_shoebox.scene import PAPER, SHOE, SHOES, TAB_HALF_THICKNESS, TAB_Y, box_frame, to_world
 
 CLEARANCE_Z = 0.24
@@ -52,8 +52,8 @@ def expert(scene, rng, failure=None):
         return one_arm(arm, home[arm][:3, 3], home[arm][:3, :3], 0.0, speed=0.4, tol=0.03, label="home")
 
     def plan():
-        while not all(steps(scene)):
-            done = steps(scene)
+        while not all(delivered_steps(scene)):
+            done = delivered_steps(scene)
             if not done[0]:
                 wrong = "wrong_side" in pending
                 early = "lid_released_early" in pending
@@ -170,11 +170,25 @@ def move_paper(scene, rng, one_arm, go_home, n_arms, miss=False):
     # the leaves, which (jointed to the root) the press detector counts as fixtures.
     grip = float(np.clip(1.0 - 2 * PAPER.crease_radius / gripper.stroke + 0.03, 0.0, 1.0))
     yield from pick_place_moves(arm, n_arms, grasp, yaw, place, CLEARANCE_Z + scene.layout.table.top_z,
-                                pregrasp=0.0, grip=grip)
+                                pregrasp=0.0, grip=grip, place_yaw=diagonal_yaw(yaw))
+
+
+def diagonal_yaw(yaw: float) -> float:
+    """The tool yaw nearest ``yaw`` that lays the crease along a diagonal of the (axis-aligned) paper bin.
+
+    The sheet is longer along its crease (24 cm) than the bin is wide inside
+    (22 cm): carried in at the yaw it was picked at, it lands across the rim.
+    Along the diagonal (31 cm) it falls in. The jaws are symmetric, so the
+    yaw counts modulo pi; the tool's x axis (the crease) is at ``yaw + pi/2``,
+    on a diagonal whenever the yaw is pi/4 modulo pi/2: the nearest such yaw
+    turns the wrist at most pi/4.
+    """
+    quarter = np.pi / 2
+    return float(np.pi / 4 + quarter * np.round((yaw - np.pi / 4) / quarter))
 
 
 def move_shoe(scene, rng, one_arm, go_home, n_arms, slip=False):
-    left = [s for s in SHOES if not shoe_out(scene, s)]
+    left = [s for s in SHOES if not shoe_delivered(scene, s)]
     if not left:
         return
     shoe = left[0]
@@ -186,7 +200,7 @@ def move_shoe(scene, rng, one_arm, go_home, n_arms, slip=False):
     gripper = scene.embodiment.arms[arm].gripper
     grasp = body.xpos + R_shoe @ [SHOE.upper_x + 0.01, 0, 0]
     grasp[2] = body.xpos[2] + max(SHOE.height / 2, gripper.tip_depth + TIP_CLEARANCE)
-    in_bin = sum(shoe_out(scene, s) for s in SHOES)
+    in_bin = sum(shoe_delivered(scene, s) for s in SHOES)
     b = scene.layout.shoe_bin
     # The shoes keep their yaw (long side roughly along y): side by side along x.
     place = np.array([b.center[0] + (0.05 if in_bin == 0 else -0.05), b.center[1],

@@ -13,7 +13,7 @@ import numpy as np
 
 from cortex_sdk.sim.objects import set_free_pose, yaw_quat
 
-from cortex_shoebox.checks import paper_crease, paper_creased, paper_out, paper_pinched, paper_points
+from cortex_shoebox.checks import paper_crease, paper_creased, paper_delivered, paper_pinched, paper_points
 from cortex_shoebox.scene import BOX_INNER, PAPER, SHOE_X, SHOES, box_frame, lay_paper, to_world
 
 FAILURES = ("wrong_side", "shoe_slip", "paper_miss", "lid_released_early")
@@ -37,7 +37,7 @@ def problems(scene) -> list[tuple[str, str]]:
             out.append((shoe, f"{shoe} fell out of reach"))
     if any(out_of_reach(scene.layout, p) for p in paper_points(scene)):
         out.append(("paper", "the packing paper fell out of reach"))
-    elif (not paper_out(scene) and not paper_creased(scene) and not paper_pinched(scene)
+    elif (not paper_delivered(scene) and not paper_creased(scene) and not paper_pinched(scene)
           and scene.at_rest("paper")):
         out.append(("paper", "the packing paper lies flat with no crease to pinch"))
     return out

@@ -13,8 +13,8 @@ from cortex_sdk.sim.trial import run_trial
 from cortex_sdk.sim.objects import set_free_pose, yaw_quat
 from cortex_sdk.sim.scene import SimConfig
 from cortex_shoebox import LID_OPEN, Shoebox
-from cortex_shoebox.checks import lid_angle, lid_open, paper_crease, paper_creased, paper_out, steps
-from cortex_shoebox.scene import SHOES, box_frame, lay_paper
+from cortex_shoebox.checks import lid_angle, lid_open, paper_crease, paper_creased, paper_delivered, paper_out, steps
+from cortex_shoebox.scene import PAPER_SEGMENTS, SHOES, box_frame, lay_paper
 
 
 @pytest.fixture(scope="module")
@@ -34,9 +34,22 @@ def open_lid(sim):
     mujoco.mj_forward(sim.model, sim.data)
 
 
+PAPER_IN_BIN = {"paper_free": [0.00795, -0.00795, 0.11138, 0.82914, -0.16874, -0.4076, -0.3434],
+                "paper_crease": [2.17322], "paper_fold_a": [-0.73633], "paper_fold_b": [0.38117]}
+"""The sheet as the expert leaves it in the left bin on seed 1000 (its root relative to the bin's floor centre):
+standing on its edges, crease up. 24 cm long and 23 cm wide unfolded, it fits the bin's 22 cm square only so;
+laid in flat or as an open tent it rests on the rim, which is not out."""
+
+
 def paper_to_bin(sim):
     b = sim.layout.paper_bin
-    lay_paper(sim, np.array([*b.center[:2], b.center[2] + 0.07]), np.eye(3), np.deg2rad(52))
+    for joint, q in PAPER_IN_BIN.items():
+        jid = sim.model.joint(joint).id
+        adr, dof = sim.model.jnt_qposadr[jid], sim.model.jnt_dofadr[jid]
+        sim.data.qpos[adr:adr + len(q)] = q
+        sim.data.qvel[dof:dof + (6 if len(q) == 7 else 1)] = 0.0
+        if len(q) == 7:
+            sim.data.qpos[adr:adr + 3] += b.center
     mujoco.mj_forward(sim.model, sim.data)
 
 
@@ -90,6 +103,23 @@ def test_steps_credit_progress_and_subtasks_follow_the_order(sim):
     out = task.outcome(sim)
     assert out.success and out.credit == 1.0 and task.progress(sim) == 1.0
     assert out.detail == "all four steps done"
+
+
+def test_a_sheet_resting_on_the_rim_is_not_out(sim):
+    """Dropped in as an open tent along the bin's side, the sheet (24 cm) lands on the walls (22 cm apart) and
+    rests on the rim: the old test (segment centres inside) passed it, the strict one does not."""
+    from cortex_sdk.sim.success import body_bounds
+
+    sim.reset(6)
+    open_lid(sim)
+    b = sim.layout.paper_bin
+    lay_paper(sim, np.array([*b.center[:2], b.center[2] + 0.12]), np.eye(3), np.deg2rad(52))
+    mujoco.mj_forward(sim.model, sim.data)
+    settle(sim, 1.0)
+    lowest = min(body_bounds(sim.model, sim.data, seg)[0][2] for seg in PAPER_SEGMENTS)
+    assert lowest == pytest.approx(b.center[2] + b.wall_height, abs=0.003)  # on the rim, not in the bin
+    assert paper_delivered(sim) and not paper_out(sim)
+    assert sim.task.outcome(sim).credit == 0.25
 
 
 def test_a_lid_short_of_vertical_is_not_open(sim):

@@ -1,7 +1,9 @@
 """Sorting credit, progress and subtasks.
 
-Credit: the fraction of active objects resting, released, in their correct
-bin; success when all are. Progress adds half an object while one is held.
+Credit: the fraction of active objects placed in their correct bin (wholly
+inside its walls, above its floor, at rest, released:
+:func:`cortex_sdk.sim.success.placed`); success when all are. Progress adds
+half an object while one is held.
 Subtasks: ``pick`` (nothing held) and ``place`` (an object held).
 """
 
@@ -10,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from cortex_sdk.contract import Outcome
+from cortex_sdk.sim.success import placed
 
 from cortex_sorting.scene import SLOTS, category
 
@@ -19,12 +22,29 @@ def position(scene, slot: int) -> np.ndarray:
 
 
 def is_sorted(scene, slot: int) -> bool:
+    """The slot's object placed in its category's bin (the strict check)."""
+    return placed(scene, SLOTS[slot], scene.layout.bin_for(category(slot).trash))
+
+
+def delivered(scene, slot: int) -> bool:
+    """The slot's object released with its centre in its bin: the expert's bookkeeping, not success.
+
+    The expert does not pick such an object again (one still settling after
+    its release would otherwise be fetched back out); whether it counts is
+    :func:`is_sorted`'s call.
+    """
     return (scene.layout.bin_for(category(slot).trash).contains(position(scene, slot), margin=0.0)
             and not scene.held(SLOTS[slot]))
 
 
 def remaining(scene) -> list[int]:
+    """Active slots not sorted (strict)."""
     return [s for s in scene.task_state["active"] if not is_sorted(scene, s)]
+
+
+def undelivered(scene) -> list[int]:
+    """Active slots the expert still has to move (:func:`delivered`)."""
+    return [s for s in scene.task_state["active"] if not delivered(scene, s)]
 
 
 def progress(scene) -> float:

@@ -30,7 +30,7 @@ from cortex_sdk.sim.expert import (
     top_down_rotation,
 )
 
-from cortex_sorting.checks import position, remaining
+from cortex_sorting.checks import position, undelivered
 from cortex_sorting.scene import SLOTS, category
 
 FINGER_HALF_WIDTH = 0.011
@@ -248,7 +248,7 @@ def expert(scene, rng, failure=None):
 
     def plan():
         while True:
-            left = remaining(scene)
+            left = undelivered(scene)
             if not left:
                 return
             candidates = [best_grasp(scene, s) for s in left]
