@@ -1,6 +1,6 @@
 """Simulation benchmark: physics and control rates, render cost, and the expert success table.
 
-    python benchmarks/sim.py [--trials 20] [--seed-start 300000] [--workers 1] [--tasks T,..] [--embodiments E,..]
+    python benchmarks/sim.py [--trials 20] [--seed-start 310000] [--workers 1] [--tasks T,..] [--embodiments E,..]
                              [--out benchmarks/results/sim.json]
 
 Per task scene (task x embodiment): physics steps per second (bare
@@ -15,7 +15,7 @@ and the causes of failures and interventions with the seeds they hit.
 
 The seeds are held out: the experts were developed on seeds 1000-1019 and
 their demonstrations drawn from seeds 0-199 (:data:`EXPERT_DEVELOPMENT_SEEDS`),
-so the benchmark starts at 300000 and refuses a range that overlaps those;
+so the benchmark starts at 310000 and refuses a range that overlaps those;
 the JSON records both.
 """
 
@@ -43,8 +43,9 @@ from cortex_sdk.sim import success  # noqa: E402
 from cortex_sdk.sim.env import Simulation  # noqa: E402
 from cortex_sdk.sim.scene import SimConfig  # noqa: E402
 
-SEED_START = 300_000
-"""First benchmark seed: far from every seed the experts were developed or trained on."""
+SEED_START = 310_000
+"""First benchmark seed: far from every seed the experts were developed or trained on (and from 300000-300200,
+where issue 18's tests and one diagnosis run looked)."""
 EXPERT_DEVELOPMENT_SEEDS = ((0, 200), (1000, 1020))
 """[start, stop) seed ranges the experts were tuned on (1000-1019) and drew demonstrations from (0-199)."""
 
@@ -130,7 +131,10 @@ def main() -> None:
     parser.add_argument("--embodiments", default=None, help="comma-separated embodiment names (default: all a task lists)")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "sim.json")
     args = parser.parse_args()
-    check_held_out(args.seed_start, args.trials)
+    try:
+        check_held_out(args.seed_start, args.trials)
+    except ConfigError as exc:
+        parser.error(str(exc))
     tasks = [r.plugin for r in registry.discover("task") if r.ok]
     if args.tasks:
         wanted = set(args.tasks.split(","))

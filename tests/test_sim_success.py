@@ -207,3 +207,23 @@ def test_a_trial_declares_success_only_after_it_has_held_half_a_second():
     held = times[first_declared] - times[first_now]
     assert success.HOLD_S - 1e-6 <= held < success.HOLD_S + 1.5 / 30  # the first tick the hold is complete
     assert not any(declared[:first_declared])
+
+
+def test_sim_run_trials_reports_success_and_success_without_intervention_with_intervals(capsys):
+    import json
+
+    from cortex_cli.main import main
+    from cortex_sdk.evaluation import wilson_interval
+
+    assert main(["sim", "run", "--task", "pick_place", "--embodiment", "single_ur", "--expert", "--seed", "300200",
+                 "--trials", "2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["seeds"] == [300200, 300202] and [t["seed"] for t in out["trials"]] == [300200, 300201]
+    wins = sum(t["success"] for t in out["trials"])
+    clean = sum(t["success_without_intervention"] for t in out["trials"])
+    assert all(t["success_without_intervention"] == (t["success"] and not t["interventions"]) for t in out["trials"])
+    assert out["summary"]["success"] == wilson_interval(wins, 2).to_dict()
+    assert out["summary"]["success_without_intervention"] == wilson_interval(clean, 2).to_dict()
+    assert main(["sim", "run", "--task", "pick_place", "--embodiment", "single_ur", "--expert", "--trials", "2",
+                 "--video", "x.mp4"]) == 2
+    assert "--video records one trial" in capsys.readouterr().err

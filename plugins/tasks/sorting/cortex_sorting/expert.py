@@ -53,6 +53,8 @@ MAX_NUDGES = 3
 """Nudges per object before the expert tries its best grasp anyway."""
 CLEARANCE_Z = 0.2
 """Carrying height above the table top (m)."""
+WORKSPACE_MARGIN = 0.01
+"""Release points stay this far (m) inside the embodiment's workspace box."""
 
 
 def footprint(scene, slot: int) -> float:
@@ -194,7 +196,8 @@ def place_point(scene, target_bin, slot: int, width: float, yaw: float, tip: flo
 
     Candidate spots form a lattice over the bin floor, kept away from the walls by what opens
     there: along the fingers' closing direction the fingers opening around an item ``width``
-    wide, across it the item's own footprint. The spot with the widest gap to the footprints
+    wide, across it the item's own footprint; spots outside the embodiment's workspace box
+    (less :data:`WORKSPACE_MARGIN`) are dropped while any is left. The spot with the widest gap to the footprints
     already in the bin wins (the corners fill first and items stand on the floor, not on one
     another: an item released on a pile topples and may bounce out of the bin). The release is
     1 cm above the floor, or above whatever lies under the item's footprint if no spot is free.
@@ -211,6 +214,13 @@ def place_point(scene, target_bin, slot: int, width: float, yaw: float, tip: flo
     gx, gy = np.meshgrid(np.linspace(-1, 1, 9), np.linspace(-1, 1, 9))
     spots = target_bin.center[:2] + np.stack([gx.ravel(), gy.ravel()], axis=1) * span
     spots = spots + rng.uniform(-0.002, 0.002, spots.shape)
+    # Only spots the TCP can reach: the IK keeps it inside the workspace box, and a release point
+    # beyond it is never arrived at (the humanoid's bins reach 8 cm past its box: the arm strained
+    # at the limit until the oscillation detector fired). A bin wholly inside the box keeps every spot.
+    box = scene.embodiment.limits.workspace
+    reachable = np.all((spots >= box.lower[:2] + WORKSPACE_MARGIN) & (spots <= box.upper[:2] - WORKSPACE_MARGIN), axis=1)
+    if np.any(reachable):
+        spots = spots[reachable]
 
     def gap(xy):
         return min((float(np.linalg.norm(q[:2] - xy)) - r - own for q, r in zip(pos, radii)), default=1.0)
