@@ -42,8 +42,6 @@ show.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterable
-
 import mujoco
 import numpy as np
 
@@ -142,10 +140,6 @@ def placed(scene, body: str, container) -> bool:
     """
     return (inside(scene.model, scene.data, body, container) and at_rest(scene.model, scene.data, body)
             and not scene.held(body))
-
-
-def all_at_rest(model: mujoco.MjModel, data: mujoco.MjData, bodies: Iterable[str]) -> bool:
-    return all(at_rest(model, data, b) for b in bodies)
 
 
 @dataclasses.dataclass
