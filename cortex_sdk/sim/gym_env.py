@@ -175,7 +175,7 @@ class CortexEnv(gymnasium.Env):
         return out
 
     def _info(self) -> dict[str, Any]:
-        outcome = self.sim.task.outcome(self.sim)
+        outcome = self.sim.outcome()  # success once it has held (sim/success.py), as a trial ends
         return {
             "progress": self._progress, "success": bool(outcome.success), "credit": float(outcome.credit),
             "interventions": len(self.sim.interventions),
