@@ -147,7 +147,7 @@ def record_episode(sim: Any, writer: Any, plan: EpisodePlan, time_limit_s: float
     noise = np.random.default_rng([plan.seed, 0xDA27])  # its own stream: the scene's randomisation is untouched
     n_arms = len(sim.embodiment.arms)
     try:
-        outcome = task.outcome(sim)
+        outcome = sim.outcome()
         while not outcome.success and sim.time < limit:
             chunk = controller(obs)
             before = [obs]  # the observation before each executed tick (plus the one after the last)
@@ -172,14 +172,15 @@ def record_episode(sim: Any, writer: Any, plan: EpisodePlan, time_limit_s: float
                 writer.add_frame(frame)
                 frames += 1
             obs = before[-1]
-            outcome = task.outcome(sim)
+            outcome = sim.outcome()
     except BaseException:
         try:
             writer.cancel_episode()
         except Exception:  # noqa: BLE001 - keep the original error; repair drops the folder later
             pass
         raise
-    writer.end_episode(outcome, interventions=list(sim.interventions), failure_cause=plan.failure, seed=plan.seed)
+    writer.end_episode(outcome, interventions=list(sim.interventions), failure_cause=plan.failure, seed=plan.seed,
+                       randomization=None if sim.variation is None else sim.variation.to_dict())
     return EpisodeSummary(
         index=plan.index, seed=plan.seed, failure=plan.failure, frames=frames, success=bool(outcome.success),
         credit=float(outcome.credit), detail=outcome.detail,

@@ -9,9 +9,10 @@
 
 Modules: :mod:`~cortex_sdk.sim.scene` (assembling the MuJoCo model),
 :mod:`~cortex_sdk.sim.env` (the simulated robot), :mod:`~cortex_sdk.sim.trial`
-(a seeded trial), :mod:`~cortex_sdk.sim.interventions` (the protocol's
-detectors), :mod:`~cortex_sdk.sim.integrity` (simulation faults),
-:mod:`~cortex_sdk.sim.telemetry` (contacts), :mod:`~cortex_sdk.sim.objects`
+(a seeded trial), :mod:`~cortex_sdk.sim.gym_env` (the gymnasium API, :func:`make_env`),
+:mod:`~cortex_sdk.sim.randomize` (robustness variation), :mod:`~cortex_sdk.sim.interventions` (the protocol's
+detectors), :mod:`~cortex_sdk.sim.integrity` (simulation faults), :mod:`~cortex_sdk.sim.telemetry` (contacts),
+:mod:`~cortex_sdk.sim.objects`
 and :mod:`~cortex_sdk.sim.expert` (building blocks for task plugins).
 
 Names resolve on first use (PEP 562): importing one submodule does not load
@@ -30,6 +31,8 @@ _EXPORTS = {
     "InterventionConfig": "cortex_sdk.sim.interventions",
     "IntegrityConfig": "cortex_sdk.sim.integrity", "SimulationFault": "cortex_sdk.sim.integrity",
     "run_trial": "cortex_sdk.sim.trial", "Controller": "cortex_sdk.sim.trial",
+    "make_env": "cortex_sdk.sim.gym_env", "CortexEnv": "cortex_sdk.sim.gym_env",
+    "Variation": "cortex_sdk.sim.randomize",
 }
 __all__ = sorted(_EXPORTS)
 

@@ -34,6 +34,8 @@ from cortex_sdk.control.rotations import matrix_to_quat, matrix_to_rot6d, quat_t
 from cortex_sdk.errors import SimulationError
 from cortex_sdk.sim.integrity import ROBOT_ENVIRONMENT, IntegrityConfig, IntegrityMonitor, SimulationFault
 from cortex_sdk.sim.interventions import DeadlockDetector, InterventionConfig, collision_reason
+from cortex_sdk.sim.randomize import SceneRandomizer, Variation
+from cortex_sdk.sim.success import SuccessHold
 from cortex_sdk.sim.scene import SCENE_CAMERA, SceneIndex, SimConfig, build_scene
 from cortex_sdk.sim.telemetry import ContactMonitor, StepTelemetry
 
@@ -132,6 +134,9 @@ class Simulation:
         self.model, self.table, robot_bodies, self.layout = build_scene(embodiment, task, self.config)
         self.data = mujoco.MjData(self.model)
         self.index = SceneIndex.build(self.model, embodiment, robot_bodies)
+        self.randomizer = SceneRandomizer(self.model, self.index, self.config.randomize)
+        self.variation: Variation | None = None
+        """What the last reset drew (``SimConfig.randomize``); None at level ``none``."""
         self.n_arms = len(embodiment.arms)
         self.mapper = _mapper_at_rates(embodiment.action_mapper(), self.config)
         self._joint_act = np.array([self._actuator(name) for name in embodiment.joint_names])
@@ -165,6 +170,8 @@ class Simulation:
         self._plan: JointTrajectory | None = None
         """The chunk being executed (see :meth:`load`) and the ticks it has run."""
         self._plan_ticks = 0
+        self.success_hold = SuccessHold()
+        self._outcome: Outcome | None = None
 
     # ------------------------------------------------------------------ set-up
 
@@ -182,7 +189,12 @@ class Simulation:
         return float(self.data.time)
 
     def reset(self, seed: int) -> Observation:
-        """Seeded reset: robot at home, task randomised, a prompt drawn, counters cleared."""
+        """Seeded reset: robot at home, task randomised, a prompt drawn, counters cleared.
+
+        The robustness variation (``SimConfig.randomize``) is drawn first, from its own stream of
+        ``seed``; the task's layout and prompt come from ``self.rng`` as at level ``none``.
+        """
+        self.variation = self.randomizer.apply(self.data, seed)
         self.rng = np.random.default_rng(seed)
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[self.index.robot_qpos] = self.home
@@ -203,6 +215,8 @@ class Simulation:
         self.monitor.reset_torque_runs()
         self.integrity.reset(self.data)
         self.fault = None
+        self.success_hold.reset()
+        self._outcome = self.success_hold.update(self.time, self.task.outcome(self))
         return self.observe()
 
     def _settle(self, seconds: float) -> None:
@@ -256,6 +270,17 @@ class Simulation:
     def at_rest(self, name: str, speed: float = 0.05) -> bool:
         """Whether object ``name`` moves slower than ``speed`` (m/s and rad/s)."""
         return bool(np.linalg.norm(self.data.body(name).cvel) < speed)
+
+    def outcome(self) -> Outcome:
+        """The trial's outcome after the last step: the task's, success only once it has held (sim/success.py).
+
+        The task's :meth:`~cortex_sdk.contract.Task.outcome` says whether the scene
+        satisfies it now; a trial ends on this one, which waits for that to hold
+        :data:`~cortex_sdk.sim.success.HOLD_S` without a break.
+        """
+        if self._outcome is None:
+            raise SimulationError("no outcome before the first reset; call reset(seed) first")
+        return self._outcome
 
     def object_pose(self, name: str) -> np.ndarray:
         body = self.data.body(name)
@@ -375,6 +400,7 @@ class Simulation:
         self._plan_ticks += 1
         self._detect_drops(tele)
         progress = float(self.task.progress(self))
+        self._outcome = self.success_hold.update(self.time, self.task.outcome(self))
         record = StepRecord(
             time_s=self.time, progress=progress, subtask=int(self.task.subtask_index(self)), telemetry=tele,
             joint_command=cmd.q.copy(), gripper_command=self._gripper_cmd.copy(),

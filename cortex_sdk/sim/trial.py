@@ -8,7 +8,10 @@ simulation, end a chunk early), and repeats until the task's
 :meth:`~cortex_sdk.contract.Task.outcome` reports success or robot time
 reaches the limit, or the integrity monitor reports a simulation fault
 (:mod:`cortex_sdk.sim.integrity`: the record's ``fault``, never a success).
-The result is the protocol's
+Success is the simulation's :meth:`~cortex_sdk.sim.env.Simulation.outcome`:
+the task's strict check, held without a break for
+:data:`~cortex_sdk.sim.success.HOLD_S` (checked every tick, so the trial
+ends at the first chunk boundary after the hold completes). The result is the protocol's
 :class:`~cortex_sdk.evaluation.records.TrialRecord`.
 
 A controller is any callable ``controller(obs) -> chunk`` returning a
@@ -64,7 +67,7 @@ def run_trial(
     controller = controller_factory(sim)
     decision_s: list[float] = []
     events: dict[str, int] = {}
-    outcome = sim.task.outcome(sim)
+    outcome = sim.outcome()
     while not outcome.success and sim.time < limit and sim.fault is None:
         start = time.perf_counter()
         chunk = controller(obs)
@@ -74,7 +77,7 @@ def run_trial(
         for e in result.trajectory.events:
             events[e.kind] = events.get(e.kind, 0) + 1
         obs = sim.observe()
-        outcome = sim.task.outcome(sim)
+        outcome = sim.outcome()
     # A faulted simulation proves nothing about the controller: no success, the fault on the record.
     fault = None if sim.fault is None else str(sim.fault)
     return TrialRecord(
@@ -83,4 +86,5 @@ def run_trial(
         credit=float(outcome.credit), completion_time_s=float(min(sim.time, limit)), interventions=list(sim.interventions),
         decisions=len(decision_s), ms_per_decision=1e3 * sum(decision_s) / len(decision_s) if decision_s else None,
         safety_events=events, detail=outcome.detail, wall_time_s=time.perf_counter() - wall,
+        randomization=sim.variation.to_dict() if sim.variation is not None else None,
     )
