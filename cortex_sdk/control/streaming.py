@@ -285,6 +285,47 @@ def waypoint_velocities(q0: np.ndarray, waypoints: np.ndarray, dt: float) -> np.
     return vel
 
 
+def reachable_velocities(q: np.ndarray, dq: np.ndarray, targets: np.ndarray, velocities: np.ndarray,
+                         limits: JointLimits) -> np.ndarray:
+    r"""Pass velocities ``(H, n)`` capped to what the stream can reach on the way to each waypoint.
+
+    From the commanded state ``(q, dq)`` (acceleration taken as 0), waypoint :math:`k` lies
+    :math:`d_k = |w_k - w_{k-1}|` beyond the last one, passed at :math:`u` (its capped speed
+    in the same direction, else 0). Speeding up from :math:`u` to :math:`v` with zero
+    acceleration at both ends takes :math:`d(v) = \tfrac{u + v}{2}\,T` with
+    :math:`T = (v - u)/a + a/j` (or :math:`2\sqrt{(v - u)/j}` below :math:`a^2/j`); each
+    :math:`|v_k|` is cut to the largest :math:`v` with :math:`d(v) \le d_k` (bisection,
+    per joint). Why: asked to pass a waypoint faster than it can accelerate to within the
+    distance, Ruckig's time-optimal profile first runs *away* from it to gain the run-up. A
+    lift that starts at rest from a grasp then drives the gripper down into what it holds (a
+    Unitree Z1 pressed the item into the bin floor with 192 N before rising). Capped, the
+    stream starts towards every waypoint and trails the path by the run-up instead.
+    """
+    a, j = limits.acceleration, limits.jerk
+    out = np.array(velocities, dtype=float, copy=True)
+    prev_q, prev_v = np.asarray(q, dtype=float), np.asarray(dq, dtype=float)
+
+    def run_up(u, v):
+        dv = np.maximum(v - u, 0.0)
+        T = np.where(dv >= a * a / j, dv / a + a / j, 2.0 * np.sqrt(dv / j))
+        return 0.5 * (u + v) * T
+
+    for k in range(out.shape[0]):
+        v = out[k]
+        sign = np.sign(v)
+        d = np.abs(targets[k] - prev_q)
+        u = np.minimum(np.maximum(prev_v * sign, 0.0), np.abs(v))
+        lo, hi = u, np.abs(v)
+        fits = run_up(u, hi) <= d
+        for _ in range(30):  # run_up grows with v: bisect the largest speed that fits
+            mid = 0.5 * (lo + hi)
+            ok = run_up(u, mid) <= d
+            lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+        out[k] = sign * np.where(fits, np.abs(v), lo)
+        prev_q, prev_v = targets[k], out[k]
+    return out
+
+
 class ChunkStream:
     """A :class:`JointStream` that follows one chunk's waypoints, one per control tick.
 
@@ -312,6 +353,9 @@ class ChunkStream:
         """Follow ``waypoints`` from now on (tick 0 starts at the next :meth:`step`)."""
         self.waypoints, self.velocities, self.gripper = waypoints, velocities, gripper
         self.targets, self.target_velocities = self.joints.sanitize_targets(waypoints, velocities)
+        state = self.joints.state
+        self.target_velocities = reachable_velocities(state.q, state.dq, self.targets, self.target_velocities,
+                                                      self.joints.limits)
         self._t = 0.0
         self._tick = -1
 
@@ -351,4 +395,5 @@ __all__ = [
     "StreamedTrajectory",
     "ChunkStream",
     "waypoint_velocities",
+    "reachable_velocities",
 ]
