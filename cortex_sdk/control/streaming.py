@@ -290,38 +290,32 @@ def reachable_velocities(q: np.ndarray, dq: np.ndarray, targets: np.ndarray, vel
     r"""Pass velocities ``(H, n)`` capped to what the stream can reach on the way to each waypoint.
 
     From the commanded state ``(q, dq)`` (acceleration taken as 0), waypoint :math:`k` lies
-    :math:`d_k = |w_k - w_{k-1}|` beyond the last one, passed at :math:`u` (its capped speed
-    in the same direction, else 0). Speeding up from :math:`u` to :math:`v` with zero
-    acceleration at both ends takes :math:`d(v) = \tfrac{u + v}{2}\,T` with
-    :math:`T = (v - u)/a + a/j` (or :math:`2\sqrt{(v - u)/j}` below :math:`a^2/j`); each
-    :math:`|v_k|` is cut to the largest :math:`v` with :math:`d(v) \le d_k` (bisection,
-    per joint). Why: asked to pass a waypoint faster than it can accelerate to within the
-    distance, Ruckig's time-optimal profile first runs *away* from it to gain the run-up. A
-    lift that starts at rest from a grasp then drives the gripper down into what it holds (a
-    Unitree Z1 pressed the item into the bin floor with 192 N before rising). Capped, the
-    stream starts towards every waypoint and trails the path by the run-up instead.
+    :math:`d = |w_k - w_{k-1}|` beyond the last one, passed at :math:`u` (its capped speed in
+    the same direction, else 0). Speeding up from :math:`u` to :math:`v` with zero acceleration
+    at both ends takes :math:`d = \tfrac{u + v}{2}\,T`, :math:`T = (v - u)/a + a/j` once
+    :math:`v - u \ge c = a^2/j`, else :math:`T = 2\sqrt{(v - u)/j}`. The largest speed that
+    fits is :math:`v = \tfrac12\big(\sqrt{(c - 2u)^2 + 8ad} - c\big)` in the first case and
+    :math:`v = u + y^2` with :math:`y^3 + 2uy = d\sqrt j` (one real root, Cardano) in the
+    second; each :math:`|v_k|` is cut to it. Why: asked to pass a waypoint faster than it can
+    accelerate to within the distance, Ruckig's time-optimal profile first runs *away* from it
+    to gain the run-up. A lift that starts at rest from a grasp then drives the gripper down
+    into what it holds (a Unitree Z1 pressed the item into the bin floor with 192 N before
+    rising). Capped, the stream starts towards every waypoint and trails the path by the run-up.
     """
     a, j = limits.acceleration, limits.jerk
+    c = a * a / j
     out = np.array(velocities, dtype=float, copy=True)
     prev_q, prev_v = np.asarray(q, dtype=float), np.asarray(dq, dtype=float)
-
-    def run_up(u, v):
-        dv = np.maximum(v - u, 0.0)
-        T = np.where(dv >= a * a / j, dv / a + a / j, 2.0 * np.sqrt(dv / j))
-        return 0.5 * (u + v) * T
-
     for k in range(out.shape[0]):
-        v = out[k]
-        sign = np.sign(v)
+        speed, sign = np.abs(out[k]), np.sign(out[k])
         d = np.abs(targets[k] - prev_q)
-        u = np.minimum(np.maximum(prev_v * sign, 0.0), np.abs(v))
-        lo, hi = u, np.abs(v)
-        fits = run_up(u, hi) <= d
-        for _ in range(30):  # run_up grows with v: bisect the largest speed that fits
-            mid = 0.5 * (lo + hi)
-            ok = run_up(u, mid) <= d
-            lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
-        out[k] = sign * np.where(fits, np.abs(v), lo)
+        u = np.minimum(np.maximum(prev_v * sign, 0.0), speed)
+        trapezoid = 0.5 * (np.sqrt((c - 2 * u) ** 2 + 8 * a * d) - c)
+        half_q = 0.5 * d * np.sqrt(j)
+        root = np.sqrt(half_q**2 + (2 * u / 3) ** 3)
+        y = np.cbrt(half_q + root) + np.cbrt(half_q - root)
+        reachable = np.where(trapezoid - u >= c, trapezoid, u + y * y)
+        out[k] = sign * np.minimum(speed, reachable)
         prev_q, prev_v = targets[k], out[k]
     return out
 
