@@ -77,6 +77,7 @@ def aggregate(trials: list[TrialRecord]) -> list[dict[str, Any]]:
             "interventions_by_cause": count_causes(events),
             "interventions_per_trial": mean_interval([len(t.interventions) for t in ts], bounds=(0.0, math.inf)).to_dict(),
             "trials_with_intervention": sum(1 for t in ts if t.interventions),
+            "faults": sum(1 for t in ts if t.fault),  # simulation faults: the simulator broke, not the method
             "ms_per_decision": mean_interval(ms, bounds=(0.0, math.inf)).to_dict(),
             "decisions": sum(t.decisions for t in ts),
             "deadline_misses": sum(t.deadline_misses for t in ts),
