@@ -325,7 +325,8 @@ class ChunkStream:
 
     :meth:`load` takes the waypoints ``(H, n)``, the velocities to pass them with
     (:func:`waypoint_velocities`) and the gripper commands ``(H, n_arms)``, and sanitises
-    the waypoints for the stream once. During tick ``k`` (time ``[k, k+1) * control_dt``
+    the waypoints for the stream once, the pass velocities capped to what the stream can reach
+    from its state (:func:`reachable_velocities`). During tick ``k`` (time ``[k, k+1) * control_dt``
     after :meth:`load`) :meth:`step` retargets the stream to waypoint ``k``; after the
     last tick it comes to rest at the last waypoint. The stream's state carries over
     between loads, so motion stays continuous when a new chunk replaces an unfinished one.
