@@ -113,6 +113,8 @@ def test_cortex_serve_command_serves_the_shipped_checkpoint(world):
         client = RemotePolicy(url, timeout_s=30)
         health = client.health()
         assert health["checkpoint"] == str(checkpoint) and health["task"] == "pick_place" and health["k"] == 2
+        # The demo dataset's 200 episodes from seed 0: what `cortex eval --remote` keeps its seeds disjoint from.
+        assert (health["train_seeds"]["start"], health["train_seeds"]["stop"]) == (0, 200)
         result = client.plan(packet)
         assert result.chunk.shape == (12, 20) and np.all(np.isfinite(result.chunk)) and len(result.scores) == 2
         # The trained policy's relative actions are small (centimetres), unlike an untrained model's.

@@ -1,7 +1,8 @@
 """``cortex eval``: the paper's evaluation protocol (seeded trials, interventions, 95 % intervals, k sweep).
 
 ``cortex eval --task T --embodiment E --checkpoint C --trials N [--k 1,2,4] [--baseline reactive|expert]
-[--workers W] --out DIR`` evaluates one method; ``cortex eval combine DIR... --out DIR`` merges several
+[--workers W] --out DIR`` evaluates one method (``--remote URL [--token T]`` in place of ``--checkpoint``: a policy
+served over the remote-inference protocol, e.g. by ``cortex serve`` or a third-party adapter); ``cortex eval combine DIR... --out DIR`` merges several
 evaluations of one task (Cortex, reactive, expert) into one table and one set of plots.
 """
 
@@ -64,6 +65,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--task", help="task plugin, e.g. pick_place")
     parser.add_argument("--embodiment", help="embodiment plugin, e.g. single_ur")
     parser.add_argument("--checkpoint", type=Path, help="finetune checkpoint (RUN/cortex or RUN/reactive)")
+    parser.add_argument("--remote", metavar="URL", default=None,
+                        help="evaluate the policy served at URL (cortex serve, or any server speaking its protocol: "
+                             "docs/deploy.md), e.g. ws://127.0.0.1:8765; one worker")
+    parser.add_argument("--token", default=None,
+                        help="the --remote server's shared token (default: $CORTEX_SERVE_TOKEN)")
     parser.add_argument("--baseline", choices=("reactive", "expert"), default=None,
                         help="reactive: the checkpoint is the reactive ablation; expert: the task's scripted expert")
     from cortex_sdk.training.selection import VALIDATION_SEED_START
@@ -137,9 +143,11 @@ def _handle(args: argparse.Namespace) -> int:
             if getattr(args, flag) is None:
                 raise ConfigError(f"cortex eval needs --{flag} (e.g. cortex eval --task pick_place "
                                   "--embodiment single_ur --baseline expert --trials 16 --out runs/eval/pp_expert)")
+        if args.remote is not None:
+            _check_remote_flags(args)
         config = EvalConfig(
-            task=args.task, embodiment=args.embodiment, out=str(args.out),
-            method=args.baseline or "cortex", checkpoint=None if args.checkpoint is None else str(args.checkpoint),
+            task=args.task, embodiment=args.embodiment, out=str(args.out), remote=args.remote,
+            method="remote" if args.remote is not None else (args.baseline or "cortex"), checkpoint=None if args.checkpoint is None else str(args.checkpoint),
             trials=args.trials, ks=args.k, workers=args.workers,
             seed_start=_eval_defaults()["seed_start"] if args.seed_start is None else args.seed_start,
             time_limit_s=args.time_limit, camera_size=args.camera_size, videos=not args.no_videos,
@@ -155,6 +163,27 @@ def _handle(args: argparse.Namespace) -> int:
         if args.out is not None:
             print(f"results: {args.out / 'results.json'}, table: {args.out / 'table.md'}", file=sys.stderr)
     return 0
+
+
+def _check_remote_flags(args: argparse.Namespace) -> None:
+    """Refuse the flags a served policy decides on its server (silently ignoring them would misreport the run)."""
+    import os
+
+    from cortex_sdk.runtime.serve import TOKEN_ENV, check_token
+
+    default = _eval_defaults()
+    given = [flag for flag, value in (("--baseline", args.baseline), ("--checkpoint", args.checkpoint), ("--k", args.k))
+             if value is not None]
+    given += [flag for flag, value, name in (("--temperature", args.temperature, "action_temperature"),
+                                             ("--weights", args.weights, "weights"))
+              if value != default[name]]
+    if given:
+        raise ConfigError(f"--remote evaluates the policy its server serves, with the server's own settings; drop "
+                          f"{', '.join(given)} (set them where the policy is served, e.g. cortex serve --k)")
+    if args.token is not None:
+        # Through the environment, like `cortex serve`: every trial's client reads it, and it stays out of the
+        # results' recorded configuration.
+        os.environ[TOKEN_ENV] = check_token(args.token)
 
 
 def _select(args: argparse.Namespace) -> int:

@@ -53,6 +53,10 @@ def _serve(args: argparse.Namespace) -> int:
     task = registry.load_task(task_name) if task_name else None
     policy = LocalPolicy.from_checkpoint(args.checkpoint, task, seed=args.seed, k=args.k, wm_steps=args.wm_steps,
                                          device=args.device, weights=args.weights)
+    # The seeds of its training episodes, so that `cortex eval --remote` can keep its seeds disjoint from them.
+    from cortex_sdk.evaluation.protocol import training_seeds
+
+    policy.description["train_seeds"] = training_seeds(args.checkpoint)
     probe.policy = policy
     server = probe.start()
     access = ("loopback only" if server.loopback else

@@ -11,6 +11,17 @@ A **method** is what acts:
 * ``reactive``: the reactive ablation checkpoint (``cortex train``'s
   ``reactive`` output) through the same runtime; it has no world model, so
   ``k`` does not apply;
+* ``remote``: any policy served over the remote-inference protocol
+  (:mod:`cortex_sdk.runtime.serve`: ``cortex serve``, or a third-party policy
+  behind :class:`~cortex_sdk.runtime.serve.PolicyServer`) through the same
+  runtime, with :class:`~cortex_sdk.runtime.serve.RemotePolicy` in place of
+  the local planner: same seeds, simulation and interventions, and the
+  server's latency (network included) charged in robot time like the local
+  planner's. What the server says it is (its ``health`` reply) is recorded
+  in the results. The server samples with its own settings (k, temperature,
+  weights) and its own random stream, which runs on across trials (the
+  protocol has no reset); one trial from a freshly started server repeats a
+  local trial exactly;
 * ``expert``: the task's scripted expert through
   :func:`~cortex_sdk.sim.trial.run_trial` (optionally with one of the task's
   injected failure modes).
@@ -20,7 +31,11 @@ and every ``k`` (paired comparisons). Evaluation seeds must be disjoint from
 the seeds of the checkpoint's training episodes (:func:`training_seeds`):
 the collector resets episode ``i`` with ``collect.seed + i``, so a dataset of
 ``E`` episodes used seeds ``[seed, seed + E)``; overlap is a
-:class:`~cortex_sdk.errors.ConfigError`.
+:class:`~cortex_sdk.errors.ConfigError`. A remote policy states its training
+seeds in its health reply (``"train_seeds": {"start": a, "stop": b}``, stop
+exclusive; ``cortex serve`` sends its checkpoint's); a server that does not
+is evaluated, and the results record that the check could not be made
+(``training_seeds.checked = false``).
 
 Human interventions are detected and remedied inside the simulation
 (collision, deadlock, unrecoverable state; :mod:`cortex_sdk.sim.interventions`)
@@ -29,7 +44,9 @@ are the task plugin's :meth:`~cortex_sdk.contract.Task.outcome`.
 
 Trials run in ``workers`` spawned processes (``workers = 1`` runs them in
 this process); each worker builds its simulation and policy once and reuses
-them across its trials.
+them across its trials. A remote evaluation runs one worker: the server
+answers one request at a time, so parallel trials would queue behind each
+other and each would be charged the others' inference as its own latency.
 """
 
 from __future__ import annotations
@@ -50,7 +67,7 @@ from cortex_sdk.errors import ConfigError
 from cortex_sdk.evaluation.records import TrialRecord
 from cortex_sdk.evaluation.report import write_outputs
 
-METHODS = ("cortex", "reactive", "expert")
+METHODS = ("cortex", "reactive", "expert", "remote")
 DEFAULT_SEED_START = 100_000
 """Far above any collection run's seeds (``cortex collect`` starts at 0 by default)."""
 
@@ -63,8 +80,12 @@ class EvalConfig(Config):
     embodiment: str
     out: str
     method: str = "cortex"
-    """``cortex`` (plan-and-act checkpoint), ``reactive`` (reactive checkpoint) or ``expert`` (scripted)."""
+    """``cortex`` (plan-and-act checkpoint), ``reactive`` (reactive checkpoint), ``expert`` (scripted) or
+    ``remote`` (a policy server at ``remote``)."""
     checkpoint: str | None = None
+    remote: str | None = None
+    """``remote`` only: the policy server's URL, e.g. ``ws://127.0.0.1:8765`` (its token, if it needs one:
+    the ``CORTEX_SERVE_TOKEN`` environment variable, kept out of the results)."""
     trials: int = 16
     ks: tuple[int, ...] | None = None
     """Planning budgets to sweep (``cortex`` only); None: the task's default k."""
@@ -102,7 +123,17 @@ class EvalConfig(Config):
             require(len(self.ks) > 0 and all(k >= 1 for k in self.ks),
                     f"eval.ks = {self.ks} must be planning budgets >= 1, e.g. 1,2,4,8")
             require(len(set(self.ks)) == len(self.ks), f"eval.ks = {self.ks} repeats a value")
-        if self.method == "expert":
+        if self.method == "remote":
+            require(self.remote is not None, "method 'remote' needs the policy server's URL (--remote ws://HOST:PORT)")
+            require(self.checkpoint is None, "a remote policy's weights live on its server; drop --checkpoint")
+            require(self.ks is None, "a remote server plans with its own k; drop --k (set it on the server)")
+            require(self.failure is None, "--failure injects a failure into the scripted expert only")
+            require(self.workers == 1, f"eval.workers = {self.workers}: a remote evaluation runs one worker, since "
+                                       "the server answers one request at a time and parallel trials would be "
+                                       "charged each other's inference as latency; use --workers 1")
+        elif self.remote is not None:
+            raise ConfigError(f"--remote evaluates a served policy; it does not combine with method {self.method!r}")
+        elif self.method == "expert":
             require(self.checkpoint is None, "the expert baseline acts without a checkpoint; drop --checkpoint")
             require(self.ks is None, "k is a planning budget; the scripted expert does not plan (drop --k)")
         else:
@@ -148,18 +179,59 @@ def training_seeds(checkpoint: str | Path) -> dict[str, Any]:
             "source": "cortex collect's default first seed (0); no recipe.json beside the dataset"}
 
 
-def check_seeds_disjoint(config: EvalConfig) -> dict[str, Any] | None:
-    """Raise :class:`ConfigError` when an evaluation seed was a training seed of the checkpoint."""
-    if config.checkpoint is None:
-        return None
-    train = training_seeds(config.checkpoint)
+def remote_training_seeds(health: dict[str, Any], url: str) -> dict[str, Any]:
+    """The training seeds a policy server states in its health reply (module docstring), or a record that it
+    states none: ``{"checked": False, "why": ...}``. A malformed statement is a :class:`ConfigError`."""
+    stated = health.get("train_seeds")
+    if stated is None:
+        return {"checked": False, "why": f"the health reply of {url} states no train_seeds, so the evaluation seeds "
+                                         "could not be checked against the policy's training seeds"}
+    ok = (isinstance(stated, dict) and all(isinstance(stated.get(k), int) and not isinstance(stated.get(k), bool)
+                                           for k in ("start", "stop")) and 0 <= stated["start"] <= stated["stop"])
+    if not ok:
+        raise ConfigError(f"the policy server {url} states train_seeds = {stated!r}; it must be "
+                          "{'start': FIRST, 'stop': LAST + 1} (integers, stop exclusive), or absent")
+    source = stated.get("source")
+    return {"start": stated["start"], "stop": stated["stop"],
+            "source": f"{url} health reply" + (f" ({source})" if source else "")}
+
+
+def check_seeds_disjoint(config: EvalConfig, train: dict[str, Any] | None = None) -> dict[str, Any] | None:
+    """Raise :class:`ConfigError` when an evaluation seed was a training seed of the policy.
+
+    ``train``: the policy's training seeds (:func:`remote_training_seeds`); default: the checkpoint's
+    (:func:`training_seeds`). Returns them (None for the expert, which was not trained).
+    """
+    if train is None:
+        if config.checkpoint is None:
+            return None
+        train = training_seeds(config.checkpoint)
+    if not train.get("checked", True):
+        return train
     lo, hi = config.seed_start, config.seed_start + config.trials
     if lo < train["stop"] and train["start"] < hi:
         raise ConfigError(
             f"evaluation seeds [{lo}, {hi}) overlap the training episodes' seeds [{train['start']}, {train['stop']}) "
-            f"of {config.checkpoint} (from {train['source']}); pick --seed-start >= {train['stop']}, "
-            f"e.g. the default {DEFAULT_SEED_START}")
+            f"of {config.checkpoint or config.remote} (from {train['source']}); pick --seed-start >= "
+            f"{train['stop']}, e.g. the default {DEFAULT_SEED_START}")
     return train
+
+
+def remote_health(config: EvalConfig) -> dict[str, Any]:
+    """The policy server's health reply, asked once before any trial (an unreachable server, a refused token or
+    a server that does not serve this embodiment fails here, before ``out`` exists)."""
+    from cortex_sdk.runtime.serve import RemotePolicy
+
+    client = RemotePolicy(config.remote)
+    try:
+        health = client.health()
+    finally:
+        client.close()
+    served = health.get("embodiments")
+    if isinstance(served, list) and served and config.embodiment not in served:
+        raise ConfigError(f"the policy server {config.remote} serves {', '.join(map(str, served))}, not "
+                          f"{config.embodiment!r}; evaluate it on an embodiment it serves")
+    return health
 
 
 # --------------------------------------------------------------------------- one trial (in a worker)
@@ -227,9 +299,15 @@ def _policy_trial(config: EvalConfig, k: int | None, seed: int) -> TrialRecord:
     torch.set_num_threads(config.threads)
     task, embodiment = _plugins(config)
     backend = _cached("backend", lambda: SimBackend(embodiment, task, camera_size=config.camera_size))
-    policy = _cached(f"policy:{k}", lambda: LocalPolicy.from_checkpoint(
-        config.checkpoint, task, seed=seed, k=k, action_temperature=config.action_temperature, weights=config.weights))
-    policy.generator.manual_seed(seed)  # each trial's decisions depend on its seed only, not on the worker's history
+    if config.method == "remote":
+        from cortex_sdk.runtime.serve import RemotePolicy
+
+        policy = RemotePolicy(config.remote)  # its own connection, closed with the trial
+    else:
+        policy = _cached(f"policy:{k}", lambda: LocalPolicy.from_checkpoint(
+            config.checkpoint, task, seed=seed, k=k, action_temperature=config.action_temperature,
+            weights=config.weights))
+        policy.generator.manual_seed(seed)  # each trial's decisions depend on its seed only, not the worker's history
     tag = config.method if k is None else f"{config.method}_k{k}"
     log = Path(config.out) / "logs" / f"{tag}_seed{seed}.jsonl"
     log.parent.mkdir(parents=True, exist_ok=True)
@@ -238,8 +316,12 @@ def _policy_trial(config: EvalConfig, k: int | None, seed: int) -> TrialRecord:
         video.parent.mkdir(parents=True, exist_ok=True)
     deploy_config = DeployConfig(seed=seed, seconds=config.time_limit_s, lead_ticks=config.lead_ticks, blend=config.blend,
                                  video=None if video is None else str(video))
-    report = deploy(backend, policy, deploy_config, log_path=log, cameras=camera_names(embodiment),
-                    describe={"evaluation": config.method})
+    try:
+        report = deploy(backend, policy, deploy_config, log_path=log, cameras=camera_names(embodiment),
+                        describe={"evaluation": config.method})
+    finally:
+        if config.method == "remote":
+            policy.close()
     if video is not None and report.get("success"):
         video.unlink(missing_ok=True)
         video = None
@@ -338,7 +420,10 @@ def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
     """Run every (k, seed) trial, write ``OUT/results.json``, ``OUT/table.md`` and the plots; return the results."""
     code = code_version()  # at the start: the code this process imported, not what the tree holds by the end
     check_method(config)
-    train = check_seeds_disjoint(config)
+    health = remote_health(config) if config.method == "remote" else None
+    train = check_seeds_disjoint(config, None if health is None else remote_training_seeds(health, config.remote))
+    if train is not None and not train.get("checked", True) and progress:
+        print(f"warning: {train['why']}", file=sys.stderr, flush=True)
     ks = resolve_ks(config)
     check_planner(config, ks)
     out = Path(config.out)  # created only once every setting has been accepted
@@ -371,6 +456,7 @@ def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
     meta = {"task": config.task, "embodiment": config.embodiment, "method": config.method,
             "checkpoint": config.checkpoint, "weights": None if config.checkpoint is None else config.weights,
             "seeds": [config.seed_start, config.seed_start + config.trials],
-            "training_seeds": train, "code": code, "workers": workers, "wall_s": round(time.perf_counter() - wall, 2),
+            "training_seeds": train, "code": code,
+            "remote": None if health is None else {"url": config.remote, "health": health}, "workers": workers, "wall_s": round(time.perf_counter() - wall, 2),
             "config": config.to_dict()}
     return write_outputs(meta, [TrialRecord.from_dict(r) for r in records], out)
