@@ -14,7 +14,7 @@ from cortex_sdk import registry
 from cortex_sdk.contract import ACTION_DIM, ARM_ACTION_DIM
 from cortex_sdk.control.actions import to_absolute
 from cortex_sdk.control.rotations import matrix_to_rot6d
-from cortex_sdk.data.features import camera_names
+from cortex_sdk.data.features import camera_names, state_names
 from cortex_sdk.errors import ModelError
 from cortex_sdk.runtime import SimBackend, observation_packet
 from cortex_sdk.runtime.adapter import PeerPolicy, packet_ee_poses, relative_chunk
@@ -57,6 +57,9 @@ def test_relative_chunk_inverts_the_anchoring_at_the_packets_poses(embodiment):
     np.testing.assert_allclose(back, relative, atol=1e-9)
     # The arms' width alone is accepted too, and absent arms' slots come back zero.
     np.testing.assert_allclose(relative_chunk(absolute[:, :ARM_ACTION_DIM * n_arms], packet), back, atol=1e-12)
+    # A server without the plugins reads the poses by a dataset's state names: the same chunk.
+    names = state_names(registry.load_embodiment(embodiment))
+    np.testing.assert_allclose(relative_chunk(absolute, packet, names), back, atol=1e-12)
     assert not back[:, ARM_ACTION_DIM * n_arms:].any()
     with pytest.raises(ModelError, match=r"must be \(H, "):
         relative_chunk(absolute[:, :7], packet)

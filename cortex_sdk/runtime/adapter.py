@@ -71,12 +71,20 @@ class ServedPolicy(Protocol):
     def plan(self, packet: dict[str, Any]) -> PlanResult: ...
 
 
-def packet_ee_poses(packet: dict[str, Any]) -> np.ndarray:
-    """The end-effector poses ``(n_arms, 4, 4)`` of a packet, read from its state by the embodiment's entry names."""
-    from cortex_sdk import registry
-    from cortex_sdk.data.features import ee_poses_from_state, state_names
+def packet_ee_poses(packet: dict[str, Any], state_names: list[str] | None = None) -> np.ndarray:
+    """The end-effector poses ``(n_arms, 4, 4)`` of a packet, read from its state by entry name.
 
-    names = state_names(registry.load_embodiment(packet["embodiment"]))
+    ``state_names``: the state's entry names, e.g. a dataset's ``features["observation.state"]["names"]``
+    (a server without the embodiment plugins installed); default: the packet's embodiment plugin's.
+    """
+    from cortex_sdk.data.features import ee_poses_from_state
+
+    if state_names is None:
+        from cortex_sdk import registry
+        from cortex_sdk.data.features import state_names as embodiment_state_names
+
+        state_names = embodiment_state_names(registry.load_embodiment(packet["embodiment"]))
+    names = list(state_names)
     state = np.asarray(packet["state"], dtype=np.float64)
     if state.shape != (len(names),):
         raise ModelError(f"packet state has {state.size} values, but {packet['embodiment']!r} has {len(names)} "
@@ -84,7 +92,7 @@ def packet_ee_poses(packet: dict[str, Any]) -> np.ndarray:
     return ee_poses_from_state(state, names)
 
 
-def relative_chunk(absolute: Any, packet: dict[str, Any]) -> np.ndarray:
+def relative_chunk(absolute: Any, packet: dict[str, Any], state_names: list[str] | None = None) -> np.ndarray:
     """ABSOLUTE canonical targets ``(H, 10 n_arms)`` or ``(H, ACTION_DIM)`` -> the RELATIVE chunk
     ``(H, ACTION_DIM)`` anchored at the packet's end-effector poses (module docstring).
 
@@ -92,7 +100,7 @@ def relative_chunk(absolute: Any, packet: dict[str, Any]) -> np.ndarray:
     (``to_relative(actions[t:t + H], ee_poses(state[t]))``), so a policy
     trained on those targets is served with the actions it was taught.
     """
-    poses = packet_ee_poses(packet)
+    poses = packet_ee_poses(packet, state_names)
     width = ARM_ACTION_DIM * poses.shape[0]
     arr = np.asarray(absolute, dtype=np.float64)
     if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] not in (width, ACTION_DIM):
@@ -112,16 +120,19 @@ class PeerPolicy:
         predict: packet -> absolute chunk ``(H, 10 n_arms)`` or ``(H, ACTION_DIM)`` (rows: ticks from the
             packet's observation at 30 Hz).
         description: JSON values for ``health()`` (name, ``train_seeds``, ``embodiments``, ...).
+        state_names: the state's entry names (:func:`packet_ee_poses`); default: the embodiment plugin's.
     """
 
-    def __init__(self, predict: Callable[[dict[str, Any]], Any], description: dict[str, Any] | None = None) -> None:
+    def __init__(self, predict: Callable[[dict[str, Any]], Any], description: dict[str, Any] | None = None,
+                 state_names: list[str] | None = None) -> None:
         self.predict = predict
         self.description = dict(description or {})
+        self.state_names = None if state_names is None else list(state_names)
 
     def plan(self, packet: dict[str, Any]) -> PlanResult:
         start = time.perf_counter()
         check_packet(packet)
-        chunk = relative_chunk(self.predict(packet), packet)
+        chunk = relative_chunk(self.predict(packet), packet, self.state_names)
         return PlanResult(chunk=chunk, chosen=None, scores=None, candidates=None, advantage=None, indicator=None,
                           subtask=0, timings_ms={"inference": (time.perf_counter() - start) * 1e3})
 
