@@ -110,14 +110,14 @@ class LeRobotPredictor:
 
     @torch.inference_mode()
     def __call__(self, packet: dict[str, Any]) -> np.ndarray:
-        batch = self.preprocessor(self.observation(packet))
+        # The pre-processor's batch carries an empty "action" slot (None): dropped, as LeRobot's select_action does.
+        batch = {k: v for k, v in self.preprocessor(self.observation(packet)).items() if k != "action"}
         if self.type == "diffusion":
             from lerobot.policies.utils import populate_queues
             from lerobot.utils.constants import OBS_IMAGES
 
             self.policy.reset()  # the history is this observation alone (module docstring)
             if self.config.image_features:
-                batch = dict(batch)
                 batch[OBS_IMAGES] = torch.stack([batch[k] for k in self.config.image_features], dim=-4)
             self.policy._queues = populate_queues(self.policy._queues, batch)
             actions = self.policy.predict_action_chunk(batch)
