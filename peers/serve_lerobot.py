@@ -83,7 +83,8 @@ class LeRobotPredictor:
         override = {"device": device}
         self.preprocessor, self.postprocessor = make_pre_post_processors(
             self.policy.config, pretrained_path=str(policy_dir),
-            preprocessor_overrides={"device_processor": override}, postprocessor_overrides={"device_processor": override})
+            preprocessor_overrides={"device_processor": override},
+            postprocessor_overrides={"device_processor": override})
         self.config = self.policy.config
         self.type = config.type
         self.n_action_steps = int(n_action_steps or self.config.n_action_steps)

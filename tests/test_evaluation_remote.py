@@ -15,7 +15,8 @@ import torch
 from cortex_sdk import registry
 from cortex_sdk.data.features import camera_names, state_names
 from cortex_sdk.errors import ConfigError
-from cortex_sdk.evaluation import EvalConfig, run_evaluation
+from cortex_sdk.evaluation import EvalConfig, protocol, run_evaluation
+from cortex_sdk.evaluation.report import results_twin
 from cortex_sdk.runtime import LocalPolicy, loop
 from cortex_sdk.runtime.serve import TOKEN_ENV, PolicyServer
 
@@ -56,7 +57,10 @@ def _untrained_server(**description) -> PolicyServer:
     return PolicyServer(policy, "127.0.0.1", 0)
 
 
-def test_a_served_checkpoint_repeats_the_local_trial_exactly(tmp_path, fixed_latency):
+def test_a_served_checkpoint_repeats_the_local_trial_exactly(tmp_path, fixed_latency, monkeypatch):
+    # A fresh in-process worker: a policy cached by an earlier evaluation in this process (same k, another
+    # temperature) would otherwise act for the local path.
+    monkeypatch.setattr(protocol, "_WORKER", {})
     common = dict(task="pick_place", embodiment="single_ur", trials=1, seed_start=SEED, time_limit_s=3.0,
                   videos=False, workers=1)
     local = run_evaluation(EvalConfig(out=str(tmp_path / "local"), checkpoint=str(DEMO), ks=(1,),
@@ -105,6 +109,9 @@ def test_a_server_that_states_no_training_seeds_is_recorded_as_unchecked(tmp_pat
     assert "could not be checked" in results["training_seeds"]["why"]
     assert "could not be checked" in capsys.readouterr().err
     assert results["remote"]["health"]["untrained"] is True
+    # The results twin of docs/results takes such a run, with no training seeds to report for it.
+    twin = results_twin({"lerobot_act": tmp_path})
+    assert twin["methods"]["lerobot_act"]["train_seeds"] is None and twin["train_seeds"] is None
 
 
 def test_remote_settings_are_checked(tmp_path):
@@ -135,6 +142,8 @@ def test_cli_eval_remote_sends_its_token_and_keeps_it_out_of_the_results(tmp_pat
                 "--trials", "1", "--time-limit", "0.5", "--no-videos", "--quiet"]
         assert main(base + ["--k", "2", "--out", str(tmp_path / "k")]) == 2
         assert "drop --k" in capsys.readouterr().err
+        assert main(base[:5] + ["--baseline", "expert", "--token", token, "--out", str(tmp_path / "e")]) == 2
+        assert "--token is the --remote server's" in capsys.readouterr().err
         assert main(base + ["--token", "wrong-token-of-20-chars", "--out", str(tmp_path / "w")]) == 2
         assert "refused the token" in capsys.readouterr().err
         assert main(base + ["--token", token, "--out", str(tmp_path / "ok"), "--json"]) == 0

@@ -1,9 +1,10 @@
 """``cortex eval``: the paper's evaluation protocol (seeded trials, interventions, 95 % intervals, k sweep).
 
 ``cortex eval --task T --embodiment E --checkpoint C --trials N [--k 1,2,4] [--baseline reactive|expert]
-[--workers W] --out DIR`` evaluates one method (``--remote URL [--token T]`` in place of ``--checkpoint``: a policy
-served over the remote-inference protocol, e.g. by ``cortex serve`` or a third-party adapter); ``cortex eval combine DIR... --out DIR`` merges several
-evaluations of one task (Cortex, reactive, expert) into one table and one set of plots.
+[--workers W] --out DIR`` evaluates one method (``--remote URL [--token T]`` in place of ``--checkpoint``: a
+policy served over the remote-inference protocol, e.g. by ``cortex serve`` or a third-party adapter);
+``cortex eval combine DIR... --out DIR`` merges several evaluations of one task (Cortex, reactive, expert) into
+one table and one set of plots.
 """
 
 from __future__ import annotations
@@ -145,9 +146,12 @@ def _handle(args: argparse.Namespace) -> int:
                                   "--embodiment single_ur --baseline expert --trials 16 --out runs/eval/pp_expert)")
         if args.remote is not None:
             _check_remote_flags(args)
+        elif args.token is not None:
+            raise ConfigError("--token is the --remote server's shared token; pass --remote URL, or drop --token")
         config = EvalConfig(
             task=args.task, embodiment=args.embodiment, out=str(args.out), remote=args.remote,
-            method="remote" if args.remote is not None else (args.baseline or "cortex"), checkpoint=None if args.checkpoint is None else str(args.checkpoint),
+            method="remote" if args.remote is not None else (args.baseline or "cortex"),
+            checkpoint=None if args.checkpoint is None else str(args.checkpoint),
             trials=args.trials, ks=args.k, workers=args.workers,
             seed_start=_eval_defaults()["seed_start"] if args.seed_start is None else args.seed_start,
             time_limit_s=args.time_limit, camera_size=args.camera_size, videos=not args.no_videos,

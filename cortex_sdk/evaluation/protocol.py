@@ -457,6 +457,7 @@ def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
             "checkpoint": config.checkpoint, "weights": None if config.checkpoint is None else config.weights,
             "seeds": [config.seed_start, config.seed_start + config.trials],
             "training_seeds": train, "code": code,
-            "remote": None if health is None else {"url": config.remote, "health": health}, "workers": workers, "wall_s": round(time.perf_counter() - wall, 2),
+            "remote": None if health is None else {"url": config.remote, "health": health},
+            "workers": workers, "wall_s": round(time.perf_counter() - wall, 2),
             "config": config.to_dict()}
     return write_outputs(meta, [TrialRecord.from_dict(r) for r in records], out)

@@ -321,7 +321,7 @@ def results_twin(sources: dict[str, str | Path], train_seeds: list[int] | None =
             "source": str(sources[name]), "seeds": [min(t.seed for t in trials), max(t.seed for t in trials) + 1],
             "checkpoint": run.get("checkpoint"),
             "train_seeds": ([run["training_seeds"]["start"], run["training_seeds"]["stop"]]
-                            if run.get("training_seeds") else None),
+                            if (run.get("training_seeds") or {}).get("start") is not None else None),
         }
     if train_seeds is None:  # every method's training seeds, [start, stop) ranges
         ranges = sorted({tuple(m["train_seeds"]) for m in methods.values() if m["train_seeds"]})
