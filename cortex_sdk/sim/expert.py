@@ -368,6 +368,41 @@ def pregrasp_command(item_width: float, stroke: float, margin: float = 0.025) ->
     return float(np.clip(1.0 - (item_width + margin) / stroke, 0.0, 1.0))
 
 
+FINGER_THICKNESS = 0.016
+"""The project gripper's finger (robots/mjcf.py ``add_gripper``): pad's inner face to the link's outer face (m)."""
+FINGER_HALF_WIDTH = 0.011
+"""Half width of that finger across the closing direction (m)."""
+
+
+def wall_safe_margin(box, center_xy: np.ndarray, yaw: float, item_width: float, margin: float = 0.025,
+                     min_margin: float = 0.006, clearance: float = 0.004,
+                     finger_thickness: float = FINGER_THICKNESS, finger_half_width: float = FINGER_HALF_WIDTH) -> float:
+    r"""Opening margin for :func:`pregrasp_command` whose open fingers descend inside ``box``'s walls.
+
+    The open pads stand at :math:`\pm r\,d` from the grasp centre :math:`c` (:math:`d` =
+    :func:`closing_direction`, :math:`r` = (``item_width`` + margin) / 2), each finger's outer
+    corners at :math:`c \pm (r + t)\,d \pm w\,n`. Each must stay ``clearance`` inside the inner
+    half extents :math:`h` of ``box``: per axis :math:`i` and corner, :math:`|e_i + s (r + t) d_i|
+    \le h_i - \text{clearance}` with :math:`e = c - c_{box} + b\,w\,n`, which bounds :math:`r`
+    linearly. Returns ``margin`` where it fits, else the largest margin that does, never below
+    ``min_margin`` (a pad must clear the item). Why: near a wall, the default 2.5 cm margin put a
+    finger on the bin's wall top (pick_place seed 50000: 610 N, a protective stop).
+    """
+    d = closing_direction(yaw)
+    n = np.array([-d[1], d[0]])
+    half = np.asarray(box.inner_half, dtype=float) - clearance
+    reach = np.inf  # largest r + t over the four corners
+    for s in (1.0, -1.0):
+        for b in (1.0, -1.0):
+            e = np.asarray(center_xy, dtype=float)[:2] - box.center[:2] + b * finger_half_width * n
+            for i in range(2):
+                k = s * d[i]
+                if abs(k) > 1e-9:
+                    reach = min(reach, ((half[i] - e[i]) if k > 0 else (half[i] + e[i])) / abs(k))
+    fits = 2.0 * (reach - finger_thickness) - item_width
+    return float(np.clip(fits, min_margin, margin))
+
+
 PICK_PLACE_FAILURES = ("grasp_offset", "rushed_approach", "early_release", "collision_path", "wrong_bin")
 """Failure modes every pick-and-place style task can inject through :func:`pick_place_perturbation`."""
 

@@ -1,0 +1,80 @@
+"""The pick_place expert's approach opening near the source bin's walls (single_ur, the project gripper).
+
+The item may lie 4.5 cm from a wall (``reset``'s margin) with the closing direction pointing at it. Opened
+by the default 2.5 cm margin, a finger then lands on the wall's top: a protective stop (seed 50000, 610 N).
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+import cortex_pick_place.expert as pick_place_expert
+from cortex_pick_place.scene import ITEM
+from cortex_sdk import registry
+from cortex_sdk.control.rotations import yaw_quat
+from cortex_sdk.sim.env import Simulation
+from cortex_sdk.sim.expert import FINGER_HALF_WIDTH, FINGER_THICKNESS, closing_direction, wall_safe_margin
+from cortex_sdk.sim.objects import set_free_pose
+from cortex_sdk.sim.scene import SimConfig
+from cortex_sdk.sim.trial import run_trial
+
+WALL_MARGIN = 0.045
+"""The item's closest approach to a source-bin wall (cortex_pick_place.scene.reset)."""
+
+
+@pytest.fixture(scope="module")
+def sim():
+    task = registry.load_task("pick_place")
+    s = Simulation(registry.load_embodiment("single_ur"), task, SimConfig(render=False))
+    yield s
+    s.close()
+
+
+def test_open_fingers_stay_inside_the_walls_wherever_the_item_lies(sim):
+    sim.reset(0)
+    box = sim.layout.source
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        xy = box.random_xy(rng, WALL_MARGIN)
+        yaw = rng.uniform(-np.pi / 2, np.pi / 2)
+        margin = wall_safe_margin(box, xy, yaw, ITEM.grasp_width)
+        assert 0.006 <= margin <= 0.025
+        d = closing_direction(yaw)
+        n = np.array([-d[1], d[0]])
+        outer = (ITEM.grasp_width + margin) / 2 + FINGER_THICKNESS
+        corners = np.array([xy + s * outer * d + b * FINGER_HALF_WIDTH * n for s in (1, -1) for b in (1, -1)])
+        inside = np.abs(corners - box.center[:2]) <= box.inner_half - 0.004 + 1e-9
+        assert inside.all(), (xy, yaw, margin)
+        if margin < 0.025:  # narrowed only where the default opening would not fit
+            wide = (ITEM.grasp_width + 0.025) / 2 + FINGER_THICKNESS
+            corners = np.array([xy + s * wide * d + b * FINGER_HALF_WIDTH * n for s in (1, -1) for b in (1, -1)])
+            assert not (np.abs(corners - box.center[:2]) <= box.inner_half - 0.004).all()
+
+
+def _trial_at_the_wall(sim):
+    """The item 4.5 cm from the -y wall, closing direction along y (yaw 0): the worst case of reset."""
+    task = sim.task
+    box = sim.layout.source
+
+    def expert_at_the_wall(s):
+        xy = [box.center[0], box.center[1] - box.inner_half[1] + WALL_MARGIN]
+        set_free_pose(s.model, s.data, ITEM.name, [*xy, box.center[2] + ITEM.half_height + 0.002], yaw_quat(0.0))
+        mujoco.mj_forward(s.model, s.data)
+        return task.expert(s, s.rng, None)
+
+    return run_trial(sim, expert_at_the_wall, seed=0, method="expert", time_limit_s=20.0)
+
+
+def test_expert_grasps_beside_a_wall_without_a_protective_stop(sim):
+    record = _trial_at_the_wall(sim)
+    assert record.success and record.interventions == [], record.interventions
+
+
+def test_the_default_opening_beside_a_wall_trips_the_protective_stop(sim, monkeypatch):
+    """The fault the narrowed opening removes is real: opened by the default margin, a finger lands on the wall."""
+    monkeypatch.setattr(pick_place_expert, "wall_safe_margin", lambda *a, **k: 0.025)
+    record = _trial_at_the_wall(sim)
+    details = [i.detail for i in record.interventions]
+    assert any("protective stop" in d and "source_bin" in d for d in details), details
