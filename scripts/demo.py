@@ -4,8 +4,8 @@
    observation mode: robot state plus the simulation's object poses; shipped), made by the project's
    own recipe (``--retrain`` reruns it, about 40 minutes on 2 cores)::
 
-       cortex train --task pick_place --embodiment single_ur --obs state --preset tiny --episodes 100 \
-           --encoder-steps 600 --pro-steps 300 --finetune-steps 6000 --no-reactive \
+       cortex train --task pick_place --embodiment single_ur --obs state --preset tiny --episodes 200 \
+           --encoder-steps 600 --pro-steps 400 --finetune-steps 10000 --no-reactive \
            --set failure_rate=0.1 --set action_noise=0.01 --set finetune_batch_size=256 \
            --set finetune_stage=1 --out runs/demo
 
