@@ -6,7 +6,7 @@
 
        cortex train --task pick_place --embodiment single_ur --obs state --preset tiny --episodes 200 \
            --encoder-steps 600 --pro-steps 400 --finetune-steps 10000 --no-reactive \
-           --set failure_rate=0.1 --set action_noise=0.01 --set finetune_batch_size=256 \
+           --set failure_rate=0.1 --set action_noise=0 --set finetune_batch_size=256 \
            --set finetune_stage=1 --out runs/demo
 
    Why the state mode: it is the pipeline's upper bound, and the vision policies of this recipe do
@@ -34,7 +34,7 @@ CHECKPOINT = ROOT / "scripts" / "demo_checkpoint" / "pick_place_single_ur_state"
 OUT = ROOT / "outputs" / "demo"
 TASK, EMBODIMENT = "pick_place", "single_ur"
 RECIPE = dict(task=TASK, embodiment=EMBODIMENT, preset="tiny", observation="state", episodes=200, failure_rate=0.1,
-              action_noise=0.01, encoder_steps=600, pro_steps=400, finetune_steps=10000, finetune_batch_size=256,
+              action_noise=0.0, encoder_steps=600, pro_steps=400, finetune_steps=10000, finetune_batch_size=256,
               finetune_stage="1", reactive=False)
 SEEDS = (100000, 100001, 100002)
 """Held-out seeds: no demonstration of the recipe (seeds 0-199) was recorded with them."""

@@ -47,8 +47,12 @@ class RecipeConfig(Config):
     failure_rate: float = 0.1
     """Failures teach PRO and the world model; the reactive head clones the successful episodes only."""
     workers: int = 2
-    action_noise: float = 0.01
-    """m: DART noise injection during collection (:class:`~cortex_sdk.data.collect.CollectConfig`)."""
+    action_noise: float = 0.0
+    """m: DART noise injection during collection (:class:`~cortex_sdk.data.collect.CollectConfig`). Off by
+    default since the protective stop: the stiff position-controlled arm shifted by 1 cm at a grasp presses
+    the bin or the item past 150 N, and with 0.01 only 43 of 200 pick_place/single_ur demonstrations
+    succeeded (139 of the 181 without an injected failure ended in protective stops; 0.01 upward-only
+    along z still failed 5 of 12), against 20 of 20 expert trials without noise."""
     camera_size: int = 96
     time_limit_s: float | None = 20.0
     """Seconds per episode: caps failed episodes, which otherwise run to the task's limit (40 s for pick_place)."""
