@@ -40,14 +40,14 @@ def test_open_fingers_stay_inside_the_walls_wherever_the_item_lies(sim):
         xy = box.random_xy(rng, WALL_MARGIN)
         yaw = rng.uniform(-np.pi / 2, np.pi / 2)
         margin = wall_safe_margin(box, xy, yaw, ITEM.grasp_width)
-        assert 0.006 <= margin <= 0.025
+        assert margin in (0.025, 0.007)  # two levels: a cloned policy snaps its gripper to the dataset's few
         d = closing_direction(yaw)
         n = np.array([-d[1], d[0]])
         outer = (ITEM.grasp_width + margin) / 2 + FINGER_THICKNESS
         corners = np.array([xy + s * outer * d + b * FINGER_HALF_WIDTH * n for s in (1, -1) for b in (1, -1)])
         inside = np.abs(corners - box.center[:2]) <= box.inner_half - 0.004 + 1e-9
         assert inside.all(), (xy, yaw, margin)
-        if margin < 0.025:  # narrowed only where the default opening would not fit
+        if margin == 0.007:  # narrowed only where the default opening would not fit
             wide = (ITEM.grasp_width + 0.025) / 2 + FINGER_THICKNESS
             corners = np.array([xy + s * wide * d + b * FINGER_HALF_WIDTH * n for s in (1, -1) for b in (1, -1)])
             assert not (np.abs(corners - box.center[:2]) <= box.inner_half - 0.004).all()

@@ -375,18 +375,23 @@ FINGER_HALF_WIDTH = 0.011
 
 
 def wall_safe_margin(box, center_xy: np.ndarray, yaw: float, item_width: float, margin: float = 0.025,
-                     min_margin: float = 0.006, clearance: float = 0.004,
+                     narrow: float = 0.007, clearance: float = 0.004,
                      finger_thickness: float = FINGER_THICKNESS, finger_half_width: float = FINGER_HALF_WIDTH) -> float:
-    r"""Opening margin for :func:`pregrasp_command` whose open fingers descend inside ``box``'s walls.
+    r"""Opening margin for :func:`pregrasp_command`: ``margin`` where the open fingers descend inside
+    ``box``'s walls, else ``narrow``.
 
     The open pads stand at :math:`\pm r\,d` from the grasp centre :math:`c` (:math:`d` =
     :func:`closing_direction`, :math:`r` = (``item_width`` + margin) / 2), each finger's outer
     corners at :math:`c \pm (r + t)\,d \pm w\,n`. Each must stay ``clearance`` inside the inner
     half extents :math:`h` of ``box``: per axis :math:`i` and corner, :math:`|e_i + s (r + t) d_i|
     \le h_i - \text{clearance}` with :math:`e = c - c_{box} + b\,w\,n`, which bounds :math:`r`
-    linearly. Returns ``margin`` where it fits, else the largest margin that does, never below
-    ``min_margin`` (a pad must clear the item). Why: near a wall, the default 2.5 cm margin put a
-    finger on the bin's wall top (pick_place seed 50000: 610 N, a protective stop).
+    linearly. Why: near a wall, the default 2.5 cm margin put a finger on the bin's wall top
+    (pick_place seed 50000: 610 N, a protective stop). Why two openings, not the largest that fits:
+    a cloned policy snaps its gripper command to the few levels of its dataset
+    (:data:`cortex_sdk.training.data.MAX_GRIPPER_LEVELS`), and an opening that varied with the item's
+    position made it a regression whose blur closed the fingers onto the item (2 of 10 validation
+    seeds, 61 stops on the item). ``narrow`` = 7 mm fits every pose pick_place's reset draws (4.5 cm
+    from the walls: at least 7.1 mm, sampled).
     """
     d = closing_direction(yaw)
     n = np.array([-d[1], d[0]])
@@ -400,7 +405,7 @@ def wall_safe_margin(box, center_xy: np.ndarray, yaw: float, item_width: float, 
                 if abs(k) > 1e-9:
                     reach = min(reach, ((half[i] - e[i]) if k > 0 else (half[i] + e[i])) / abs(k))
     fits = 2.0 * (reach - finger_thickness) - item_width
-    return float(np.clip(fits, min_margin, margin))
+    return float(margin if fits >= margin else narrow)
 
 
 PICK_PLACE_FAILURES = ("grasp_offset", "rushed_approach", "early_release", "collision_path", "wrong_bin")

@@ -89,10 +89,6 @@ def test_out_of_reach_and_lying_screws_are_unrecoverable(sim):
     assert upright(sim, a) and upright(sim, b)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 18: on the strict check, seed 1000's fifth screw ends 11 mm into the 10 mm toolbox floor (the soft "
-    "contact of light screws; issue 18 slice A changes contact stiffness and the release height). Remove this "
-    "marker once that is merged: strict=True makes the pass visible."))
 def test_expert_places_every_screw(sim):
     result = run_trial(sim, lambda s: s.task.expert(s, s.rng), seed=1000)
     assert result.success and result.credit == 1.0, result.detail
