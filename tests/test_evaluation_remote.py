@@ -24,10 +24,11 @@ torch.set_num_threads(1)
 
 DEMO = Path(__file__).resolve().parents[1] / "scripts" / "demo_checkpoint" / "pick_place_single_ur_state"
 SEED = 100_000
-CHARGED_S = 0.15
-"""Latency charged for every decision in the comparison (5 ticks): the loop charges the measured wall latency
+CHARGED_S = 0.4
+"""Latency charged for every decision in the comparison (12 ticks): the loop charges the measured wall latency
 in robot time, and the two paths' latencies (30-60 ms here, the server's adds the socket) would otherwise fall
-into different 33 ms ticks on a loaded machine and the trajectories part for that reason alone."""
+into different 33 ms ticks on a loaded machine and the trajectories part for that reason alone. It must exceed
+every real decision: 0.15 s did not, once, with the suite sharing 2 cores with training (0.205 s)."""
 
 
 @pytest.fixture
@@ -61,7 +62,7 @@ def test_a_served_checkpoint_repeats_the_local_trial_exactly(tmp_path, fixed_lat
     # A fresh in-process worker: a policy cached by an earlier evaluation in this process (same k, another
     # temperature) would otherwise act for the local path.
     monkeypatch.setattr(protocol, "_WORKER", {})
-    common = dict(task="pick_place", embodiment="single_ur", trials=1, seed_start=SEED, time_limit_s=3.0,
+    common = dict(task="pick_place", embodiment="single_ur", trials=1, seed_start=SEED, time_limit_s=6.0,
                   videos=False, workers=1)
     local = run_evaluation(EvalConfig(out=str(tmp_path / "local"), checkpoint=str(DEMO), ks=(1,),
                                       action_temperature=0.0, **common), progress=False)
