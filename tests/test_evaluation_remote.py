@@ -136,7 +136,7 @@ def test_cli_eval_remote_sends_its_token_and_keeps_it_out_of_the_results(tmp_pat
     from cortex_cli.main import main
 
     token = "a-shared-token-of-24-chars"
-    monkeypatch.setenv(TOKEN_ENV, "placeholder-restored-after")  # the CLI sets it; the fixture restores it
+    monkeypatch.setenv(TOKEN_ENV, "token-restored-after")  # the CLI sets it; the fixture restores it
     with _untrained_server() as server:
         server.token = token
         base = ["eval", "--task", "pick_place", "--embodiment", "single_ur", "--remote", server.url,

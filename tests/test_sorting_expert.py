@@ -9,11 +9,10 @@ import pytest
 from cortex_sdk import registry
 from cortex_sdk.contract import InterventionCause
 from cortex_sdk.sim.env import Simulation
-from cortex_sdk.sim.expert import closing_direction, pile_top
+from cortex_sdk.sim.expert import FINGER_HALF_THICKNESS, FINGER_HALF_WIDTH, closing_direction, pile_top
 from cortex_sdk.sim.objects import set_free_pose
 from cortex_sdk.sim.scene import SimConfig
-from cortex_sorting.expert import (FINGER_HALF_THICKNESS, FINGER_HALF_WIDTH, RELEASE_MARGIN, best_grasp, place_point,
-                                   wall_clearance)
+from cortex_sorting.expert import RELEASE_MARGIN, best_grasp, place_point, wall_clearance
 from cortex_sorting.scene import SLOTS, category, item_spec, storage
 
 BOTTLE = 0  # slot 0 is a bottle (an item: the right bin)

@@ -368,8 +368,10 @@ def pregrasp_command(item_width: float, stroke: float, margin: float = 0.025) ->
     return float(np.clip(1.0 - (item_width + margin) / stroke, 0.0, 1.0))
 
 
-FINGER_THICKNESS = 0.016
-"""The project gripper's finger (robots/mjcf.py ``add_gripper``): pad's inner face to the link's outer face (m)."""
+FINGER_HALF_THICKNESS = 0.008
+"""Half of the project gripper's finger (robots/mjcf.py ``add_gripper``) from the pad's inner face to the
+link's outer face (m)."""
+FINGER_THICKNESS = 2 * FINGER_HALF_THICKNESS
 FINGER_HALF_WIDTH = 0.011
 """Half width of that finger across the closing direction (m)."""
 

@@ -17,6 +17,8 @@ import collections
 import numpy as np
 
 from cortex_sdk.sim.expert import (
+    FINGER_HALF_THICKNESS,
+    FINGER_HALF_WIDTH,
     Move,
     ReplanningExpert,
     closing_direction,
@@ -34,9 +36,6 @@ from cortex_sdk.sim.expert import (
 from cortex_sorting.checks import position, undelivered
 from cortex_sorting.scene import SLOTS, category
 
-FINGER_HALF_WIDTH = 0.011
-"""Half width of a finger across the closing direction (m)."""
-FINGER_HALF_THICKNESS = 0.008
 HOUSING_HALF = (0.0625, 0.03)
 """Gripper housing half extents along and across the closing direction (m)."""
 HOUSING_BOTTOM = 0.04
