@@ -1,7 +1,9 @@
-"""The pick_place expert's approach opening near the source bin's walls (single_ur, the project gripper).
+"""The pick_place expert's grasp near the source bin's walls (single_ur, the project gripper).
 
 The item may lie 4.5 cm from a wall (``reset``'s margin) with the closing direction pointing at it. Opened
-by the default 2.5 cm margin, a finger then lands on the wall's top: a protective stop (seed 50000, 610 N).
+by the default 2.5 cm margin and centred on the item, a finger then lands on the wall's top: a protective
+stop (seed 50000, 610 N). The expert shifts the grasp centre away from the wall instead
+(:func:`~cortex_sdk.sim.expert.wall_safe_offset`).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from cortex_pick_place.scene import ITEM
 from cortex_sdk import registry
 from cortex_sdk.control.rotations import yaw_quat
 from cortex_sdk.sim.env import Simulation
-from cortex_sdk.sim.expert import FINGER_HALF_WIDTH, FINGER_THICKNESS, closing_direction, wall_safe_margin
+from cortex_sdk.sim.expert import FINGER_HALF_WIDTH, FINGER_THICKNESS, closing_direction, wall_safe_offset
 from cortex_sdk.sim.objects import set_free_pose
 from cortex_sdk.sim.scene import SimConfig
 from cortex_sdk.sim.trial import run_trial
@@ -32,25 +34,36 @@ def sim():
     s.close()
 
 
-def test_open_fingers_stay_inside_the_walls_wherever_the_item_lies(sim):
+def _clearances(box, xy, yaw, delta, margin=0.025):
+    """(wall, item) clearance (m) of the open fingers of a grasp centred ``delta`` along the closing direction."""
+    d = closing_direction(yaw)
+    n = np.array([-d[1], d[0]])
+    c = np.asarray(xy) + delta * d
+    outer = (ITEM.grasp_width + margin) / 2 + FINGER_THICKNESS
+    corners = np.array([c + s * outer * d + b * FINGER_HALF_WIDTH * n for s in (1, -1) for b in (1, -1)])
+    wall = float((box.inner_half - np.abs(corners - box.center[:2])).min())
+    return wall, margin / 2 - abs(delta)
+
+
+def test_open_fingers_clear_the_walls_and_the_item_wherever_the_item_lies(sim):
     sim.reset(0)
     box = sim.layout.source
     rng = np.random.default_rng(0)
+    shifted = 0
     for _ in range(500):
         xy = box.random_xy(rng, WALL_MARGIN)
         yaw = rng.uniform(-np.pi / 2, np.pi / 2)
-        margin = wall_safe_margin(box, xy, yaw, ITEM.grasp_width)
-        assert margin in (0.025, 0.007)  # two levels: a cloned policy snaps its gripper to the dataset's few
-        d = closing_direction(yaw)
-        n = np.array([-d[1], d[0]])
-        outer = (ITEM.grasp_width + margin) / 2 + FINGER_THICKNESS
-        corners = np.array([xy + s * outer * d + b * FINGER_HALF_WIDTH * n for s in (1, -1) for b in (1, -1)])
-        inside = np.abs(corners - box.center[:2]) <= box.inner_half - 0.004 + 1e-9
-        assert inside.all(), (xy, yaw, margin)
-        if margin == 0.007:  # narrowed only where the default opening would not fit
-            wide = (ITEM.grasp_width + 0.025) / 2 + FINGER_THICKNESS
-            corners = np.array([xy + s * wide * d + b * FINGER_HALF_WIDTH * n for s in (1, -1) for b in (1, -1)])
-            assert not (np.abs(corners - box.center[:2]) <= box.inner_half - 0.004).all()
+        delta = wall_safe_offset(box, xy, yaw, ITEM.grasp_width)
+        wall, item = _clearances(box, xy, yaw, delta)
+        # Both clear by more than the 3.5 mm per pad that the narrowed opening left (3.6 mm at worst sampled).
+        assert min(wall, item) >= 0.0035, (xy, yaw, delta, wall, item)
+        centred_wall, centred_item = _clearances(box, xy, yaw, 0.0)
+        if centred_wall >= centred_item:  # the walls do not bind: the grasp stays centred on the item
+            assert delta == 0.0, (xy, yaw, delta)
+        else:
+            shifted += 1
+            assert min(wall, item) > centred_wall - 1e-9  # the shift only ever gains clearance
+    assert 0 < shifted < 250  # near the walls only
 
 
 def _trial_at_the_wall(sim):
@@ -72,9 +85,9 @@ def test_expert_grasps_beside_a_wall_without_a_protective_stop(sim):
     assert record.success and record.interventions == [], record.interventions
 
 
-def test_the_default_opening_beside_a_wall_trips_the_protective_stop(sim, monkeypatch):
-    """The fault the narrowed opening removes is real: opened by the default margin, a finger lands on the wall."""
-    monkeypatch.setattr(pick_place_expert, "wall_safe_margin", lambda *a, **k: 0.025)
+def test_a_centred_grasp_beside_a_wall_trips_the_protective_stop(sim, monkeypatch):
+    """The fault the shift removes is real: centred on the item, a finger lands on the wall."""
+    monkeypatch.setattr(pick_place_expert, "wall_safe_offset", lambda *a, **k: 0.0)
     record = _trial_at_the_wall(sim)
     details = [i.detail for i in record.interventions]
     assert any("protective stop" in d and "source_bin" in d for d in details), details

@@ -376,38 +376,46 @@ FINGER_HALF_WIDTH = 0.011
 """Half width of that finger across the closing direction (m)."""
 
 
-def wall_safe_margin(box, center_xy: np.ndarray, yaw: float, item_width: float, margin: float = 0.025,
-                     narrow: float = 0.007, clearance: float = 0.004,
-                     finger_thickness: float = FINGER_THICKNESS, finger_half_width: float = FINGER_HALF_WIDTH) -> float:
-    r"""Opening margin for :func:`pregrasp_command`: ``margin`` where the open fingers descend inside
-    ``box``'s walls, else ``narrow``.
+def wall_safe_offset(box, center_xy: np.ndarray, yaw: float, item_width: float, margin: float = 0.025,
+                     finger_thickness: float = FINGER_THICKNESS, finger_half_width: float = FINGER_HALF_WIDTH,
+                     step: float = 2.5e-4) -> float:
+    r"""Shift :math:`\delta` (m, along :func:`closing_direction` ``(yaw)``) of a top-down grasp's centre
+    from the item's centre that keeps the open fingers furthest from both the item and ``box``'s walls.
 
-    The open pads stand at :math:`\pm r\,d` from the grasp centre :math:`c` (:math:`d` =
-    :func:`closing_direction`, :math:`r` = (``item_width`` + margin) / 2), each finger's outer
-    corners at :math:`c \pm (r + t)\,d \pm w\,n`. Each must stay ``clearance`` inside the inner
-    half extents :math:`h` of ``box``: per axis :math:`i` and corner, :math:`|e_i + s (r + t) d_i|
-    \le h_i - \text{clearance}` with :math:`e = c - c_{box} + b\,w\,n`, which bounds :math:`r`
-    linearly. Why: near a wall, the default 2.5 cm margin put a finger on the bin's wall top
-    (pick_place seed 50000: 610 N, a protective stop). Why two openings, not the largest that fits:
-    a cloned policy snaps its gripper command to the few levels of its dataset
-    (:data:`cortex_sdk.training.data.MAX_GRIPPER_LEVELS`), and an opening that varied with the item's
-    position made it a regression whose blur closed the fingers onto the item (2 of 10 validation
-    seeds, 61 stops on the item). ``narrow`` = 7 mm fits every pose pick_place's reset draws (4.5 cm
-    from the walls: at least 7.1 mm, sampled).
+    Opened by ``margin`` (:func:`pregrasp_command`), the pads' inner faces stand at :math:`c \pm r\,d`
+    with :math:`c = p + \delta d`, :math:`r` = (``item_width`` + margin) / 2, so each pad clears the
+    item by :math:`r - |\delta| - w_i/2 = \text{margin}/2 - |\delta|`. Each finger's outer corners
+    :math:`c \pm (r + t)\,d \pm w\,n` clear the inner wall faces by
+    :math:`\min_i (h_i - |e_i|)`. The shift maximises the smaller of the two clearances over
+    :math:`|\delta| \le \text{margin}/2`; away from the walls it is 0 (the item clearance alone binds).
+    Closing, the wall-side pad touches first and slides the item by :math:`|\delta|` towards the
+    grasp centre (a push of about 1 N of friction).
+
+    Why a shift and not a narrower opening: near a wall the default 2.5 cm margin put a finger on the
+    bin's wall top (pick_place seed 50000: 610 N, a protective stop). Narrowed to 7 mm instead, each pad
+    cleared the item by 3.5 mm, less than the deploy path reproduces: recorded expert actions replayed
+    through it landed a pad on the item in 4 of those 5 validation seeds (50000-50019), and a cloned
+    policy also chose the narrow level on seeds that did not need it. The shift keeps one opening (a
+    cloned policy snaps its gripper command to the dataset's few levels,
+    :data:`cortex_sdk.training.data.MAX_GRIPPER_LEVELS`) and moves only the grasp point, continuously.
+    Over 5000 poses pick_place's reset draws (4.5 cm from the walls), the smaller clearance is at least
+    3.6 mm and at least 5.5 mm in 95 % of them (3.5 mm in every narrowed pose before).
     """
     d = closing_direction(yaw)
     n = np.array([-d[1], d[0]])
-    half = np.asarray(box.inner_half, dtype=float) - clearance
-    reach = np.inf  # largest r + t over the four corners
-    for s in (1.0, -1.0):
-        for b in (1.0, -1.0):
-            e = np.asarray(center_xy, dtype=float)[:2] - box.center[:2] + b * finger_half_width * n
-            for i in range(2):
-                k = s * d[i]
-                if abs(k) > 1e-9:
-                    reach = min(reach, ((half[i] - e[i]) if k > 0 else (half[i] + e[i])) / abs(k))
-    fits = 2.0 * (reach - finger_thickness) - item_width
-    return float(margin if fits >= margin else narrow)
+    half = np.asarray(box.inner_half, dtype=float)
+    e0 = np.asarray(center_xy, dtype=float)[:2] - box.center[:2]
+    r = (item_width + margin) / 2
+    steps = int(round(margin / 2 / step))
+    deltas = step * np.arange(-steps, steps + 1)  # exactly 0 in the middle
+    corners = np.array([s * (r + finger_thickness) * d + b * finger_half_width * n for s in (1, -1) for b in (1, -1)])
+    # (deltas, corners, 2): each corner's position relative to the box centre for each shift.
+    pos = e0 + deltas[:, None, None] * d + corners[None]
+    wall = (half - np.abs(pos)).min(axis=(1, 2))
+    item = margin / 2 - np.abs(deltas)
+    score = np.minimum(wall, item)
+    best = np.flatnonzero(score >= score.max() - 1e-12)
+    return float(deltas[best[np.argmin(np.abs(deltas[best]))]])  # the smallest shift among the best
 
 
 PICK_PLACE_FAILURES = ("grasp_offset", "rushed_approach", "early_release", "collision_path", "wrong_bin")

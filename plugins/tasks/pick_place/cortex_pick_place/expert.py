@@ -13,8 +13,9 @@ from cortex_sdk.sim.expert import (
     park_positions,
     pick_place_moves,
     pick_place_perturbation,
+    closing_direction,
     pregrasp_command,
-    wall_safe_margin,
+    wall_safe_offset,
 )
 
 from cortex_pick_place.checks import item_position
@@ -41,9 +42,10 @@ def expert(scene, rng, failure=None) -> WaypointExpert:
             grasp = p.copy()
             grasp[2] = grasp_height(max(p[2], source.center[2] + ITEM.half_height), source.center[2],
                                     gripper.tip_depth if gripper else 0.0)
-            # Opened no wider than the source bin's walls allow: a finger on a wall top is a protective stop.
-            margin = wall_safe_margin(source, p[:2], yaw, ITEM.grasp_width)
-            pre = pregrasp_command(ITEM.grasp_width, gripper.stroke, margin) if gripper else 0.0
+            # Beside a wall, the grasp centre shifts away from it: a finger on a wall top, or on the item, is a
+            # protective stop.
+            grasp[:2] += wall_safe_offset(source, p[:2], yaw, ITEM.grasp_width) * closing_direction(yaw)
+            pre = pregrasp_command(ITEM.grasp_width, gripper.stroke) if gripper else 0.0
             yield from pick_place_moves(arm, n_arms, grasp, yaw, place, CLEARANCE_Z + table.top_z,
                                         perturb, pregrasp=pre,
                                         park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
