@@ -228,6 +228,7 @@ def pick_place_moves(
     grip: float = 1.0,
     release: float | None = None,
     place_yaw: float | None = None,
+    settle_s: float = 0.0,
 ) -> Generator[Move, Observation, None]:
     """Moves for one arm to pick at ``grasp_position`` (TCP point) and release at ``place_position``.
 
@@ -238,8 +239,10 @@ def pick_place_moves(
     ``grip`` is the command while holding (below 1 for a lighter squeeze);
     ``release`` the command that lets go (default ``pregrasp``; a narrower
     opening lets a task place items closer to walls and neighbours);
-    ``place_yaw`` turns the tool on the way to the target (default: it keeps ``yaw``).
-    Yields the eight stages: above item, descend, close, lift, above target,
+    ``place_yaw`` turns the tool on the way to the target (default: it keeps ``yaw``);
+    ``settle_s`` holds the open hand at the grasp point, within 3 mm, that long before closing: fingers
+    that close on the item while the arm still descends drag it into the support (a protective stop
+    of the item against the floor). Yields the eight stages: above item, descend, close, lift, above target,
     descend, open, retreat.
     """
     p = perturbation or Perturbation()
@@ -268,7 +271,7 @@ def pick_place_moves(
     if park is not None:
         idle = [None if j == arm else (None if park[j] is None else np.asarray(park[j], float)) for j in range(n_arms)]
     yield move(above, pregrasp, speed=0.4, label="approach", idle=idle)
-    yield move(grasp, pregrasp, speed=0.15, tol=0.005, label="descend")
+    yield move(grasp, pregrasp, speed=0.15, tol=0.003 if settle_s else 0.005, dwell=settle_s, label="descend")
     yield move(grasp, grip, speed=0.05, dwell=0.5, tol=0.02, label="close")
     yield move(above, grip, speed=0.25, tol=0.015, label="lift")
     if p.release_early:

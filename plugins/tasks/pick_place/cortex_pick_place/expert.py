@@ -25,6 +25,12 @@ CLEARANCE_Z = 0.17
 """Carrying height above the table top (m): clears the bin walls with the item hanging below."""
 
 
+SETTLE_S = 0.2
+"""Seconds the open hand rests at the grasp point before it closes (``pick_place_moves``): closing while the
+arm still descended pressed the item into the bin floor (150 to 170 N) in 4 of 10 validation trials of a
+cloned policy, and in 1 of 20 replays of recorded expert actions."""
+
+
 def expert(scene, rng, failure=None) -> WaypointExpert:
     n_arms = len(scene.embodiment.arms)
     source, target, table = scene.layout.source, scene.layout.target, scene.layout.table
@@ -47,7 +53,7 @@ def expert(scene, rng, failure=None) -> WaypointExpert:
             grasp[:2] += wall_safe_offset(source, p[:2], yaw, ITEM.grasp_width) * closing_direction(yaw)
             pre = pregrasp_command(ITEM.grasp_width, gripper.stroke) if gripper else 0.0
             yield from pick_place_moves(arm, n_arms, grasp, yaw, place, CLEARANCE_Z + table.top_z,
-                                        perturb, pregrasp=pre,
+                                        perturb, pregrasp=pre, settle_s=SETTLE_S,
                                         park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
                                                             scene.embodiment.limits.workspace))
             if target.contains(item_position(scene), margin=0.005):
