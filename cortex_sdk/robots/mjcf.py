@@ -199,6 +199,11 @@ def simplify_meshes(spec: mujoco.MjSpec, max_faces: int = MAX_MESH_FACES) -> int
     return replaced
 
 
+GRIPPER_SATURATION_LAG = 0.05
+"""Command lag (fraction of the stroke) at which the project gripper's squeeze reaches ``max_force``: below it
+the squeeze per finger is ``max_force * lag / GRIPPER_SATURATION_LAG`` (a position servo on the fingers)."""
+
+
 @dataclasses.dataclass
 class GripperConfig(Config):
     r"""The project's parallel-jaw gripper (sized like a common 85 mm industrial 2-finger gripper).
@@ -324,8 +329,8 @@ def add_parallel_gripper(
         gear=[gear, 0, 0, 0, 0, 0], ctrlrange=[0.0, 1.0], ctrllimited=mujoco.mjtLimited.mjLIMITED_TRUE,
         forcerange=[-force_range, force_range], forcelimited=mujoco.mjtLimited.mjLIMITED_TRUE,
     )
-    # Saturate at full force once the fingers lag the command by 5 % of the stroke.
-    act.set_to_position(kp=force_range / 0.05, kv=0.0)
+    # Saturate at full force once the fingers lag the command by GRIPPER_SATURATION_LAG of the stroke.
+    act.set_to_position(kp=force_range / GRIPPER_SATURATION_LAG, kv=0.0)
     return GripperSpec(
         actuator=f"{p}gripper", stroke=cfg.stroke, max_force=cfg.max_force,
         touch_sensors=(f"{p}finger_a_touch", f"{p}finger_b_touch"),

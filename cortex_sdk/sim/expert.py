@@ -371,6 +371,21 @@ def pregrasp_command(item_width: float, stroke: float, margin: float = 0.025) ->
     return float(np.clip(1.0 - (item_width + margin) / stroke, 0.0, 1.0))
 
 
+def hold_command(item_width: float, stroke: float, max_force: float, squeeze_n: float) -> float:
+    """Gripper command that holds an item ``item_width`` wide with about ``squeeze_n`` per finger.
+
+    The project gripper's fingers are position servos that saturate at ``max_force`` once they lag the
+    command by :data:`~cortex_sdk.robots.mjcf.GRIPPER_SATURATION_LAG` of the stroke; closed on the item
+    (command ``1 - item_width / stroke``), a lag ``l`` squeezes with ``max_force * l / GRIPPER_SATURATION_LAG``.
+    Why not the full command: a 120 N squeeze on a misaligned or still-descending grasp drives a light item
+    into its support past the protective stop's 150 N, where a lighter one lets the pads slip.
+    """
+    from cortex_sdk.robots.mjcf import GRIPPER_SATURATION_LAG
+
+    lag = GRIPPER_SATURATION_LAG * min(squeeze_n / max_force, 1.0)
+    return float(np.clip(1.0 - item_width / stroke + lag, 0.0, 1.0))
+
+
 FINGER_HALF_THICKNESS = 0.008
 """Half of the project gripper's finger (robots/mjcf.py ``add_gripper``) from the pad's inner face to the
 link's outer face (m)."""

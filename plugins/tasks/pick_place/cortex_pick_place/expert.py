@@ -9,6 +9,7 @@ import numpy as np
 from cortex_sdk.sim.expert import (
     WaypointExpert,
     grasp_height,
+    hold_command,
     object_yaw,
     park_positions,
     pick_place_moves,
@@ -29,6 +30,12 @@ SETTLE_S = 0.2
 """Seconds the open hand rests at the grasp point before it closes (``pick_place_moves``): closing while the
 arm still descended pressed the item into the bin floor (150 to 170 N) in 4 of 10 validation trials of a
 cloned policy, and in 1 of 20 replays of recorded expert actions."""
+
+
+SQUEEZE_N = 30.0
+"""Squeeze per finger that holds the 120 g item (pads' friction 1.2: 72 N of grip against about 2 N of weight and
+inertia), not the gripper's full 120 N: squeezed that hard, a grasp a few degrees off the item's yaw, or closed
+while the arm still descended, pressed the item into the bin floor past 150 N."""
 
 
 def expert(scene, rng, failure=None) -> WaypointExpert:
@@ -52,8 +59,9 @@ def expert(scene, rng, failure=None) -> WaypointExpert:
             # protective stop.
             grasp[:2] += wall_safe_offset(source, p[:2], yaw, ITEM.grasp_width) * closing_direction(yaw)
             pre = pregrasp_command(ITEM.grasp_width, gripper.stroke) if gripper else 0.0
+            hold = hold_command(ITEM.grasp_width, gripper.stroke, gripper.max_force, SQUEEZE_N) if gripper else 1.0
             yield from pick_place_moves(arm, n_arms, grasp, yaw, place, CLEARANCE_Z + table.top_z,
-                                        perturb, pregrasp=pre, settle_s=SETTLE_S,
+                                        perturb, pregrasp=pre, grip=hold, settle_s=SETTLE_S,
                                         park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
                                                             scene.embodiment.limits.workspace))
             if target.contains(item_position(scene), margin=0.005):
