@@ -147,6 +147,16 @@ def test_stage1_insulation_leaves_encoder_and_text_unchanged(runs):
     assert Checkpoint.open(out).record["results"]["encoder_max_change"] == 0.0
 
 
+def test_a_head_trained_on_imagined_futures_learns_and_records_it(runs):
+    """FinetuneConfig.goal = "imagined": z* is a world-model sample in training, as at deployment."""
+    out = runs["out"] / "imagined"
+    finetune(runs["data"], "pick_place", out, encoder=runs["encoder"], pro=runs["pro"], train=fast(60),
+             objective=FinetuneConfig(stage="1", goal="imagined"))
+    curve = val_curve(out, "fm")
+    assert curve[-1] < curve[0], curve
+    assert Checkpoint.open(out).record["objective"]["goal"] == "imagined"
+
+
 def test_reactive_ablation_same_budget_no_world_model(runs):
     out = runs["out"] / "reactive"
     results = finetune(runs["data"], "pick_place", out, encoder=runs["encoder"], train=fast(60),

@@ -170,6 +170,12 @@ class FinetuneConfig(Config):
     ones (the RECAP convention for demonstrations; computed once per frame, no world-model sampling per
     step). ``pro``: the paper's ``1[S(real) - mean_j S_j > eps]`` from the frozen PRO against
     ``indicator_candidates`` world-model candidates, forced to 0 on failed episodes."""
+    goal: Literal["real", "imagined"] = "real"
+    """The rollout token ``z*`` the Cortex head is conditioned on in training. ``real``: the encoded real
+    future (the paper's). ``imagined``: one world-model sample from ``z_t`` (no gradient), what the head
+    acts on at deployment, so that it learns how much such a sample tells (issue 17's train/deploy
+    mismatch: trained on real futures, the pick_place Cortex heads reached 4 of 10 validation seeds
+    where the reactive head of the same run reached 18 of 20)."""
     min_action_scale: float = 0.01
     """Floor of the per-dimension scale of relative actions (a near-constant dimension is not blown up)."""
 

@@ -295,7 +295,12 @@ class FinetuneObjective(nn.Module):
                 out["advantage"] = adv.mean().detach()
             else:
                 ind = succeeded
-            goal = future[:, mcfg.goal_step - 1]
+            if cfg.goal == "imagined":  # what the head will see at deployment (FinetuneConfig.goal)
+                with torch.no_grad():
+                    goal = model.world_model.sample(z_t.detach(), s_t.detach(), 1,
+                                                    generator=self.generator)[:, 0, mcfg.goal_step - 1]
+            else:
+                goal = future[:, mcfg.goal_step - 1]
             fm = model.policy.loss(z_t, s_t, actions, embodiment, goal=goal, indicator=ind, generator=self.generator,
                                    observation=direct)
             total = fm + cfg.lambda_wm * wm + cfg.lambda_subtask * sub_loss
