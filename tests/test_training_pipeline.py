@@ -148,13 +148,15 @@ def test_stage1_insulation_leaves_encoder_and_text_unchanged(runs):
 
 
 def test_a_head_trained_on_imagined_futures_learns_and_records_it(runs):
-    """FinetuneConfig.goal = "imagined": z* is a world-model sample in training, as at deployment."""
+    """FinetuneConfig.goal = "imagined" (z* a world-model sample in training, as at deployment) and
+    head_failures = "drop" (failed episodes' frames out of the head's loss): the head still learns."""
     out = runs["out"] / "imagined"
     finetune(runs["data"], "pick_place", out, encoder=runs["encoder"], pro=runs["pro"], train=fast(60),
-             objective=FinetuneConfig(stage="1", goal="imagined"))
+             objective=FinetuneConfig(stage="1", goal="imagined", head_failures="drop"))
     curve = val_curve(out, "fm")
     assert curve[-1] < curve[0], curve
-    assert Checkpoint.open(out).record["objective"]["goal"] == "imagined"
+    objective = Checkpoint.open(out).record["objective"]
+    assert objective["goal"] == "imagined" and objective["head_failures"] == "drop"
 
 
 def test_reactive_ablation_same_budget_no_world_model(runs):

@@ -170,6 +170,11 @@ class FinetuneConfig(Config):
     ones (the RECAP convention for demonstrations; computed once per frame, no world-model sampling per
     step). ``pro``: the paper's ``1[S(real) - mean_j S_j > eps]`` from the frozen PRO against
     ``indicator_candidates`` world-model candidates, forced to 0 on failed episodes."""
+    head_failures: Literal["indicator", "drop"] = "indicator"
+    """How the Cortex head's loss sees frames of failed episodes. ``indicator``: with ``I_t = 0`` (the
+    paper's); ``drop``: not at all, as the reactive head (the world model still trains on them, and PRO
+    was trained on them). Measured once on pick_place (``runs/d7``'s data, 20 validation seeds): drop
+    15/20 (9/20 without intervention) against indicator 10/20 (4/20)."""
     goal: Literal["real", "imagined"] = "real"
     """The rollout token ``z*`` the Cortex head is conditioned on in training. ``real``: the encoded real
     future (the paper's). ``imagined``: one world-model sample from ``z_t`` (no gradient), what the head

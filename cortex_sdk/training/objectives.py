@@ -301,8 +301,9 @@ class FinetuneObjective(nn.Module):
                                                     generator=self.generator)[:, 0, mcfg.goal_step - 1]
             else:
                 goal = future[:, mcfg.goal_step - 1]
+            weight = succeeded if cfg.head_failures == "drop" else None
             fm = model.policy.loss(z_t, s_t, actions, embodiment, goal=goal, indicator=ind, generator=self.generator,
-                                   observation=direct)
+                                   observation=direct, weight=weight)
             total = fm + cfg.lambda_wm * wm + cfg.lambda_subtask * sub_loss
             out.update(wm=wm.detach(), indicator=ind.mean().detach())
         out.update(loss=total, fm=fm.detach())
