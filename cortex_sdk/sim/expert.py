@@ -40,6 +40,7 @@ from cortex_sdk.control.rotations import (
     matrix_to_rot6d,
     rotation_error,
 )
+from cortex_sdk.robots.mjcf import GRIPPER_SATURATION_LAG
 from cortex_sdk.sim.env import Observation
 
 
@@ -380,8 +381,6 @@ def hold_command(item_width: float, stroke: float, max_force: float, squeeze_n: 
     Why not the full command: a 120 N squeeze on a misaligned or still-descending grasp drives a light item
     into its support past the protective stop's 150 N, where a lighter one lets the pads slip.
     """
-    from cortex_sdk.robots.mjcf import GRIPPER_SATURATION_LAG
-
     lag = GRIPPER_SATURATION_LAG * min(squeeze_n / max_force, 1.0)
     return float(np.clip(1.0 - item_width / stroke + lag, 0.0, 1.0))
 
@@ -405,7 +404,8 @@ def wall_safe_offset(box, center_xy: np.ndarray, yaw: float, item_width: float, 
     item by :math:`r - |\delta| - w_i/2 = \text{margin}/2 - |\delta|`. Each finger's outer corners
     :math:`c \pm (r + t)\,d \pm w\,n` clear the inner wall faces by
     :math:`\min_i (h_i - |e_i|)`. The shift maximises the smaller of the two clearances over
-    :math:`|\delta| \le \text{margin}/2`; away from the walls it is 0 (the item clearance alone binds).
+    :math:`|\delta| \le \text{margin}/2` (searched on a grid of ``step``); away from the walls it is 0
+    (the item clearance alone binds).
     Closing, the wall-side pad touches first and slides the item by :math:`|\delta|` towards the
     grasp centre (a push of about 1 N of friction).
 

@@ -179,8 +179,8 @@ class FinetuneConfig(Config):
     """The rollout token ``z*`` the Cortex head is conditioned on in training. ``real``: the encoded real
     future (the paper's). ``imagined``: one world-model sample from ``z_t`` (no gradient), what the head
     acts on at deployment, so that it learns how much such a sample tells (issue 17's train/deploy
-    mismatch: trained on real futures, the pick_place Cortex heads reached 4 of 10 validation seeds
-    where the reactive head of the same run reached 18 of 20)."""
+    mismatch). Measured once on pick_place (``runs/d7``'s data): 3/10 validation seeds against 4/10
+    with real futures, so that mismatch alone does not explain why Cortex trails its reactive twin."""
     min_action_scale: float = 0.01
     """Floor of the per-dimension scale of relative actions (a near-constant dimension is not blown up)."""
 

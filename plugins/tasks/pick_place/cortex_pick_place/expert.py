@@ -8,13 +8,13 @@ import numpy as np
 
 from cortex_sdk.sim.expert import (
     WaypointExpert,
+    closing_direction,
     grasp_height,
     hold_command,
     object_yaw,
     park_positions,
     pick_place_moves,
     pick_place_perturbation,
-    closing_direction,
     pregrasp_command,
     wall_safe_offset,
 )
