@@ -197,6 +197,9 @@ class FinetuneConfig(Config):
         require(self.imitate in ("success", "all"), f"finetune.imitate = {self.imitate!r} must be 'success' or 'all'")
         require(self.indicator_labels in ("outcome", "pro"),
                 f"finetune.indicator_labels = {self.indicator_labels!r} must be 'outcome' or 'pro'")
+        require(self.head_failures in ("indicator", "drop"),
+                f"finetune.head_failures = {self.head_failures!r} must be 'indicator' or 'drop'")
+        require(self.goal in ("real", "imagined"), f"finetune.goal = {self.goal!r} must be 'real' or 'imagined'")
         require(self.min_action_scale > 0, f"finetune.min_action_scale = {self.min_action_scale} must be > 0")
 
     def stage_at(self, step: int, total: int) -> int:

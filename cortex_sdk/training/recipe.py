@@ -67,6 +67,9 @@ class RecipeConfig(Config):
     finetune_stage: str = "1"
     """Knowledge-insulation stages of the finetune runs: ``1`` keeps the pretrained encoder frozen and
     trains every head on its cached latents (fast: no image pass); ``both`` adds stage 2 end to end."""
+    head_failures: str = "indicator"
+    """How the Cortex head's loss sees failed episodes (:attr:`FinetuneConfig.head_failures`):
+    ``indicator`` (with ``I_t = 0``, the paper's) or ``drop`` (left out, as the reactive head)."""
     lr: float = 3e-4
     reactive: bool = True
     """Also train the reactive baseline (same budget) for the ablation."""
@@ -96,6 +99,7 @@ class RecipeConfig(Config):
         self.finetune_stage = str(self.finetune_stage)
         require(self.finetune_stage in ("1", "2", "both"),
                 f"recipe.finetune_stage = {self.finetune_stage!r} must be 1, 2 or both")
+        FinetuneConfig(stage=self.finetune_stage, head_failures=self.head_failures)  # its checks, before collection
 
 
 def _train(config: RecipeConfig, steps: int, batch_size: int | None = None, keep: int = 0) -> TrainConfig:
@@ -157,7 +161,7 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
     cortex = part("cortex", lambda out, resume: finetune(
         data, config.task, out, encoder=run / "encoder", pro=run / "pro", embodiment=config.embodiment,
         train=_train(config, config.finetune_steps, config.finetune_batch_size, keep),
-        objective=FinetuneConfig(stage=config.finetune_stage), resume=resume),
+        objective=FinetuneConfig(stage=config.finetune_stage, head_failures=config.head_failures), resume=resume),
         config.finetune_steps)
     summary["results"] = {"encoder": enc.get("final_val"), "pro_heldout": pro.get("pro_heldout"),
                           "cortex_val": cortex.get("final_val"),
