@@ -149,14 +149,15 @@ def test_stage1_insulation_leaves_encoder_and_text_unchanged(runs):
 
 def test_a_head_trained_on_imagined_futures_learns_and_records_it(runs):
     """FinetuneConfig.goal = "imagined" (z* a world-model sample in training, as at deployment) and
-    head_failures = "drop" (failed episodes' frames out of the head's loss): the head still learns."""
+    head_failures = "indicator" (failed episodes' frames in the head's loss with I_t = 0, the paper's; the
+    default drops them): the head still learns."""
     out = runs["out"] / "imagined"
     finetune(runs["data"], "pick_place", out, encoder=runs["encoder"], pro=runs["pro"], train=fast(60),
-             objective=FinetuneConfig(stage="1", goal="imagined", head_failures="drop"))
+             objective=FinetuneConfig(stage="1", goal="imagined", head_failures="indicator"))
     curve = val_curve(out, "fm")
     assert curve[-1] < curve[0], curve
     objective = Checkpoint.open(out).record["objective"]
-    assert objective["goal"] == "imagined" and objective["head_failures"] == "drop"
+    assert objective["goal"] == "imagined" and objective["head_failures"] == "indicator"
 
 
 def test_reactive_ablation_same_budget_no_world_model(runs):

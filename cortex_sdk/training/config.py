@@ -164,17 +164,18 @@ class FinetuneConfig(Config):
     imitate: Literal["success", "all"] = "success"
     """Which episodes the reactive head clones: ``success`` leaves frames of failed episodes out of its
     loss (they demonstrate the failure: pressing into the bin, grasping beside the item); ``all`` clones
-    every frame. The Cortex head sees failed episodes only with ``I_t = 0`` either way."""
+    every frame. How the Cortex head sees them is :attr:`head_failures`."""
     indicator_labels: Literal["outcome", "pro"] = "outcome"
     """Where the training ``I_t`` comes from. ``outcome``: 1 on frames of successful episodes, 0 on failed
     ones (the RECAP convention for demonstrations; computed once per frame, no world-model sampling per
     step). ``pro``: the paper's ``1[S(real) - mean_j S_j > eps]`` from the frozen PRO against
     ``indicator_candidates`` world-model candidates, forced to 0 on failed episodes."""
-    head_failures: Literal["indicator", "drop"] = "indicator"
-    """How the Cortex head's loss sees frames of failed episodes. ``indicator``: with ``I_t = 0`` (the
-    paper's); ``drop``: not at all, as the reactive head (the world model still trains on them, and PRO
-    was trained on them). Measured once on pick_place (``runs/d7``'s data, 20 validation seeds): drop
-    15/20 (9/20 without intervention) against indicator 10/20 (4/20)."""
+    head_failures: Literal["indicator", "drop"] = "drop"
+    """How the Cortex head's loss sees frames of failed episodes. ``drop``: not at all, as the reactive
+    head (the world model still trains on them, and PRO was trained on them). ``indicator``: with
+    ``I_t = 0`` (the paper's). Measured on pick_place/single_ur in the state mode, two datasets of the
+    recipe, 20 validation seeds each: drop 15/20 (9/20 without intervention) against indicator 10/20
+    (4/20) on ``runs/d7``'s data; 13/20 (5/20) against 9/20 (4/20) on ``runs/d8``'s."""
     goal: Literal["real", "imagined"] = "real"
     """The rollout token ``z*`` the Cortex head is conditioned on in training. ``real``: the encoded real
     future (the paper's). ``imagined``: one world-model sample from ``z_t`` (no gradient), what the head

@@ -67,9 +67,10 @@ class RecipeConfig(Config):
     finetune_stage: str = "1"
     """Knowledge-insulation stages of the finetune runs: ``1`` keeps the pretrained encoder frozen and
     trains every head on its cached latents (fast: no image pass); ``both`` adds stage 2 end to end."""
-    head_failures: str = "indicator"
-    """How the Cortex head's loss sees failed episodes (:attr:`FinetuneConfig.head_failures`):
-    ``indicator`` (with ``I_t = 0``, the paper's) or ``drop`` (left out, as the reactive head)."""
+    head_failures: str = "drop"
+    """How the Cortex head's loss sees failed episodes (:attr:`FinetuneConfig.head_failures`, which
+    records what it measured): ``drop`` (left out, as the reactive head) or ``indicator`` (with
+    ``I_t = 0``, the paper's)."""
     lr: float = 3e-4
     reactive: bool = True
     """Also train the reactive baseline (same budget) for the ablation."""
