@@ -16,9 +16,13 @@ For ``RUN/<method>`` (a finetune checkpoint of ``cortex train``) on its task and
   (no learning): the fraction that succeeds. What it cannot reproduce, no policy will.
 - ``head_samples_per_s``: the reactive head's training rate on cached latents (batch 256).
 
-With ``--method cortex`` (a plan-and-act checkpoint), two planning diagnostics on the held-out successful
+With ``--method cortex`` (a plan-and-act checkpoint), three planning diagnostics on the held-out successful
 episodes, per subtask (the task's labels), and their worst or median over subtasks:
 
+- ``goal_error``: the head's chunk error (cm, deterministic) with the rollout token ``z*`` the encoded
+  real future (what it trains on with ``FinetuneConfig.goal = real``), one world-model sample, the
+  PRO-best of the task's k candidates (what it acts on) and ``z_t`` itself; ``imagined_vs_real`` is
+  PRO-best over real, issue 17's aim at most 1.25.
 - ``world_model_error_vs_no_change``: at the rollout token's step ``h = goal_step`` (the end of the
   action chunk), ``mean ||z_hat_{t+h} - z_{t+h}|| / mean ||z_t - z_{t+h}||``, where ``z_hat`` is one
   world-model sample and ``z`` the encoder's latents of the recorded frames. Below 1 the world model
@@ -145,8 +149,8 @@ def chunk_error(run: Path, method: str) -> dict:
 
 def _held_out_latents(run: Path, method: str, max_frames: int):
     """The model, its action normaliser and, for up to ``max_frames`` frames of held-out successful episodes:
-    latents ``z_t``, contexts, direct observations, subtask labels and the latent ``goal_step * wm_stride``
-    frames later (frames without one in their episode are dropped)."""
+    latents ``z_t``, contexts, direct observations, subtask labels, the recorded (relative) action chunk and
+    the latent ``goal_step * wm_stride`` frames later (frames without one in their episode are dropped)."""
     from cortex_sdk.training import load_action_normalizer, load_model
     from cortex_sdk.training.data import TrainingData, observation_batch
 
@@ -157,7 +161,7 @@ def _held_out_latents(run: Path, method: str, max_frames: int):
     windows = data.val if data.val is not None else data.train
     clean = [e for e in windows.episodes if data.reader.episodes[e].get("success")]
     ahead = model.config.goal_step * model.config.wm_stride
-    out = {k: [] for k in ("z", "s", "direct", "subtask", "future", "embodiment")}
+    out = {k: [] for k in ("z", "s", "direct", "subtask", "future", "truth", "embodiment")}
     with torch.no_grad():
         for e in clean:
             lo, hi = data.reader.bounds[e]
@@ -179,6 +183,7 @@ def _held_out_latents(run: Path, method: str, max_frames: int):
             out["s"].append(s[src])
             out["future"].append(z[dst])
             out["subtask"].append(batch["subtask_index"][src])
+            out["truth"].append(data.relative_actions(batch["index"][src]))
             out["direct"].append(None if direct is None else direct[src])
             out["embodiment"] += [list(obs.embodiment_names())[j] for j in src]
     cat = {k: torch.cat(v) for k, v in out.items() if k not in ("direct", "embodiment")}
@@ -216,6 +221,42 @@ def world_model_error(run: Path, method: str, frames: int = 1500) -> dict:
             "ratio_by_subtask": _per_subtask(ratio), "imagined_error_by_subtask": _per_subtask(err_by),
             "no_change_by_subtask": _per_subtask(still_by),
             "worst": round(max(v[0] for v in ratio.values()), 3), "all": round(float(err.mean() / still.mean()), 3)}
+
+
+def goal_error(run: Path, method: str, frames: int = 1500) -> dict:
+    """The Cortex head's chunk error (cm, deterministic sample) on held-out frames of clean episodes with
+    ``z*`` the encoded real future (what it trains on), a world-model sample, the PRO-best of the
+    task's k candidates (what it acts on), and ``z_t`` itself; ``imagined_vs_real`` is the ratio of the
+    PRO-best's error to the real future's (issue 17's aim: at most 1.25)."""
+    from cortex_sdk import registry
+    from cortex_sdk.planning import PlannerConfig, advantage
+    from cortex_sdk.training import Checkpoint
+
+    model, actions, d, episodes = _held_out_latents(run, method, frames)
+    if model.world_model is None:
+        return {"skipped": f"{method} has no world model"}
+    cfg, b = model.config, len(d["z"])
+    task = registry.load_task(Checkpoint.open(run / method).record["task"])
+    planner = PlannerConfig.from_thresholds(task.thresholds, task.subtasks)
+    gen = torch.Generator().manual_seed(0)
+    noise = torch.zeros((b, cfg.action_horizon, model.policy.action_masks.shape[1]))
+    with torch.no_grad():
+        cands = model.world_model.sample(d["z"], d["s"], planner.k, generator=gen)
+        scores, _ = model.pro.score(d["z"], cands, planner.risk_weight, planner.completion_weight)
+        chosen, _ = advantage(scores.float())
+        goals = {"real": d["future"], "imagined": cands[:, 0, cfg.goal_step - 1],
+                 "pro_best": cands[torch.arange(b), chosen, cfg.goal_step - 1], "no_change": d["z"]}
+        errors = {}
+        for name, goal in goals.items():
+            chunk = actions.unnormalize(model.policy.sample(d["z"], d["s"], d["embodiment"], goal=goal, indicator=1.0,
+                                                            noise=noise, observation=d["direct"]))
+            errors[name] = torch.linalg.norm(chunk[..., :3] - d["truth"][..., :3], dim=-1).mean(-1) * 100
+    by_subtask = {name: _per_subtask({int(k): [float(e[d["subtask"] == k].mean())]
+                                      for k in sorted(set(d["subtask"].tolist()))}) for name, e in errors.items()}
+    return {"k": planner.k, "episodes": episodes, "frames": b,
+            **{f"{name}_cm": round(float(e.mean()), 3) for name, e in errors.items()},
+            "by_subtask_cm": by_subtask,
+            "imagined_vs_real": round(float(errors["pro_best"].mean() / errors["real"].mean()), 3)}
 
 
 def candidate_spread(run: Path, method: str, k: int = 8, frames: int = 300) -> dict:
@@ -333,7 +374,8 @@ def main() -> None:
                              args.replay_seed_start, args.replay_seed_start + args.replay)), work)
                           if args.replay else {"skipped": True}),
                          ("head_samples_per_s", lambda: head_rate(args.run, work)),
-                         *((("world_model_error_vs_no_change", lambda: world_model_error(args.run, args.method)),
+                         *((("goal_error", lambda: goal_error(args.run, args.method)),
+                            ("world_model_error_vs_no_change", lambda: world_model_error(args.run, args.method)),
                             ("candidate_spread_vs_noise_spread", lambda: candidate_spread(args.run, args.method)))
                            if args.method == "cortex" else ())):
             if args.only and name not in args.only.split(","):
