@@ -8,6 +8,7 @@ Per decision (B observations, k candidates each)::
     Z          = WM.sample(z_t, s_t, k)   (B, k, H_wm, d_z) 1 batched integration (B*k sequences per step)
     S, parts   = PRO(z_t, Z)              (B, k)            1 vectorised scoring
     j*         = argmax_j S ; adv = S_j* - mean_j S ; I_t = 1[adv > eps(sub)]
+                 (selection "random": j* drawn uniformly, the cortex_random_select ablation)
     chunk      = policy.sample(z_t, s_t, z* = Z[j*, goal_step], I = 1)   1 batched integration
 
 At inference the policy is conditioned on ``I = 1`` (the paper: "at
@@ -71,6 +72,10 @@ class PlannerConfig(Config):
     """beta in S = dp - lambda * rho + beta * d."""
     eps: tuple[float, ...] = (0.0,)
     """Advantage threshold per subtask index; one value applies to every subtask."""
+    selection: str = "pro"
+    """Which candidate the head acts on: ``pro`` the PRO-best (the paper's), ``random`` one drawn
+    uniformly (the ``cortex_random_select`` ablation: the same model and candidates with PRO's
+    choice taken away, so that comparing the two isolates what the choice is worth)."""
     device: str = "auto"
     """"auto" (CUDA when available, else CPU), "cpu", "cuda" or "cuda:N"."""
     autocast: bool = True
@@ -87,6 +92,8 @@ class PlannerConfig(Config):
                 f"planner.action_temperature = {self.action_temperature} must lie in [0, 1]")
         require(self.risk_weight >= 0, f"planner.risk_weight (lambda) = {self.risk_weight} must be >= 0")
         require(self.completion_weight >= 0, f"planner.completion_weight (beta) = {self.completion_weight} must be >= 0")
+        require(self.selection in ("pro", "random"),
+                f"planner.selection = {self.selection!r} must be 'pro' (the PRO-best candidate) or 'random'")
         require(len(self.eps) >= 1 and all(e >= 0 for e in self.eps),
                 f"planner.eps = {self.eps} must hold at least one threshold, each >= 0")
         require(self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),
@@ -219,6 +226,10 @@ class Planner:
                 with self._timed(timings, "pro"):
                     scores, parts = model.pro.score(z_t, candidates, cfg.risk_weight, cfg.completion_weight)
                     chosen, adv = advantage(scores.float())
+                    if cfg.selection == "random":  # drawn after the world-model noise, before the action noise
+                        gen_dev = generator.device if generator is not None else z_t.device
+                        chosen = torch.randint(0, cfg.k, (b,), generator=generator, device=gen_dev).to(z_t.device)
+                        adv = scores.float().gather(1, chosen[:, None])[:, 0] - scores.float().mean(-1)
                     ind = indicator(adv, eps)
                 goal = candidates[torch.arange(b, device=z_t.device), chosen, model.config.goal_step - 1]
             else:

@@ -111,6 +111,21 @@ def test_policy_k_sweep_through_the_runtime_agrees_and_keeps_failed_videos(tmp_p
     _check_agreement(merged, tmp_path / "combined")
 
 
+def test_cortex_random_select_acts_on_a_random_candidate(tmp_path):
+    """The planning ablation: the same checkpoint through the same runtime, logging PRO's scores, with
+    a chosen candidate that is not PRO's best at some decisions (k = 4: all of about ten would match
+    with probability 4^-10)."""
+    config = EvalConfig(task="pick_place", embodiment="single_ur", out=str(tmp_path), checkpoint=str(DEMO),
+                        method="cortex_random_select", trials=1, ks=(4,), time_limit_s=2.0, videos=False)
+    results = run_evaluation(config, progress=False)
+    assert [g["label"] for g in results["groups"]] == ["Cortex, random candidate (k=4)"]
+    log = [json.loads(line) for line in Path(results["trials"][0]["log"]).read_text().splitlines()]
+    decisions = [r for r in log if r.get("type") == "decision"]
+    assert len(decisions) >= 5
+    assert any(r["chosen"] != int(np.argmax(r["scores"])) for r in decisions)
+    _check_agreement(results, tmp_path)
+
+
 def _into_the_table(sim: Simulation):
     """A controller that drives every arm straight down, gripper open: it must hit the table."""
 

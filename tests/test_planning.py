@@ -93,6 +93,23 @@ def test_same_seed_same_decision(model) -> None:
     assert not torch.equal(a.candidates, c.candidates)
 
 
+def test_random_selection_keeps_the_candidates_and_drops_pros_choice(model) -> None:
+    """selection = "random" (the cortex_random_select ablation): the same candidates as the PRO-best
+    planner from the same seed, a chosen index that is not always the argmax, reported advantage of
+    the chosen one, and the same decision again from the same seed."""
+    obs = observations(model, batch=16)
+    best = Planner(model, PlannerConfig(k=8, device="cpu")).decide(obs, generator=torch.Generator().manual_seed(3))
+    random = Planner(model, PlannerConfig(k=8, device="cpu", selection="random"))
+    a = random.decide(obs, generator=torch.Generator().manual_seed(3))
+    b = random.decide(obs, generator=torch.Generator().manual_seed(3))
+    assert torch.equal(a.candidates, best.candidates) and torch.equal(a.scores, best.scores)
+    assert torch.equal(best.chosen, best.scores.argmax(-1)) and not torch.equal(a.chosen, best.chosen)
+    assert torch.allclose(a.advantage, a.scores.gather(1, a.chosen[:, None])[:, 0] - a.scores.mean(-1))
+    assert torch.equal(a.chosen, b.chosen) and torch.equal(a.chunk, b.chunk)
+    with pytest.raises(ConfigError, match="selection"):
+        PlannerConfig(selection="worst")
+
+
 def test_shorter_horizon_is_a_prefix_and_chunk_prefix(model) -> None:
     cfg = model.config
     obs = observations(model, batch=1)

@@ -1,6 +1,6 @@
 """``cortex eval``: the paper's evaluation protocol (seeded trials, interventions, 95 % intervals, k sweep).
 
-``cortex eval --task T --embodiment E --checkpoint C --trials N [--k 1,2,4] [--baseline reactive|expert]
+``cortex eval --task T --embodiment E --checkpoint C --trials N [--k 1,2,4] [--baseline reactive|expert|cortex_random_select]
 [--workers W] --out DIR`` evaluates one method (``--remote URL [--token T]`` in place of ``--checkpoint``: a
 policy served over the remote-inference protocol, e.g. by ``cortex serve`` or a third-party adapter);
 ``cortex eval combine DIR... --out DIR`` merges several evaluations of one task (Cortex, reactive, expert) into
@@ -71,8 +71,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                              "docs/deploy.md), e.g. ws://127.0.0.1:8765; one worker")
     parser.add_argument("--token", default=None,
                         help="the --remote server's shared token (default: $CORTEX_SERVE_TOKEN)")
-    parser.add_argument("--baseline", choices=("reactive", "expert"), default=None,
-                        help="reactive: the checkpoint is the reactive ablation; expert: the task's scripted expert")
+    parser.add_argument("--baseline", choices=("reactive", "expert", "cortex_random_select"), default=None,
+                        help="reactive: the checkpoint is the reactive ablation; expert: the task's scripted expert; "
+                             "cortex_random_select: the Cortex checkpoint acting on a random candidate future "
+                             "instead of PRO's best (what PRO's choice is worth)")
     from cortex_sdk.training.selection import VALIDATION_SEED_START
 
     default = _eval_defaults()  # shown and used as EvalConfig has them, never copied here

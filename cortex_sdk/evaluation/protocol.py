@@ -67,7 +67,9 @@ from cortex_sdk.errors import ConfigError
 from cortex_sdk.evaluation.records import TrialRecord
 from cortex_sdk.evaluation.report import write_outputs
 
-METHODS = ("cortex", "reactive", "expert", "remote")
+METHODS = ("cortex", "cortex_random_select", "reactive", "expert", "remote")
+PLANNING_METHODS = ("cortex", "cortex_random_select")
+"""The methods that plan with k candidate futures (a plan-and-act checkpoint; ``--k`` sweeps apply)."""
 DEFAULT_SEED_START = 100_000
 """Far above any collection run's seeds (``cortex collect`` starts at 0 by default)."""
 
@@ -80,15 +82,16 @@ class EvalConfig(Config):
     embodiment: str
     out: str
     method: str = "cortex"
-    """``cortex`` (plan-and-act checkpoint), ``reactive`` (reactive checkpoint), ``expert`` (scripted) or
-    ``remote`` (a policy server at ``remote``)."""
+    """``cortex`` (plan-and-act checkpoint), ``cortex_random_select`` (the same checkpoint acting on a
+    random candidate instead of PRO's best: :attr:`~cortex_sdk.planning.PlannerConfig.selection`),
+    ``reactive`` (reactive checkpoint), ``expert`` (scripted) or ``remote`` (a policy server at ``remote``)."""
     checkpoint: str | None = None
     remote: str | None = None
     """``remote`` only: the policy server's URL, e.g. ``ws://127.0.0.1:8765`` (its token, if it needs one:
     the ``CORTEX_SERVE_TOKEN`` environment variable, kept out of the results)."""
     trials: int = 16
     ks: tuple[int, ...] | None = None
-    """Planning budgets to sweep (``cortex`` only); None: the task's default k."""
+    """Planning budgets to sweep (``cortex`` and ``cortex_random_select``); None: the task's default k."""
     workers: int = 1
     seed_start: int = DEFAULT_SEED_START
     time_limit_s: float | None = None
@@ -312,7 +315,7 @@ def _policy_trial(config: EvalConfig, k: int | None, seed: int) -> TrialRecord:
     else:
         policy = _cached(f"policy:{k}", lambda: LocalPolicy.from_checkpoint(
             config.checkpoint, task, seed=seed, k=k, action_temperature=config.action_temperature,
-            weights=config.weights))
+            weights=config.weights, selection="random" if config.method == "cortex_random_select" else None))
         policy.generator.manual_seed(seed)  # each trial's decisions depend on its seed only, not the worker's history
     tag = config.method if k is None else f"{config.method}_k{k}"
     log = Path(config.out) / "logs" / f"{tag}_seed{seed}.jsonl"
@@ -385,8 +388,9 @@ def code_version() -> dict[str, Any] | None:
 
 
 def resolve_ks(config: EvalConfig) -> list[int | None]:
-    """The planning budgets to run: the sweep, the task's default k (cortex), or None (no planning)."""
-    if config.method != "cortex":
+    """The planning budgets to run: the sweep, the task's default k (cortex, cortex_random_select), or None
+    (no planning)."""
+    if config.method not in PLANNING_METHODS:
         return [None]
     if config.ks is not None:
         return list(config.ks)
@@ -413,8 +417,9 @@ def check_method(config: EvalConfig) -> None:
     if info.kind != "finetune":
         raise ConfigError(f"{config.checkpoint} is a {info.kind!r} checkpoint; evaluation needs a finetune "
                           "checkpoint (RUN/cortex or RUN/reactive of `cortex train`)")
-    if info.reactive and config.method == "cortex":
-        raise ConfigError(f"{config.checkpoint} is a reactive checkpoint; evaluate it with --baseline reactive")
+    if info.reactive and config.method in PLANNING_METHODS:
+        raise ConfigError(f"{config.checkpoint} is a reactive checkpoint: it has no candidate futures to choose among; "
+                          "evaluate it with --baseline reactive")
     if not info.reactive and config.method == "reactive":
         raise ConfigError(f"{config.checkpoint} is a plan-and-act checkpoint, not the reactive baseline; "
                           "drop --baseline reactive, or pass RUN/reactive")

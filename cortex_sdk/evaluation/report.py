@@ -38,7 +38,8 @@ from cortex_sdk.errors import ConfigError
 from cortex_sdk.evaluation.records import TrialRecord, count_causes
 from cortex_sdk.evaluation.stats import Estimate, mean_interval, wilson_interval
 
-METHOD_LABELS = {"cortex": "Cortex", "reactive": "Reactive baseline", "expert": "Scripted expert"}
+METHOD_LABELS = {"cortex": "Cortex", "cortex_random_select": "Cortex, random candidate", "reactive": "Reactive baseline",
+                 "expert": "Scripted expert"}
 DIGITS = {"success": 2, "success_without_intervention": 2, "credit": 2, "completion_time_s": 1, "ms_per_decision": 1}
 """Decimal places of each quantity in the table (JSON keeps 4)."""
 TABLE_HEADERS = ("Model", "Trials", "Success", "Success w/o intervention", "Credit", "Avg. Completion Time",
@@ -116,8 +117,12 @@ def markdown_table(groups: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _sweep(groups: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    return sorted([g for g in groups if g["k"] is not None], key=lambda g: g["k"])
+def _sweeps(groups: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """Each planning method's groups in order of k (one line per method in the plots)."""
+    out: dict[str, list[dict[str, Any]]] = {}
+    for g in sorted([g for g in groups if g["k"] is not None], key=lambda g: g["k"]):
+        out.setdefault(g["method"], []).append(g)
+    return out
 
 
 def _errorbar(ax, xs, ests, label, **kw):
@@ -135,11 +140,10 @@ def plot_success_vs_k(groups: list[dict[str, Any]], task: str = ""):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
-    sweep = _sweep(groups)
-    if sweep:
-        xs = [g["k"] for g in sweep]
-        _errorbar(ax, xs, [g["success"] for g in sweep], "Cortex success")
-        ax.plot(xs, [g["credit"]["value"] for g in sweep], "s--", label="Cortex credit")
+    for method, sweep in _sweeps(groups).items():
+        xs, name = [g["k"] for g in sweep], METHOD_LABELS.get(method, method)
+        _errorbar(ax, xs, [g["success"] for g in sweep], f"{name} success")
+        ax.plot(xs, [g["credit"]["value"] for g in sweep], "s--", label=f"{name} credit")
         ax.set_xscale("log", base=2)
         ax.set_xticks(xs, [str(x) for x in xs])
     for g in groups:
@@ -164,10 +168,12 @@ def plot_ms_vs_k(groups: list[dict[str, Any]], task: str = ""):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(5.5, 3.8))
-    sweep = [g for g in _sweep(groups) if g["ms_per_decision"]["value"] is not None]
-    if sweep:
+    for method, sweep in _sweeps(groups).items():
+        sweep = [g for g in sweep if g["ms_per_decision"]["value"] is not None]
+        if not sweep:
+            continue
         xs = [g["k"] for g in sweep]
-        _errorbar(ax, xs, [g["ms_per_decision"] for g in sweep], "Cortex")
+        _errorbar(ax, xs, [g["ms_per_decision"] for g in sweep], METHOD_LABELS.get(method, method))
         ax.set_xscale("log", base=2)
         ax.set_xticks(xs, [str(x) for x in xs])
     for g in groups:
