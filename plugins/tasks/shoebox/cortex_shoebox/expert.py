@@ -14,27 +14,47 @@ from __future__ import annotations
 import numpy as np
 
 from cortex_sdk.control.rotations import axis_angle_to_matrix
-from cortex_sdk.sim.expert import Move, Perturbation, ReplanningExpert, pick_place_moves, pregrasp_command, top_down_rotation
+from cortex_sdk.sim.expert import (
+    Move,
+    Perturbation,
+    ReplanningExpert,
+    pick_place_moves,
+    pregrasp_command,
+    top_down_rotation,
+)
 
 from cortex_shoebox.checks import delivered_steps, paper_crease, shoe_delivered
 from cortex_shoebox.scene import PAPER, SHOE, SHOES, TAB_HALF_THICKNESS, TAB_Y, box_frame, to_world
 
 CLEARANCE_Z = 0.24
 """Carrying height above the table top (m): clears the box walls and the raised lid."""
-TIP_CLEARANCE = 0.004
+TIP_CLEARANCE = 0.008
 """Finger tips stay this far above the lid top or the shoe's floor (m)."""
 TOOL_TURN_MAX = np.deg2rad(45)
 """The tool turns with the lid up to this angle; beyond it the light pinch lets the tab turn between the pads."""
+TAB_REACH_MARGIN = 0.004
+"""The pinch point stays this far inside the workspace box's near face (m)."""
+TAB_SLIDE_MAX = 0.016
+"""Furthest the pinch point moves along the 4 cm tab from its centre (m): a 2.2 cm pad still holds 1.5 cm of it."""
 LIFT_ANGLE = np.deg2rad(62)
 """Lid angle (rad) the tab is lifted to before the other arm pushes."""
-PUSH_HEIGHT = 0.13
-"""Height above the hinge (m) at which the fingers push the lifted lid's underside."""
-PUSH_START = 0.22
-"""How far in front of the hinge (m) the push starts."""
+PARK_SHIFT = 0.12
+"""While the other arm pushes, the lifting arm waits this far beyond its home, along y away from the box (m)."""
 PUSH_Y = 0.08
-"""How far along the hinge from the centre (m), on the far side from the tab, the fingers push."""
-PUSH_PAST = 0.035
-"""How far behind the hinge (m) the push ends: the lid stands past vertical there."""
+"""How far along the hinge from the centre (m), on the far side from the tab, the pusher meets the lid."""
+PUSH_REACH = 0.21
+"""Distance from the hinge (m), along the lid, of the tool centre point while pushing: the housing's side
+(from 4 to 11 cm behind it along the tool) lies on the lid's last 4.5 cm, the wrist beyond the free edge."""
+HOUSING_HALF_X = 0.03
+"""Half thickness of the gripper housing across its jaws (m, robots/mjcf.py ``add_parallel_gripper``)."""
+PUSH_GAP = 0.04
+"""Clearance (m) between the housing and the lid's underside before the push and after it."""
+PUSH_END = np.deg2rad(102)
+"""Lid angle the push ends at: past :data:`~cortex_shoebox.checks.LID_OPEN` (95), short of the stop bar (110)."""
+PUSH_MIN_ANGLE = np.deg2rad(40)
+"""Below this lid angle there is no underside to reach: the push is skipped and the lid lifted again."""
+PUSH_SPEED = 0.06
+"""Speed of the pushing face along its arc (m/s)."""
 
 
 def expert(scene, rng, failure=None):
@@ -75,12 +95,10 @@ def open_lid(scene, one_arm, go_home, wrong_side=False, release_early=False):
     """Lift the lid by its tab to :data:`LIFT_ANGLE`, then push it past vertical from below.
 
     Lift: the tab's path is the circle ``h + R(theta) (g - h)`` about the
-    hinge line; the tool turns with the lid up to :data:`TOOL_TURN_MAX`,
+    hinge line, from the angle the lid stands at; the tool turns with the lid up to :data:`TOOL_TURN_MAX`,
     beyond which the light pinch lets the tab turn between the pads. The
-    stiff hinge holds the lid where it is released. Push: the closed
-    fingers meet the lid's underside :data:`PUSH_HEIGHT` above the hinge
-    and drive it past vertical (at ``x`` beyond the hinge, the lid stands
-    at ``90 + atan(dx / PUSH_HEIGHT)`` degrees).
+    stiff hinge holds the lid where it is released. Push: :func:`push_lid`, the lifting arm parked
+    out of the lid's way (:func:`park_clear`).
     """
     box = scene.layout.box
     p_box, R_box = box_frame(scene)
@@ -90,6 +108,13 @@ def open_lid(scene, one_arm, go_home, wrong_side=False, release_early=False):
     if wrong_side:
         # Lift at the hinge edge: there is nothing to hold and no lever; the lid stays shut.
         handle = to_world(scene, box.hinge_local + [-0.03, TAB_Y, 0.006 + 0.015])
+    # A tab nearer the robots than the workspace box reaches (box turned and set forward): pinch it
+    # further along its length instead. The arm stopped at the box's face while the plan still aimed at
+    # the tab's centre, off the tab's line across the hinge axis: one pad pressed the tab (seed 1004:
+    # ``right | shoebox_lid`` 167 N).
+    reach = scene.layout.workspace.lower[0] + TAB_REACH_MARGIN
+    if handle[0] < reach and R_box[0, 0] > 0.1:
+        handle = handle + R_box[:, 0] * min((reach - handle[0]) / R_box[0, 0], TAB_SLIDE_MAX)
     arm = len(scene.embodiment.arms) - 1 if TAB_Y <= 0 else 0
     gripper = scene.embodiment.arms[arm].gripper
     box_yaw = float(np.arctan2(R_box[1, 0], R_box[0, 0]))
@@ -99,20 +124,36 @@ def open_lid(scene, one_arm, go_home, wrong_side=False, release_early=False):
     lid_top = handle[2] - 0.015
     grasp = handle.copy()
     grasp[2] = lid_top + gripper.tip_depth + TIP_CLEARANCE
+    # The lid may rest a few degrees open (on the packing paper's crease: seeds 1002, 1005); the tab
+    # is then up to 1 cm above its closed pose, and a pinch planned there put the finger tips on the
+    # lid top, pressing it as the lift began (seed 1002: 197 N). Pinch the tab where it is.
+    theta0 = float(np.clip(box.lid_angle(scene.data), 0.0, None))
+    side = -1.0 if TAB_Y <= 0 else 1.0
+    pusher = len(scene.embodiment.arms) - 1 - arm
+    if theta0 >= PUSH_MIN_ANGLE and not (wrong_side or release_early):
+        # Already raised (a plan restarted after an intervention): push it on.
+        yield park_clear(scene, go_home, arm, side)
+        yield from push_lid(scene, one_arm, pusher, hinge, axis, front, R0, -side * PUSH_Y)
+        return
+    R_now = axis_angle_to_matrix(axis, theta0)
+    grasp_now = hinge + R_now @ (grasp - hinge)
+    tool_now = axis_angle_to_matrix(axis, min(theta0, TOOL_TURN_MAX)) @ R0
+    above = grasp_now + R_now @ R_box[:, 2] * 0.08
     # A light pinch (the fingers just past contact): enough friction to lift the lid against the
     # hinge's friction, little enough torsion for the tab to turn between the pads.
     pinch = float(np.clip(1.0 - 2 * TAB_HALF_THICKNESS / gripper.stroke + 0.02, 0.0, 1.0))
-    yield one_arm(arm, grasp + [0, 0, 0.08], R0, 0.4, speed=0.4, label="above lid tab")
-    yield one_arm(arm, grasp, R0, 0.4, speed=0.12, tol=0.005, label="down to tab")
-    yield one_arm(arm, grasp, R0, pinch, speed=0.05, tol=0.02, dwell=0.5, label="pinch tab")
+    yield one_arm(arm, above, tool_now, 0.4, speed=0.4, label="above lid tab")
+    yield one_arm(arm, grasp_now, tool_now, 0.4, speed=0.12, tol=0.005, label="down to tab")
+    yield one_arm(arm, grasp_now, tool_now, pinch, speed=0.05, tol=0.02, dwell=0.5, label="pinch tab")
     stop = np.deg2rad(30) if release_early else LIFT_ANGLE
+    stop = max(stop, theta0)
     radius = float(np.linalg.norm(np.cross(grasp - hinge, axis)))
-    angles = np.linspace(0, stop, 8)
+    angles = np.linspace(theta0, stop, max(2, int(np.ceil((stop - theta0) / np.deg2rad(9))) + 1))
     for prev, angle in zip(angles[:-1], angles[1:]):
         R = axis_angle_to_matrix(axis, angle)
         turn = axis_angle_to_matrix(axis, min(angle, TOOL_TURN_MAX)) @ R0
         # Turn the tool at the lid's own rate (v / r) so the pinched tab moves as one with the lid.
-        rate = 0.12 / radius * (min(angle, TOOL_TURN_MAX) - min(prev, TOOL_TURN_MAX)) / (angle - prev)
+        rate = 0.12 / radius * (min(angle, TOOL_TURN_MAX) - min(prev, TOOL_TURN_MAX)) / max(angle - prev, 1e-6)
         yield one_arm(arm, hinge + R @ (grasp - hinge), turn, pinch, speed=0.12, tol=0.015,
                       label=f"lift lid to {np.rad2deg(angle):.0f} deg", angular_speed=max(rate, 0.05))
     release = hinge + axis_angle_to_matrix(axis, stop) @ (grasp - hinge)
@@ -125,33 +166,70 @@ def open_lid(scene, one_arm, go_home, wrong_side=False, release_early=False):
     clear = release + 0.05 * normal
     yield one_arm(arm, clear, turn, 0.0, speed=0.1, tol=0.02, label="off the tab")
     # Slide off the lid's end along the hinge (the housing is 6 cm wide that way) and go home.
-    side = -1.0 if TAB_Y <= 0 else 1.0
     beside = side * (box.inner_half[1] + 0.1)
     yield one_arm(arm, clear + axis * (beside - TAB_Y), turn, 0.0, speed=0.3, tol=0.03,
                   label="slide off lid")
     if release_early:
         yield go_home(arm)
         return
-    # The other arm pushes the lid's underside from the front, on its own half of the lid; it sets
-    # off while this arm goes home (both at once: the lid waits on its stiff hinge).
-    pusher = len(scene.embodiment.arms) - 1 - arm
-    push_y = -side * PUSH_Y
-    lift = np.array([0, 0, PUSH_HEIGHT])
-    start = hinge + front * PUSH_START + axis * push_y + lift
-    # Over the raised lid's free edge, not through it.
-    high = scene.ee_poses()[pusher][:3, 3].copy()
-    high[2] = scene.layout.workspace.upper[2] - 0.02
-    both = go_home(arm)
-    both.positions[pusher], both.rotations[pusher], both.gripper[pusher] = high, R0, 1.0
-    both.label = "home / pusher up"
-    yield both
-    over = start.copy()
-    over[2] = high[2]
-    yield one_arm(pusher, over, R0, 1.0, speed=0.4, tol=0.02, label="over the lid")
-    yield one_arm(pusher, start, R0, 1.0, speed=0.2, tol=0.01, label="push start")
-    end = hinge - front * PUSH_PAST + axis * push_y + lift
-    yield one_arm(pusher, end, R0, 1.0, speed=0.1, tol=0.015, label="push lid open")
-    yield one_arm(pusher, start, R0, 0.0, speed=0.2, tol=0.02, label="withdraw")
+    # The other arm turns the lid on past vertical, rigidly with it about the hinge (the pusher's path
+    # is the hinge circle, its tool turning with the lid): see push_lid.
+    yield park_clear(scene, go_home, arm, side)
+    yield from push_lid(scene, one_arm, pusher, hinge, axis, front, R0, -side * PUSH_Y)
+
+
+def park_clear(scene, go_home, arm, side):
+    """The lifting arm's wait while the other pushes: beyond home, along y away from the box.
+
+    At home the gripper stands 5 cm from where the end of an upright lid passes (box turned), and the
+    lid was pushed into it (seed 1004: ``left | shoebox_lid`` 166 N at 93 degrees).
+    """
+    park = go_home(arm)
+    park.positions[arm] = scene.layout.workspace.clip(park.positions[arm] + [0, side * PARK_SHIFT, 0])
+    park.label = "park clear of the lid"
+    return park
+
+
+def push_lid(scene, one_arm, pusher, hinge, axis, front, R0, push_y):
+    """Turn the raised lid from where it stands to :data:`PUSH_END` with the side of the closed gripper's housing.
+
+    The tool moves as if fixed to the lid: its approach axis along the lid towards the hinge, its
+    housing's side face flat on the underside's last centimetres (:data:`PUSH_REACH` from the hinge),
+    the fingers and wrist beyond the free edge. The push is then normal to the plate at a fixed lever:
+    it only turns the lid. Pushed along a straight line at one height instead (the old expert), the
+    wrist met the lid's free edge and drove it along the plate into its hinge (seed 1000:
+    ``left | shoebox_lid`` 164 N at 73 degrees); pushed on to 105 degrees, against the stop bar at 110
+    (236 N).
+    """
+    theta0 = float(scene.layout.box.lid_angle(scene.data))
+    if theta0 < PUSH_MIN_ANGLE:
+        return  # nothing raised to push (a lift at the hinge side): the plan lifts the lid again
+    up = np.cross(axis, front)  # closed lid: +z; u(theta) = cos front + sin up
+    up = up if up[2] > 0 else -up
+
+    def pose(theta, gap):
+        R = axis_angle_to_matrix(axis, theta - np.pi / 2)
+        u = np.cos(theta) * front + np.sin(theta) * up
+        n = np.sin(theta) * front - np.cos(theta) * up  # the underside's outward normal
+        p = hinge + axis * push_y + PUSH_REACH * u + (HOUSING_HALF_X + gap) * n
+        return p, R @ R0
+
+    ws = scene.layout.workspace
+    p_off, R_off = pose(theta0, PUSH_GAP)
+    beside = p_off.copy()
+    beside += axis * (float(np.sign(push_y)) * (scene.layout.box.inner_half[1] + 0.17) - float(axis @ (p_off - hinge)))
+    yield one_arm(pusher, ws.clip(beside), R_off, 1.0, speed=0.3, tol=0.02, angular_speed=1.0, label="beside the lid")
+    yield one_arm(pusher, p_off, R_off, 1.0, speed=0.2, tol=0.01, label="under the lid edge")
+    p_on, R_on = pose(theta0, 0.0)
+    yield one_arm(pusher, p_on, R_on, 1.0, speed=0.03, tol=0.006, label="touch the lid")
+    angles = np.linspace(theta0, PUSH_END, max(2, int(np.ceil((PUSH_END - theta0) / np.deg2rad(5))) + 1))[1:]
+    radius = float(np.hypot(PUSH_REACH, HOUSING_HALF_X))
+    for angle in angles:
+        p, R = pose(angle, 0.0)
+        yield one_arm(pusher, p, R, 1.0, speed=PUSH_SPEED, tol=0.012, angular_speed=PUSH_SPEED / radius,
+                      label=f"push lid to {np.rad2deg(angle):.0f} deg")
+    p, R = pose(PUSH_END, PUSH_GAP + 0.02)
+    yield one_arm(pusher, p, R, 0.0, speed=0.1, tol=0.015, label="off the lid")
 
 
 def move_paper(scene, rng, one_arm, go_home, n_arms, miss=False):

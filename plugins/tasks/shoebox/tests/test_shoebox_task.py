@@ -171,14 +171,14 @@ def test_wrong_side_injection_leaves_the_lid_shut_first(sim):
     expert = sim.task.expert(sim, sim.rng, failure="wrong_side")
     obs = sim.observe()
     angles, labels = [], []
-    # The first, wrong-side attempt: it ends when it has run through, or when pressing the
-    # hinge side of the lid is stopped as a collision.
-    while sim.time < 25.0 and "withdraw" not in labels and not sim.interventions:
+    # The first, wrong-side attempt: it ends when it has run through (the lifting arm parks for the
+    # push), or when pressing the hinge side of the lid is stopped as a collision.
+    while sim.time < 25.0 and "park clear of the lid" not in labels and not sim.interventions:
         sim.execute(expert(obs))
         obs = sim.observe()
         labels.append(expert.goal.label if expert.goal else "")
         angles.append(lid_angle(sim))
-    assert "lift lid to 9 deg" in labels
+    assert any(label.startswith("lift lid to") for label in labels)
     assert max(angles) < 0.1 and not lid_open(sim)  # lifting at the hinge side opens nothing
     assert sim.task.outcome(sim).credit == 0.0
 
