@@ -2,9 +2,12 @@
 
 The right arm pinches the lid's tab and lifts the lid along the hinge circle
 to :data:`LIFT_ANGLE` (the hinge's dry friction then holds it); the left arm
-pushes its underside past vertical. The left arm then pinches the paper at
-its crease and drops it in the left bin; the right arm carries each shoe to
-the right bin. The plan is recomputed after every intervention
+turns it on past vertical, its gripper moving rigidly with the lid about the
+hinge (:func:`push_lid`). The right arm lifts the paper by its fold, the left
+folds the hanging leaves together and stands the folded sheet in the left bin
+(:func:`move_paper`); the right arm carries each shoe to the right bin. Every
+move is planned so that no press reaches the protective stop (issue 18). The
+plan is recomputed after every intervention
 (:class:`~cortex_sdk.sim.expert.ReplanningExpert`); an injected failure is
 applied once, at the step it belongs to.
 """
@@ -18,13 +21,16 @@ from cortex_sdk.sim.expert import (
     Move,
     Perturbation,
     ReplanningExpert,
+    geom_world_half_extents,
+    hold_command,
     pick_place_moves,
+    pile_top,
     pregrasp_command,
     top_down_rotation,
 )
 
 from cortex_shoebox.checks import delivered_steps, paper_crease, shoe_delivered
-from cortex_shoebox.scene import PAPER, SHOE, SHOES, TAB_HALF_THICKNESS, TAB_Y, box_frame, to_world
+from cortex_shoebox.scene import PAPER, PAPER_SEGMENTS, SHOE, SHOES, TAB_HALF_THICKNESS, TAB_Y, box_frame, to_world
 
 CLEARANCE_Z = 0.24
 """Carrying height above the table top (m): clears the box walls and the raised lid."""
@@ -38,6 +44,43 @@ TAB_SLIDE_MAX = 0.016
 """Furthest the pinch point moves along the 4 cm tab from its centre (m): a 2.2 cm pad still holds 1.5 cm of it."""
 LIFT_ANGLE = np.deg2rad(62)
 """Lid angle (rad) the tab is lifted to before the other arm pushes."""
+PAPER_TRAVEL_Z = 0.30
+"""Carrying height of the sheet above the table (m): it hangs up to 12 cm below the gripper, the box walls
+stand 13 cm."""
+PAPER_LIFT_PINCH_OFFSET = 0.09
+"""The right arm pinches the fold this far (m) from the sheet's middle, towards its own side."""
+PAPER_FOLD_OFFSET = 0.09
+"""The left arm folds the leaves this far (m) from the middle, towards its side: the two housings (3 cm either
+side of each tool centre along the crease) stay 10 cm apart, beyond the IK's arm clearance (5 cm and a 3 cm
+buffer). At 11.5 cm between the tool centres the IK pushed the lifting arm 6 cm aside and the fold slid out of its
+pinch."""
+PAPER_TIP_CLEARANCE = 0.0015
+"""The pinching finger tips clear the sloped leaves by this much (m) when the pads meet the fold."""
+FINGER_SETBACK = 0.004
+"""The finger link's inner face stands this far behind its pad's (m, robots/mjcf.py ``add_parallel_gripper``)."""
+PAD_HALF_LENGTH = 0.0135
+"""Half the pad's length along the tool axis (m): the pads must reach below the fold's axis."""
+PAPER_PINCH_MARGIN = 0.010
+"""Opening beyond the fold's 16 mm while the right hand descends (m)."""
+PAPER_SQUEEZE_N = 25.0
+"""Squeeze per finger on the fold and on the folded leaves (N): the sheet weighs 44 g."""
+PAPER_LIFT = 0.045
+"""How far the right arm lifts the sheet by its fold (m): the drapes come off the shoes."""
+PAPER_FOLD_DEPTH = 0.03
+"""The folding pads' centre this far below the crease (m), on the leaves' upper half."""
+PAPER_STEP = 0.003
+"""Steps (m) of the folded sheet's last descent onto the bin floor."""
+PAPER_TOUCH = 0.002
+"""The sheet stands on the bin floor once its lowest point is this close to it (m)."""
+PAPER_NEAR_FLOOR = 0.02
+"""The folded sheet comes down fast to this height of its lowest point above the bin floor (m), then slowly."""
+PAPER_RELEASE_GAP = -0.008
+"""Where the folded sheet's lowest point (measured as it hangs) would be, relative to the bin floor, when it is let
+go (m): its drapes stand on the floor, bent, so the leaves, springing open, are held by the walls at the corners
+(released 5 mm above the floor, it fell open against a wall and leaned over it)."""
+SHOE_RELEASE_HEIGHT = 0.03
+"""The shoe's sole is let go this high above the bin floor (m). At 1.2 cm the toe of a shoe hanging a little
+tilted from its grasp met the floor first and was pressed into it (seed 1000: ``shoe_b | shoe_bin`` 170 N)."""
 PARK_SHIFT = 0.12
 """While the other arm pushes, the lifting arm waits this far beyond its home, along y away from the box (m)."""
 PUSH_Y = 0.08
@@ -233,19 +276,138 @@ def push_lid(scene, one_arm, pusher, hinge, axis, front, R0, push_y):
 
 
 def move_paper(scene, rng, one_arm, go_home, n_arms, miss=False):
+    """The sheet to the left bin, folded: the right arm lifts it by its crease, the left folds and carries it.
+
+    One arm cannot do both without pressing. Its pads reach the leaves below the rolled fold only
+    where the finger tips land first on the sloped leaves, whose drapes lie on the shoes: squeezing
+    there drives the sheet into the shoes (seed 1000: ``left | paper`` 151 N); a squeeze capped
+    below that leaves the tent open and the sheet slips from the tips. Pinched by the fold alone it
+    hangs open (its crease spring), 8.8 cm wide at the drapes: on the bin's diagonal its corners
+    land on the wall tops, and lowered further it was pressed into them (177 N).
+
+    So (1) the right arm pinches the fold alone, :data:`PAPER_LIFT_PINCH_OFFSET` along it from the
+    middle, fingers just wider than the fold (as high above its axis as keeps the tips
+    off the leaves) and lifts the sheet clear of the shoes; (2) the left arm closes its open
+    hand on the hanging leaves :data:`PAPER_FOLD_DEPTH` below the crease, on the other side of the
+    middle, folding them together in the air (nothing to press against); (3) the right arm lets go;
+    (4) the left carries the folded sheet over the bin with the crease on its diagonal, lowers it in
+    :data:`PAPER_STEP` steps until it stands on the floor (at most to :data:`PAPER_RELEASE_GAP`) and
+    lets it go: springing open, the leaves are held by the walls at the corners.
+
+    From the pinch to the release the task's progress stands still; the whole of it takes about 10 s,
+    inside the deadlock detector's 15 s.
+    """
     crease, line = paper_crease(scene)
-    arm = 0  # the left arm: the paper goes to the left bin
-    gripper = scene.embodiment.arms[arm].gripper
+    left, right = 0, n_arms - 1
     across = np.cross(line, [0, 0, 1.0])
     across /= np.linalg.norm(across)
     yaw = float(np.arctan2(-across[0], across[1]))  # tool y (closing) across the crease
+    if miss or left == right:
+        yield from move_paper_one_arm(scene, crease, across, yaw, n_arms, miss)
+        return
+    along = line if line[1] >= 0 else -line  # towards the left arm
+    R = top_down_rotation(yaw)
+    travel_z = PAPER_TRAVEL_Z + scene.layout.table.top_z
+    # (1) Right arm: pinch the fold and lift.
+    g_r = scene.embodiment.arms[right].gripper
+    # The pads' centre above the fold's axis: the finger tips (``tip_depth`` below it, their links set back
+    # FINGER_SETBACK behind the pads) must clear the sloped leaves when the pads meet the fold.
+    slope = 0.5 * float(scene.data.joint("paper_crease").qpos[0])  # each leaf's fall below horizontal
+    x_link = PAPER.crease_radius + FINGER_SETBACK
+    leaf_depth = x_link * np.tan(slope) - PAPER.half_thickness / np.cos(slope)
+    height = float(np.clip(g_r.tip_depth - leaf_depth + PAPER_TIP_CLEARANCE, 0.004, PAD_HALF_LENGTH - 0.002))
+    pinch_point = crease - along * PAPER_LIFT_PINCH_OFFSET + [0, 0, height]
+    narrow = pregrasp_command(2 * PAPER.crease_radius, g_r.stroke, PAPER_PINCH_MARGIN)
+    pinch = hold_command(2 * PAPER.crease_radius, g_r.stroke, g_r.max_force, PAPER_SQUEEZE_N)
+    high = pinch_point.copy()
+    high[2] = travel_z
+    g_l = scene.embodiment.arms[left].gripper
+    fold = hold_command(4 * PAPER.half_thickness, g_l.stroke, g_l.max_force, PAPER_SQUEEZE_N)
+
+    def fold_point():
+        """Where the folding hand's centre goes: on the crease line as it hangs now, below it."""
+        root = scene.data.body("paper")
+        l_now = root.xmat.reshape(3, 3)[:, 1].copy()
+        l_now = l_now if l_now @ along >= 0 else -l_now
+        return root.xpos + l_now * PAPER_FOLD_OFFSET - [0, 0, PAPER_FOLD_DEPTH]
+
+    # The folding hand waits above its spot first: from the pinch to the sheet's release the task's
+    # progress stands still, and the deadlock detector allows 15 s of that.
+    over = fold_point()
+    over[2] = travel_z
+    yield one_arm(left, over, R, 0.0, speed=0.4, tol=0.015, label="above the leaves")
+    yield one_arm(right, high, R, narrow, speed=0.4, tol=0.01, label="above the fold")
+    yield one_arm(right, pinch_point, R, narrow, speed=0.12, tol=0.003, dwell=0.2, label="down to the fold")
+    yield one_arm(right, pinch_point, R, pinch, speed=0.05, tol=0.01, dwell=0.4, label="pinch the fold")
+    lifted = pinch_point + [0, 0, PAPER_LIFT]
+    yield one_arm(right, lifted, R, pinch, speed=0.08, tol=0.005, dwell=0.3, label="lift the sheet")
+    # (2) Left arm: close the open hand on the hanging leaves.
+    target = fold_point()
+    yield holding(one_arm(left, target, R, 0.0, speed=0.15, tol=0.004, label="down beside the leaves"), right, pinch)
+    target = fold_point()
+    yield holding(one_arm(left, target, R, 0.0, speed=0.05, tol=0.003, label="beside the leaves"), right, pinch)
+    yield holding(one_arm(left, target, R, fold, speed=0.05, tol=0.01, dwell=0.5, label="fold the leaves"),
+                  right, pinch)
+    # (3) Right arm lets go and goes home; then the left lifts the folded sheet.
+    yield holding(one_arm(right, lifted, R, narrow, speed=0.05, tol=0.01, dwell=0.3, label="let go of the fold"),
+                  left, fold)
+    b = scene.layout.paper_bin
+    R_place = top_down_rotation(diagonal_yaw(yaw))
+    up = target.copy()
+    up[2] = travel_z
+    # The right hand clears out before the sheet rises: lifted together, the sheet's end caught up with its
+    # fingers (seed 1001: ``left | paper`` 161 N).
+    yield holding(one_arm(right, lifted + [0, 0, 0.05], R, narrow, speed=0.15, tol=0.01, label="up off the fold"),
+                  left, fold)
+    yield holding(go_home(right), left, fold)
+    yield one_arm(left, up, R, fold, speed=0.2, tol=0.015, label="lift the folded sheet")
+    if scene.data.body("paper").xpos[2] < travel_z - 0.1:
+        return  # dropped: the plan starts again from where the sheet lies
+    # (4) Left arm: carry the sheet's middle over the bin's centre (the hand holds it PAPER_FOLD_OFFSET
+    # along the crease from its middle), lower it to just above the floor, release.
+    sign = 1.0 if along @ R[:, 0] >= 0 else -1.0
+    over_bin = np.array([*(b.center[:2] + sign * R_place[:2, 0] * PAPER_FOLD_OFFSET), travel_z])
+    # Measured once the carried sheet has stopped swinging.
+    yield one_arm(left, over_bin, R_place, fold, speed=0.3, tol=0.012, dwell=0.8, label="over the paper bin")
+    tcp = scene.ee_poses()[left][:3, 3]
+    hang = tcp[2] - paper_lowest(scene)  # the sheet's lowest point below the hand
+    near = np.array([*over_bin[:2], b.center[2] + PAPER_NEAR_FLOOR + hang])
+    target = np.array([*over_bin[:2], b.center[2] + PAPER_RELEASE_GAP + hang])
+    yield one_arm(left, near, R_place, fold, speed=0.12, tol=0.008, label="lower the sheet")
+    # The last centimetres slowly, in steps, until the sheet stands on the floor: the drapes meet it
+    # edge-on (81 N lowered at 0.12 m/s to a depth planned from the hanging sheet; 155 N where it had
+    # swung a little when measured).
+    step = near.copy()
+    while step[2] > target[2] and paper_lowest(scene) > b.center[2] + PAPER_TOUCH:
+        step[2] = max(step[2] - PAPER_STEP, target[2])
+        yield one_arm(left, step, R_place, fold, speed=0.02, tol=0.002, label="onto the bin floor")
+    target = scene.ee_poses()[left][:3, 3].copy()
+    yield one_arm(left, target, R_place, 0.0, speed=0.05, tol=0.03, dwell=0.5, label="release the sheet")
+    yield one_arm(left, over_bin, R_place, 0.0, speed=0.25, tol=0.02, label="retreat")
+
+
+def holding(move, arm, grip):
+    """``move`` with arm ``arm``'s gripper kept at ``grip`` (``one_arm`` opens every other gripper)."""
+    move.gripper[arm] = grip
+    return move
+
+
+def paper_lowest(scene) -> float:
+    """Height of the sheet's lowest point (m): the bottom of its segments' world bounding boxes."""
+    ids = np.array([scene.model.geom(f"{seg}_geom").id for seg in PAPER_SEGMENTS])
+    half = geom_world_half_extents(scene.model, scene.data, ids)
+    return float(np.min(scene.data.geom_xpos[ids, 2] - half[:, 2]))
+
+
+def move_paper_one_arm(scene, crease, across, yaw, n_arms, miss):
+    """The old one-arm pick (the ``paper_miss`` injection keeps it): pinch under the fold, drop in the bin."""
+    arm = 0
+    gripper = scene.embodiment.arms[arm].gripper
     grasp = crease.copy()
     grasp[2] -= 0.002  # the pads centred just under the fold
     if miss:
         grasp[:2] += across[:2] * 0.03
     place = np.array([*scene.layout.paper_bin.center[:2], scene.layout.paper_bin.center[2] + 0.09])
-    # Squeeze the fold only a little past contact: the force stays far below a full squeeze on
-    # the leaves, which (jointed to the root) the press detector counts as fixtures.
     grip = float(np.clip(1.0 - 2 * PAPER.crease_radius / gripper.stroke + 0.03, 0.0, 1.0))
     yield from pick_place_moves(arm, n_arms, grasp, yaw, place, CLEARANCE_Z + scene.layout.table.top_z,
                                 pregrasp=0.0, grip=grip, place_yaw=diagonal_yaw(yaw))
@@ -281,8 +443,12 @@ def move_shoe(scene, rng, one_arm, go_home, n_arms, slip=False):
     in_bin = sum(shoe_delivered(scene, s) for s in SHOES)
     b = scene.layout.shoe_bin
     # The shoes keep their yaw (long side roughly along y): side by side along x.
-    place = np.array([b.center[0] + (0.05 if in_bin == 0 else -0.05), b.center[1],
-                      b.center[2] + 0.012 + (grasp[2] - body.xpos[2])])
+    spot = np.array([b.center[0] + (0.05 if in_bin == 0 else -0.05), b.center[1]])
+    # Released above whatever lies under the shoe's footprint (the first shoe, should it have come to
+    # rest off its spot), else above the floor.
+    support = pile_top(scene, spot, 0.0, b.center[2], exclude=(scene.object_names.index(shoe),),
+                       box=(SHOE.sole[0], SHOE.sole[1] + 0.01, float(np.arctan2(R_shoe[1, 0], R_shoe[0, 0]))))
+    place = np.array([*spot, support + SHOE_RELEASE_HEIGHT + (grasp[2] - body.xpos[2])])
     perturb = Perturbation(release_early=True) if slip else None
     pre = pregrasp_command(SHOE.width, gripper.stroke)
     yield from pick_place_moves(arm, n_arms, grasp, yaw, place, CLEARANCE_Z + scene.layout.table.top_z, perturb,

@@ -155,14 +155,13 @@ def test_flattened_paper_is_unrecoverable_and_recreased(sim):
     assert paper_creased(sim) and task.unrecoverable(sim) == []
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 18: since the protective stop sums a pair's forces (robot-object and object-environment included), "
-    "the expert's presses on the lid while swinging it open and on the sheet in the paper bin stop it (seed "
-    "1000: 164 to 250 N; held-out seeds 310000-310019: 2 of 20, benchmarks/results/sim.json). Remove this "
-    "marker once the expert presses less: strict=True makes the pass visible."))
-def test_expert_unpacks_the_box(sim):
+def test_expert_unpacks_the_box_without_a_protective_stop(sim):
+    # Development seed 1002 (issue 18): the lid swung open along its hinge circle, the sheet lifted by
+    # its fold, folded in the air and stood on the bin floor, the shoes released above the bin: no press
+    # reaches the protective stop, and no other intervention is needed.
     result = run_trial(sim, lambda s: s.task.expert(s, s.rng), seed=1002)
     assert result.success and result.credit == 1.0, result.detail
+    assert result.interventions == [], [i.detail for i in result.interventions]
     assert result.completion_time_s < Shoebox.thresholds.time_limit_s
 
 
