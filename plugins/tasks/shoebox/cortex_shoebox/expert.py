@@ -14,6 +14,8 @@ applied once, at the step it belongs to.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from cortex_sdk.control.rotations import axis_angle_to_matrix
@@ -98,6 +100,17 @@ PUSH_MIN_ANGLE = np.deg2rad(40)
 """Below this lid angle there is no underside to reach: the push is skipped and the lid lifted again."""
 PUSH_SPEED = 0.06
 """Speed of the pushing face along its arc (m/s)."""
+SHOE_REACH = 0.105
+"""How far a carried shoe reaches along its length from the grasp point (m): half its 18 cm, plus the grasp's
+1.5 cm offset towards the heel."""
+SHOE_SQUEEZE_N = 30.0
+"""Squeeze per finger on a shoe (N; it weighs 220 g). Squeezed with the full command, the hand's contact with the
+carried shoe alone stood near the protective stop, and turning the corners around the lid put it over
+(``right | shoe_a`` 153-163 N on transport)."""
+HAND_RADIUS = 0.06
+"""Half extent of the open hand (fingers and housing) about the tool centre along world x and y (m)."""
+LID_MARGIN = 0.03
+"""Clearance (m) kept between the open lid and the hand's or carried shoe's footprint."""
 
 
 def expert(scene, rng, failure=None):
@@ -359,7 +372,12 @@ def move_paper(scene, rng, one_arm, go_home, n_arms, miss=False):
     # fingers (seed 1001: ``left | paper`` 161 N).
     yield holding(one_arm(right, lifted + [0, 0, 0.05], R, narrow, speed=0.15, tol=0.01, label="up off the fold"),
                   left, fold)
-    yield holding(go_home(right), left, fold)
+    home_r = go_home(right)
+    for waypoint in around_lid(scene, scene.ee_poses()[right][:3, 3], home_r.positions[right], [HAND_RADIUS] * 2):
+        via = dataclasses.replace(home_r, positions=list(home_r.positions), label="home around the lid")
+        via.positions[right] = waypoint
+        yield holding(via, left, fold)
+    yield holding(home_r, left, fold)
     yield one_arm(left, up, R, fold, speed=0.2, tol=0.015, label="lift the folded sheet")
     if scene.data.body("paper").xpos[2] < travel_z - 0.1:
         return  # dropped: the plan starts again from where the sheet lies
@@ -451,5 +469,96 @@ def move_shoe(scene, rng, one_arm, go_home, n_arms, slip=False):
     place = np.array([*spot, support + SHOE_RELEASE_HEIGHT + (grasp[2] - body.xpos[2])])
     perturb = Perturbation(release_early=True) if slip else None
     pre = pregrasp_command(SHOE.width, gripper.stroke)
-    yield from pick_place_moves(arm, n_arms, grasp, yaw, place, CLEARANCE_Z + scene.layout.table.top_z, perturb,
-                                pregrasp=pre)
+    # The carried shoe's half extents along world x and y about the tool centre (it reaches
+    # SHOE_REACH along its length from the grasp), at least the open hand's.
+    c, s = abs(np.cos(yaw)), abs(np.sin(yaw))
+    carried = np.maximum([c * SHOE_REACH + s * SHOE.width / 2, s * SHOE_REACH + c * SHOE.width / 2], HAND_RADIUS)
+    empty = np.array([HAND_RADIUS, HAND_RADIUS])
+    hold = hold_command(SHOE.width, gripper.stroke, gripper.max_force, SHOE_SQUEEZE_N)
+    for move in pick_place_moves(arm, n_arms, grasp, yaw, place, CLEARANCE_Z + scene.layout.table.top_z, perturb,
+                                 pregrasp=pre, grip=hold):
+        if move.label in ("approach", "transport"):
+            # Around the open lid's end, not through it: see around_lid.
+            start = scene.ee_poses()[arm][:3, 3]
+            ext = empty if move.label == "approach" else carried
+            for waypoint in around_lid(scene, start, move.positions[arm], ext):
+                via = dataclasses.replace(move, positions=list(move.positions), tolerance=0.03,
+                                          label=f"{move.label} around the lid")
+                via.positions[arm] = waypoint
+                yield via
+        yield move
+
+
+def lid_footprint(scene) -> tuple[np.ndarray, float, float]:
+    """The lid's outline seen from above (the convex hull of its plate's and tab's corners, (n, 2)) and its z range."""
+    corners = []
+    for name in ("shoebox_lid_plate", "shoebox_lid_handle"):
+        g = scene.model.geom(name).id
+        M = scene.data.geom_xmat[g].reshape(3, 3)
+        size = scene.model.geom_size[g]
+        signs = np.array([[a, b, e] for a in (-1, 1) for b in (-1, 1) for e in (-1, 1)], dtype=float)
+        corners.append(scene.data.geom_xpos[g] + (signs * size) @ M.T)
+    corners = np.concatenate(corners)
+    return convex_hull(corners[:, :2]), float(corners[:, 2].min()), float(corners[:, 2].max())
+
+
+def convex_hull(points: np.ndarray) -> np.ndarray:
+    """Counter-clockwise convex hull of 2D points (monotone chain)."""
+    pts = sorted(map(tuple, np.round(points, 9)))
+    if len(pts) < 3:
+        return np.array(pts)
+
+    def half(seq):
+        out = []
+        for p in seq:
+            while len(out) >= 2 and np.cross(np.subtract(out[-1], out[-2]), np.subtract(p, out[-2])) <= 0:
+                out.pop()
+            out.append(p)
+        return out[:-1]
+
+    return np.array(half(pts) + half(pts[::-1]))
+
+
+def rect_gap(hull: np.ndarray, centre: np.ndarray, ext: np.ndarray) -> float:
+    """Gap (m, <= 0 when they overlap) between a convex polygon and the world-axis rectangle ``centre +- ext``.
+
+    Separating-axis distance: the largest separation along the rectangle's two axes and the polygon's
+    edge normals (a lower bound of the true distance, exact along those axes).
+    """
+    corners = np.array([[a, b] for a in (-1, 1) for b in (-1, 1)]) * ext + centre[:2]
+    edges = np.roll(hull, -1, axis=0) - hull
+    normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1)
+    axes = np.concatenate([np.eye(2), normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)])
+    best = -np.inf
+    for a in axes:
+        h, r = hull @ a, corners @ a
+        best = max(best, r.min() - h.max(), h.min() - r.max())
+    return float(best)
+
+
+def around_lid(scene, start: np.ndarray, end: np.ndarray, ext: np.ndarray) -> list[np.ndarray]:
+    """Waypoints (possibly none) that take a tool from ``start`` to ``end`` past the open lid's end.
+
+    Opened to :data:`PUSH_END`, the lid stands on the box's far side, and with the box turned its right end
+    stands about 5 cm from the right arm's home: the straight path from above a shoe to above the
+    bin (or back) cut through it (``right | shoebox_lid`` 360-610 N on transport, approach and home), and
+    a carried shoe fell back into the box. When the straight path's footprint (the rectangle of half
+    extents ``ext`` about the tool centre, :data:`LID_MARGIN` wider) meets the lid's, the tool goes
+    first towards the robots (-x) to a lane in front of the whole lid (the footprint :data:`LID_MARGIN`
+    clear of it), along the lane (y) to ``end``'s side, then on to ``end``: start and end lie in front
+    of the lid or beyond its ends, so backing away and coming in along x come no nearer to it.
+    """
+    hull, z_lo, z_hi = lid_footprint(scene)
+    if z_hi < min(start[2], end[2]) - 0.05:
+        return []  # the lid lies low (closed): the carrying height clears it
+    ext = np.asarray(ext, dtype=float) + LID_MARGIN
+
+    def clear(p, q):
+        n = max(2, int(np.ceil(np.linalg.norm(q[:2] - p[:2]) / 0.01)) + 1)
+        return all(rect_gap(hull, p + t * (q - p), ext - 1e-6) > 0 for t in np.linspace(0, 1, n))
+
+    if clear(start, end):
+        return []
+    lane_x = float(max(hull[:, 0].min() - ext[0], scene.layout.workspace.lower[0] + 0.02))
+    z = max(float(start[2]), float(end[2]))
+    return [np.array([lane_x, start[1], z]), np.array([lane_x, end[1], z])]
