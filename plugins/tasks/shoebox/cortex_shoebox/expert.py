@@ -372,10 +372,14 @@ def move_paper(scene, rng, one_arm, go_home, n_arms, miss=False):
     # fingers (seed 1001: ``left | paper`` 161 N).
     yield holding(one_arm(right, lifted + [0, 0, 0.05], R, narrow, speed=0.15, tol=0.01, label="up off the fold"),
                   left, fold)
+    # Home around the lid's end if need be, the hand keeping its turn until it is there: turned on the spot
+    # above the fold, its fingers swept the folded sheet into the box (seed 1013: ``paper | shoebox`` 171 N).
     home_r = go_home(right)
-    for waypoint in around_lid(scene, scene.ee_poses()[right][:3, 3], home_r.positions[right], [HAND_RADIUS] * 2):
-        via = dataclasses.replace(home_r, positions=list(home_r.positions), label="home around the lid")
-        via.positions[right] = waypoint
+    now = scene.ee_poses()[right]
+    for waypoint in around_lid(scene, now[:3, 3], home_r.positions[right], [HAND_RADIUS] * 2):
+        via = dataclasses.replace(home_r, positions=list(home_r.positions), rotations=list(home_r.rotations),
+                                  label="home around the lid")
+        via.positions[right], via.rotations[right] = waypoint, now[:3, :3].copy()
         yield holding(via, left, fold)
     yield holding(home_r, left, fold)
     yield one_arm(left, up, R, fold, speed=0.2, tol=0.015, label="lift the folded sheet")
