@@ -377,11 +377,16 @@ def move_paper(scene, rng, one_arm, go_home, n_arms, miss=False):
     # Home around the lid's end if need be, the hand keeping its turn until it is there: turned on the spot
     # above the fold, its fingers swept the folded sheet into the box (seed 1013: ``paper | shoebox`` 171 N).
     home_r = go_home(right)
+    # It turns to its home pose on the lane, not on the way in: home stands 5 cm from the lid's end, and
+    # the hand turning on its way there pressed the lid onto the box (seed 1004: ``shoebox_lid | shoebox``
+    # 190 N).
     now = scene.ee_poses()[right]
-    for waypoint in around_lid(scene, now[:3, 3], home_r.positions[right], [HAND_RADIUS] * 2):
+    waypoints = around_lid(scene, now[:3, 3], home_r.positions[right], [HAND_RADIUS] * 2)
+    turns = [now[:3, :3].copy()] * len(waypoints) + [home_r.rotations[right]] * bool(waypoints)
+    for waypoint, turn in zip(waypoints + waypoints[-1:], turns):
         via = dataclasses.replace(home_r, positions=list(home_r.positions), rotations=list(home_r.rotations),
                                   label="home around the lid")
-        via.positions[right], via.rotations[right] = waypoint, now[:3, :3].copy()
+        via.positions[right], via.rotations[right] = waypoint, turn
         yield holding(via, left, fold)
     yield holding(home_r, left, fold)
     yield one_arm(left, up, R, fold, speed=0.2, tol=0.015, label="lift the folded sheet")

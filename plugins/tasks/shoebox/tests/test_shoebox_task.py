@@ -165,6 +165,28 @@ def test_expert_unpacks_the_box_without_a_protective_stop(sim):
     assert result.completion_time_s < Shoebox.thresholds.time_limit_s
 
 
+def test_shoe_paths_go_around_the_open_lid(sim):
+    # Development seed 1003 (box turned): opened to the push's end (102 degrees), the lid's right end stood
+    # in the straight path from above a shoe to above the bin (``right | shoebox_lid`` 378 N, the shoe
+    # dropped). The waypoints back off in front of the lid, and every leg's footprint clears it.
+    from cortex_shoebox.expert import HAND_RADIUS, LID_MARGIN, SHOE_REACH, around_lid, lid_footprint, rect_gap
+
+    sim.reset(1003)
+    sim.layout.box.set_lid(sim.model, sim.data, np.deg2rad(102))
+    mujoco.mj_forward(sim.model, sim.data)
+    hull, _, _ = lid_footprint(sim)
+    start, end = np.array([0.44, 0.0, 0.24]), np.array([0.55, -0.42, 0.24])
+    ext = np.array([SHOE_REACH, HAND_RADIUS])
+    path = [start, *around_lid(sim, start, end, ext), end]
+    assert len(path) == 4
+    for p, q in zip(path[1:-1], path[2:-1]):  # the lane's leg
+        for t in np.linspace(0, 1, 20):
+            assert rect_gap(hull, p + t * (q - p), ext + LID_MARGIN) > -1e-6
+    assert path[1][0] < start[0] and path[2][1] == end[1]
+    sim.reset(1003)  # closed: nothing in the way
+    assert around_lid(sim, start, end, ext) == []
+
+
 def test_wrong_side_injection_leaves_the_lid_shut_first(sim):
     sim.reset(1003)
     expert = sim.task.expert(sim, sim.rng, failure="wrong_side")
