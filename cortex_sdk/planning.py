@@ -225,11 +225,11 @@ class Planner:
                                                           noise=wm_noise, generator=generator)
                 with self._timed(timings, "pro"):
                     scores, parts = model.pro.score(z_t, candidates, cfg.risk_weight, cfg.completion_weight)
-                    chosen, adv = advantage(scores.float())
+                    chosen = None
                     if cfg.selection == "random":  # drawn after the world-model noise, before the action noise
                         gen_dev = generator.device if generator is not None else z_t.device
                         chosen = torch.randint(0, cfg.k, (b,), generator=generator, device=gen_dev).to(z_t.device)
-                        adv = scores.float().gather(1, chosen[:, None])[:, 0] - scores.float().mean(-1)
+                    chosen, adv = advantage(scores.float(), chosen)
                     ind = indicator(adv, eps)
                 goal = candidates[torch.arange(b, device=z_t.device), chosen, model.config.goal_step - 1]
             else:

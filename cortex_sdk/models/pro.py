@@ -42,10 +42,12 @@ def composite_score(progress: Tensor, risk: Tensor, termination: Tensor, risk_we
     return progress - risk_weight * risk + completion_weight * termination
 
 
-def advantage(scores: Tensor) -> tuple[Tensor, Tensor]:
-    """``(j*, adv)`` over the last axis: ``j* = argmax_j S_j``, ``adv = S_{j*} - mean_j S_j``."""
-    best = scores.argmax(dim=-1)
-    return best, scores.max(dim=-1).values - scores.mean(dim=-1)
+def advantage(scores: Tensor, chosen: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """``(j*, adv)`` over the last axis: ``j* = argmax_j S_j`` unless ``chosen`` gives it,
+    ``adv = S_{j*} - mean_j S_j``."""
+    if chosen is None:
+        chosen = scores.argmax(dim=-1)
+    return chosen, scores.gather(-1, chosen[..., None])[..., 0] - scores.mean(dim=-1)
 
 
 def indicator(adv: Tensor, eps: Tensor | float) -> Tensor:

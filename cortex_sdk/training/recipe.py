@@ -98,9 +98,8 @@ class RecipeConfig(Config):
         require(self.observation in ("vision", "state"),
                 f"recipe.observation = {self.observation!r} must be 'vision' or 'state'")
         self.finetune_stage = str(self.finetune_stage)
-        require(self.finetune_stage in ("1", "2", "both"),
-                f"recipe.finetune_stage = {self.finetune_stage!r} must be 1, 2 or both")
-        FinetuneConfig(stage=self.finetune_stage, head_failures=self.head_failures)  # its checks, before collection
+        # FinetuneConfig's own checks of stage and head_failures, before collection starts.
+        FinetuneConfig(stage=self.finetune_stage, head_failures=self.head_failures)
 
 
 def _train(config: RecipeConfig, steps: int, batch_size: int | None = None, keep: int = 0) -> TrainConfig:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from scipy.spatial import ConvexHull
 
 from cortex_sdk.control.rotations import axis_angle_to_matrix
 from cortex_sdk.sim.expert import (
@@ -549,25 +550,8 @@ def lid_footprint(scene) -> tuple[np.ndarray, float, float]:
         signs = np.array([[a, b, e] for a in (-1, 1) for b in (-1, 1) for e in (-1, 1)], dtype=float)
         corners.append(scene.data.geom_xpos[g] + (signs * size) @ M.T)
     corners = np.concatenate(corners)
-    return convex_hull(corners[:, :2]), float(corners[:, 2].min()), float(corners[:, 2].max())
-
-
-def convex_hull(points: np.ndarray) -> np.ndarray:
-    """Counter-clockwise convex hull of 2D points (monotone chain)."""
-    pts = sorted(map(tuple, np.round(points, 9)))
-    if len(pts) < 3:
-        return np.array(pts)
-
-    def half(seq):
-        out = []
-        for p in seq:
-            while len(out) >= 2 and ((out[-1][0] - out[-2][0]) * (p[1] - out[-2][1])
-                                     - (out[-1][1] - out[-2][1]) * (p[0] - out[-2][0])) <= 0:
-                out.pop()
-            out.append(p)
-        return out[:-1]
-
-    return np.array(half(pts) + half(pts[::-1]))
+    xy = corners[:, :2]
+    return xy[ConvexHull(xy).vertices], float(corners[:, 2].min()), float(corners[:, 2].max())
 
 
 def rect_gap(hull: np.ndarray, centre: np.ndarray, ext: np.ndarray) -> float:
