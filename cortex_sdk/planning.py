@@ -10,6 +10,7 @@ Per decision (B observations, k candidates each)::
     j*         = argmax_j S ; adv = S_j* - mean_j S ; I_t = 1[adv > eps(sub)]
                  (selection "random": j* drawn uniformly, the cortex_random_select ablation)
     chunk      = policy.sample(z_t, s_t, z* = Z[j*, goal_step], I = 1)   1 batched integration
+                 (goal_guidance w != 1: v_null + w (v - v_null), a second conditioning with z* = 0)
 
 At inference the policy is conditioned on ``I = 1`` (the paper: "at
 inference, I_t is fixed to 1"); the computed indicator is still reported.
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import time
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -76,6 +78,10 @@ class PlannerConfig(Config):
     """Which candidate the head acts on: ``pro`` the PRO-best (the paper's), ``random`` one drawn
     uniformly (the ``cortex_random_select`` ablation: the same model and candidates with PRO's
     choice taken away, so that comparing the two isolates what the choice is worth)."""
+    goal_guidance: float = 1.0
+    """``w`` in ``v = v_null + w (v_goal - v_null)`` when the head samples its chunk: 1 acts on the chosen
+    future as trained (one pass), 0 ignores it (the head's own reactive conditional), between them trusts
+    it partly, above 1 extrapolates. Other values than 1 need a head trained with ``goal_dropout``."""
     device: str = "auto"
     """"auto" (CUDA when available, else CPU), "cpu", "cuda" or "cuda:N"."""
     autocast: bool = True
@@ -92,6 +98,8 @@ class PlannerConfig(Config):
                 f"planner.action_temperature = {self.action_temperature} must lie in [0, 1]")
         require(self.risk_weight >= 0, f"planner.risk_weight (lambda) = {self.risk_weight} must be >= 0")
         require(self.completion_weight >= 0, f"planner.completion_weight (beta) = {self.completion_weight} must be >= 0")
+        require(math.isfinite(self.goal_guidance) and 0.0 <= self.goal_guidance <= 4.0,
+                f"planner.goal_guidance = {self.goal_guidance} must lie in [0, 4]")
         require(self.selection in ("pro", "random"),
                 f"planner.selection = {self.selection!r} must be 'pro' (the PRO-best candidate) or 'random'")
         require(len(self.eps) >= 1 and all(e >= 0 for e in self.eps),
@@ -169,6 +177,10 @@ class Planner:
         if cfg.action_horizon is not None and cfg.action_horizon > mcfg.action_horizon:
             raise ConfigError(f"planner.action_horizon = {cfg.action_horizon} exceeds the trained chunk "
                               f"{mcfg.action_horizon}; lower it")
+        if cfg.goal_guidance != 1.0 and (mcfg.reactive or not mcfg.goal_dropout):
+            raise ConfigError(f"planner.goal_guidance = {cfg.goal_guidance} needs a Cortex head trained with "
+                              "goal_dropout > 0 (finetune --objective goal_dropout=0.5); this checkpoint's "
+                              f"model has goal_dropout = {mcfg.goal_dropout}{' and is reactive' if mcfg.reactive else ''}")
         if cfg.device == "auto":
             self.device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
         else:
@@ -244,7 +256,8 @@ class Planner:
                 chunk = model.policy.sample(z_t, s_t, obs.embodiment, goal=goal,
                                             indicator=None if self.reactive else 1.0,
                                             steps=cfg.action_steps, noise=action_noise, generator=generator,
-                                            observation=direct)
+                                            observation=direct,
+                                            guidance=1.0 if self.reactive else cfg.goal_guidance)
         if cfg.action_horizon is not None:
             chunk = chunk[:, : cfg.action_horizon]
         if self.device.type == "cuda":

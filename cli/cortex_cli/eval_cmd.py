@@ -97,6 +97,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--temperature", type=types.nonneg_float, default=default["action_temperature"],
                         help="scale of the action head's starting noise "
                              f"(0: deterministic chunks; default {default['action_temperature']})")
+    parser.add_argument("--goal-guidance", type=types.nonneg_float, default=default["goal_guidance"],
+                        help="w in v_null + w (v_goal - v_null): how far the Cortex head trusts the chosen future "
+                             "(needs a head finetuned with --objective goal_dropout=...; "
+                             f"default {default['goal_guidance']})")
     parser.add_argument("--weights", choices=("ema", "model"), default=default["weights"],
                         help=f"checkpoint weights that act: ema or model (the raw weights of the last step); "
                              f"default {default['weights']}")
@@ -159,7 +163,7 @@ def _handle(args: argparse.Namespace) -> int:
             seed_start=_eval_defaults()["seed_start"] if args.seed_start is None else args.seed_start,
             time_limit_s=args.time_limit, camera_size=args.camera_size, videos=not args.no_videos,
             failure=args.failure, threads=args.threads, blend=args.blend, action_temperature=args.temperature,
-            weights=args.weights, randomize=args.randomize)
+            goal_guidance=args.goal_guidance, weights=args.weights, randomize=args.randomize)
         results = run_evaluation(config, progress=not args.quiet)
         if config.checkpoint is not None:
             print(f"note: evaluated the {weights_words(args.weights)} of {config.checkpoint}", file=sys.stderr)
@@ -182,6 +186,7 @@ def _check_remote_flags(args: argparse.Namespace) -> None:
     given = [flag for flag, value in (("--baseline", args.baseline), ("--checkpoint", args.checkpoint), ("--k", args.k))
              if value is not None]
     given += [flag for flag, value, name in (("--temperature", args.temperature, "action_temperature"),
+                                             ("--goal-guidance", args.goal_guidance, "goal_guidance"),
                                              ("--weights", args.weights, "weights"))
               if value != default[name]]
     if given:

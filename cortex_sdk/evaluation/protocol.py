@@ -106,6 +106,9 @@ class EvalConfig(Config):
     """How each new chunk takes over from the running one (:class:`~cortex_sdk.runtime.DeployConfig`)."""
     action_temperature: float = 1.0
     """Scale of the action head's starting noise (:class:`~cortex_sdk.planning.PlannerConfig`; 0: deterministic)."""
+    goal_guidance: float = 1.0
+    """How far the Cortex head trusts the chosen imagined future (:attr:`~cortex_sdk.planning.PlannerConfig.goal_guidance`;
+    other values than 1 need a head trained with ``goal_dropout``)."""
     threads: int = 1
     """Torch threads per worker."""
     weights: str = "ema"
@@ -131,6 +134,9 @@ class EvalConfig(Config):
             require(len(self.ks) > 0 and all(k >= 1 for k in self.ks),
                     f"eval.ks = {self.ks} must be planning budgets >= 1, e.g. 1,2,4,8")
             require(len(set(self.ks)) == len(self.ks), f"eval.ks = {self.ks} repeats a value")
+        require(self.goal_guidance == 1.0 or self.method in PLANNING_METHODS,
+                f"eval.goal_guidance = {self.goal_guidance} applies to planning methods "
+                f"({', '.join(PLANNING_METHODS)}), not {self.method!r}")
         if self.method == "remote":
             require(self.remote is not None, "method 'remote' needs the policy server's URL (--remote ws://HOST:PORT)")
             require(self.checkpoint is None, "a remote policy's weights live on its server; drop --checkpoint")
@@ -315,7 +321,8 @@ def _policy_trial(config: EvalConfig, k: int | None, seed: int) -> TrialRecord:
     else:
         policy = _cached(f"policy:{k}", lambda: LocalPolicy.from_checkpoint(
             config.checkpoint, task, seed=seed, k=k, action_temperature=config.action_temperature,
-            weights=config.weights, selection="random" if config.method == "cortex_random_select" else None))
+            weights=config.weights, selection="random" if config.method == "cortex_random_select" else None,
+            goal_guidance=None if config.method == "reactive" else config.goal_guidance))
         policy.generator.manual_seed(seed)  # each trial's decisions depend on its seed only, not the worker's history
     tag = config.method if k is None else f"{config.method}_k{k}"
     log = Path(config.out) / "logs" / f"{tag}_seed{seed}.jsonl"
@@ -411,7 +418,7 @@ def check_method(config: EvalConfig) -> None:
 
     # Loaded once here (digests, finite weights, the record's settings) so that a bad checkpoint fails
     # before `out` exists, not in every worker after it was made.
-    _, ckpt = load_model(config.checkpoint, config.weights)
+    model, ckpt = load_model(config.checkpoint, config.weights)
     load_action_normalizer(ckpt)
     info = ckpt.info
     if info.kind != "finetune":
@@ -423,6 +430,10 @@ def check_method(config: EvalConfig) -> None:
     if not info.reactive and config.method == "reactive":
         raise ConfigError(f"{config.checkpoint} is a plan-and-act checkpoint, not the reactive baseline; "
                           "drop --baseline reactive, or pass RUN/reactive")
+    if config.goal_guidance != 1.0 and not model.config.goal_dropout:
+        raise ConfigError(f"--goal-guidance {config.goal_guidance} needs a Cortex head finetuned with goal_dropout > 0; "
+                          f"{config.checkpoint} never saw the null rollout token: drop --goal-guidance, or "
+                          "finetune with --objective goal_dropout=0.5")
     if info.embodiments and embodiment.name not in info.embodiments:
         raise ConfigError(f"{config.checkpoint} was trained on {', '.join(info.embodiments)}, not {embodiment.name!r}; "
                           "evaluate it on the embodiment it was trained for")
@@ -434,7 +445,8 @@ def check_planner(config: EvalConfig, ks: list[int | None]) -> None:
     from cortex_sdk.planning import PlannerConfig
 
     for k in ks:
-        PlannerConfig(**({} if k is None else {"k": k}), action_temperature=config.action_temperature)
+        PlannerConfig(**({} if k is None else {"k": k}), action_temperature=config.action_temperature,
+                      goal_guidance=config.goal_guidance)
 
 
 def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:

@@ -120,10 +120,16 @@ class ModelConfig(Config):
     Records without the field predate it: False."""
     reactive: bool = False
     """Reactive ablation: no world model, no PRO; the policy sees s_t and z_t only."""
+    goal_dropout: float = 0.0
+    """Fraction of training samples whose rollout token ``z*`` the action head saw as the null token
+    (zeros: ``W_z 0 = 0``), copied from :attr:`~cortex_sdk.training.FinetuneConfig.goal_dropout`. A head
+    trained with it also models ``p(a | z_t, s_t)``, so the planner can guide between the two
+    (:attr:`~cortex_sdk.planning.PlannerConfig.goal_guidance`)."""
 
     def __post_init__(self) -> None:
         self.cameras = tuple(self.cameras)
         require(len(self.cameras) >= 1, "model.cameras must name at least one camera")
+        require(0.0 <= self.goal_dropout < 1.0, f"model.goal_dropout = {self.goal_dropout} must lie in [0, 1)")
         require(len(set(self.cameras)) == len(self.cameras), f"model.cameras names a camera twice: {self.cameras}")
         for name in self.cameras:
             require(isinstance(name, str) and bool(name), f"model.cameras entry {name!r} must be a non-empty string")

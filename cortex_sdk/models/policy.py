@@ -216,13 +216,23 @@ class FlowPolicy(nn.Module):
 
     def sample(self, z_t: Tensor, s_t: Tensor, embodiment: str | Sequence[str], *, goal: Tensor | None = None,
                indicator: Tensor | float | None = None, steps: int | None = None, noise: Tensor | None = None,
-               generator: torch.Generator | None = None, observation: Tensor | None = None) -> Tensor:
+               generator: torch.Generator | None = None, observation: Tensor | None = None,
+               guidance: float = 1.0) -> Tensor:
         """An action chunk ``(B, H_act, ACTION_DIM)`` by Euler integration from noise (absent arms exactly 0).
 
-        ``noise`` may be all zeros: the deterministic sample from the mean of the noise distribution."""
+        ``noise`` may be all zeros: the deterministic sample from the mean of the noise distribution.
+        ``guidance`` ``w`` integrates ``v = v(c_null) + w (v(c) - v(c_null))``, ``c_null`` the conditioning
+        with the null rollout token ``z* = 0``: 1 is the plain conditional (one pass), 0 the head's
+        reactive conditional. Only a head trained with ``goal_dropout`` knows ``c_null``."""
         b = z_t.shape[0]
         shape = (b, self.config.action_horizon, ACTION_DIM)
         cond = self.conditioning(z_t, s_t, goal, indicator, observation, embodiment)
+        if guidance != 1.0:
+            if self.reactive or not self.config.goal_dropout:
+                raise ModelError(f"goal guidance {guidance} needs a planning head trained with goal_dropout > 0 "
+                                 "(it never saw the null rollout token); use guidance 1 or retrain with "
+                                 "--objective goal_dropout=0.5")
+            null = self.conditioning(z_t, s_t, torch.zeros_like(goal), indicator, observation, embodiment)
         ids = self.embodiment_ids(embodiment, b)
         mask = self.action_masks[ids][:, None, :].to(z_t.dtype)
         if noise is None:
@@ -231,7 +241,13 @@ class FlowPolicy(nn.Module):
         elif tuple(noise.shape) != shape:
             raise ModelError(f"action noise has shape {tuple(noise.shape)}; expected {shape}")
         steps = self.config.action_steps if steps is None else steps
-        return flow.euler(lambda x, tau: self.flow_velocity(x, tau, cond, ids, mask), noise.to(z_t.dtype) * mask, steps)
+        if guidance == 1.0:
+            velocity = lambda x, tau: self.flow_velocity(x, tau, cond, ids, mask)  # noqa: E731
+        else:
+            def velocity(x: Tensor, tau: Tensor) -> Tensor:
+                v_null = self.flow_velocity(x, tau, null, ids, mask)
+                return v_null + guidance * (self.flow_velocity(x, tau, cond, ids, mask) - v_null)
+        return flow.euler(velocity, noise.to(z_t.dtype) * mask, steps)
 
     def copy_adapter(self, source: str, target: str) -> None:
         """Initialise ``target``'s adapter from ``source``'s (onboarding a new robot from a trained one)."""

@@ -301,6 +301,10 @@ class FinetuneObjective(nn.Module):
                                                     generator=self.generator)[:, 0, mcfg.goal_step - 1]
             else:
                 goal = future[:, mcfg.goal_step - 1]
+            if cfg.goal_dropout:  # the null token z* = 0 on a random fraction (FinetuneConfig.goal_dropout)
+                gen_dev = self.generator.device if self.generator is not None else goal.device
+                keep = torch.rand(goal.shape[0], generator=self.generator, device=gen_dev).to(goal.device)
+                goal = goal * (keep >= cfg.goal_dropout).to(goal)[:, None]
             weight = succeeded if cfg.head_failures == "drop" else None
             fm = model.policy.loss(z_t, s_t, actions, embodiment, goal=goal, indicator=ind, generator=self.generator,
                                    observation=direct, weight=weight)
