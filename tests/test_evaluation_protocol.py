@@ -209,6 +209,13 @@ def test_bad_configurations_name_the_fix(tmp_path):
     with pytest.raises(ConfigError, match="no failure mode"):
         run_evaluation(EvalConfig(task="pick_place", embodiment="single_ur", out=str(tmp_path), method="expert",
                                   failure="nope"), progress=False)
+    with pytest.raises(ConfigError, match="applies to planning methods"):
+        EvalConfig(task="pick_place", embodiment="single_ur", out=str(tmp_path), method="expert", goal_guidance=0.5)
+    out = tmp_path / "guided"
+    with pytest.raises(ConfigError, match="never saw the null rollout token"):  # the demo head has no goal dropout
+        run_evaluation(EvalConfig(task="pick_place", embodiment="single_ur", out=str(out), checkpoint=str(DEMO),
+                                  goal_guidance=0.5), progress=False)
+    assert not out.exists()  # refused before any trial, nothing written
 
 
 def test_cli_eval_json_and_typed_errors(tmp_path, capsys):

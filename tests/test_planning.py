@@ -110,6 +110,41 @@ def test_random_selection_keeps_the_candidates_and_drops_pros_choice(model) -> N
         PlannerConfig(selection="worst")
 
 
+def test_goal_guidance_interpolates_between_the_null_and_the_chosen_future() -> None:
+    """goal_guidance w (a head trained with goal_dropout): w = 1 is the plain goal-conditioned chunk,
+    w = 0 the chunk of the same head given the null rollout token z* = 0 whatever the candidates, and
+    the velocity is affine in w, so with zero starting noise and one Euler step the chunk is too."""
+    model = tiny_model(seed=2, goal_dropout=0.5)
+    obs = observations(model, batch=4)
+
+    def chunk(w: float, steps: int | None = None):
+        planner = Planner(model, PlannerConfig(k=4, device="cpu", goal_guidance=w, action_temperature=0.0,
+                                               action_steps=steps))
+        return planner.decide(obs, generator=torch.Generator().manual_seed(5))
+
+    plain = Planner(model, PlannerConfig(k=4, device="cpu", action_temperature=0.0)).decide(
+        obs, generator=torch.Generator().manual_seed(5))
+    assert torch.equal(chunk(1.0).chunk, plain.chunk)
+    null = chunk(0.0)
+    z_t, s_t = null.latent, null.context
+    direct = model.encoder.direct_observation(obs) if model.config.direct_dim else None
+    reference = model.policy.sample(z_t, s_t, obs.embodiment, goal=torch.zeros_like(z_t), indicator=1.0,
+                                    noise=torch.zeros_like(null.chunk), observation=direct)
+    assert torch.allclose(null.chunk, reference, atol=1e-6)
+    assert not torch.allclose(null.chunk, plain.chunk, atol=1e-4)
+    one, zero, half = (chunk(w, steps=1).chunk for w in (1.0, 0.0, 0.5))
+    assert torch.allclose(half, 0.5 * (one + zero), atol=1e-5)
+
+
+def test_goal_guidance_needs_a_head_that_knows_the_null_token(model) -> None:
+    with pytest.raises(ConfigError, match="goal_dropout"):
+        Planner(model, PlannerConfig(device="cpu", goal_guidance=0.5))
+    with pytest.raises(ConfigError, match="goal_guidance"):
+        PlannerConfig(goal_guidance=-1.0)
+    with pytest.raises(ConfigError, match="goal_dropout"):
+        tiny_model(goal_dropout=1.0)
+
+
 def test_shorter_horizon_is_a_prefix_and_chunk_prefix(model) -> None:
     cfg = model.config
     obs = observations(model, batch=1)

@@ -17,7 +17,7 @@ import torch
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from cortex_sdk.errors import CheckpointError, CheckpointMismatchError, DatasetError  # noqa: E402
+from cortex_sdk.errors import CheckpointError, CheckpointMismatchError, ConfigError, DatasetError  # noqa: E402
 from cortex_sdk.training import (  # noqa: E402
     Checkpoint,
     FinetuneConfig,
@@ -148,16 +148,25 @@ def test_stage1_insulation_leaves_encoder_and_text_unchanged(runs):
 
 
 def test_a_head_trained_on_imagined_futures_learns_and_records_it(runs):
-    """FinetuneConfig.goal = "imagined" (z* a world-model sample in training, as at deployment) and
+    """FinetuneConfig.goal = "imagined" (z* a world-model sample in training, as at deployment),
     head_failures = "indicator" (failed episodes' frames in the head's loss with I_t = 0, the paper's; the
-    default drops them): the head still learns."""
+    default drops them) and goal_dropout (the null z* on half the samples): the head still learns, the
+    model config records the dropout, and only such a head plans with goal guidance."""
+    from cortex_sdk.planning import Planner, PlannerConfig
+
     out = runs["out"] / "imagined"
     finetune(runs["data"], "pick_place", out, encoder=runs["encoder"], pro=runs["pro"], train=fast(60),
-             objective=FinetuneConfig(stage="1", goal="imagined", head_failures="indicator"))
+             objective=FinetuneConfig(stage="1", goal="imagined", head_failures="indicator", goal_dropout=0.5))
     curve = val_curve(out, "fm")
     assert curve[-1] < curve[0], curve
-    objective = Checkpoint.open(out).record["objective"]
-    assert objective["goal"] == "imagined" and objective["head_failures"] == "indicator"
+    record = Checkpoint.open(out).record
+    assert record["objective"]["goal"] == "imagined" and record["objective"]["head_failures"] == "indicator"
+    assert record["model"]["goal_dropout"] == 0.5
+    Planner(load_model(out)[0], PlannerConfig(device="cpu", goal_guidance=0.5))
+    with pytest.raises(ConfigError, match="goal_dropout"):
+        Planner(load_model(runs["both"])[0], PlannerConfig(device="cpu", goal_guidance=0.5))
+    with pytest.raises(ConfigError, match="goal_dropout"):
+        FinetuneConfig(reactive=True, goal_dropout=0.5)
 
 
 def test_reactive_ablation_same_budget_no_world_model(runs):
