@@ -49,6 +49,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="scale of the action head's starting noise (0: deterministic chunks; default 1)")
     parser.add_argument("--camera-size", type=types.positive_int, default=96, help="rendered camera side in pixels")
     parser.add_argument("--video", type=types.out_file, help="write the scene camera to this MP4")
+    parser.add_argument("--imagined", action="store_true",
+                        help="with --video V: also write V.imagined.mp4, the real frame beside each decision's k "
+                             "candidate futures decoded (chosen one marked) with their progress, risk, termination "
+                             "and score (needs a Cortex --checkpoint and its encoder's decoder)")
+    parser.add_argument("--decoder", type=Path, default=None, metavar="ENCODER_CHECKPOINT",
+                        help="with --imagined: the encoder checkpoint whose reconstruction decoder draws the "
+                             "futures (default: the one the checkpoint was finetuned from, parents.encoder.path)")
     parser.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer (needs a display)")
     parser.add_argument("--log", type=types.out_file, default=None,
                         help="decision log path (default runs/deploy/<embodiment>-<task>-seed<seed>.jsonl)")
@@ -70,11 +77,32 @@ def _handle(args: argparse.Namespace) -> int:
         raise ConfigError(f"unexpected argument {args.log_file!r}; did you mean `cortex deploy summary {args.log_file}`?")
     if not args.embodiment:
         raise ConfigError("cortex deploy needs --embodiment (e.g. --embodiment single_ur)")
+    _check_imagined(args)
     if args.backend == "ur":
         return _ur_dry_run(args)
     if args.dry_run_log is not None:
         raise ConfigError("--dry-run-log records the UR dry run's calls; use it with --backend ur")
     return _run_sim(args)
+
+
+def _check_imagined(args: argparse.Namespace) -> None:
+    """Refuse ``--imagined`` / ``--decoder`` where they cannot work, before anything runs."""
+    if args.decoder is not None and not args.imagined:
+        raise ConfigError("--decoder picks the decoder of the imagined view; add --imagined (and --video V)")
+    if not args.imagined:
+        return
+    if args.video is None:
+        raise ConfigError("--imagined writes the candidate futures beside the real video; add --video out.mp4 "
+                          "(the view goes to out.imagined.mp4)")
+    if args.backend != "sim":
+        raise ConfigError("--imagined writes beside the simulation's video; the UR backend runs a dry run "
+                          "without one (use --backend sim)")
+    if args.remote:
+        raise ConfigError("--imagined needs the candidate latents, which a --remote planner does not send back; "
+                          "deploy the checkpoint locally with --checkpoint C --imagined")
+    if args.checkpoint is None:
+        raise ConfigError("--imagined decodes a trained model's futures with its encoder's decoder; pass "
+                          "--checkpoint (a Cortex finetune checkpoint)")
 
 
 def _policy(args: argparse.Namespace, embodiment: Any, task: Any) -> Any:
@@ -124,11 +152,27 @@ def _run_sim(args: argparse.Namespace) -> int:
     log = args.log or Path("runs/deploy") / f"{embodiment.name}-{task.name}-seed{args.seed}.jsonl"
     policy = _policy(args, embodiment, task)
     backend = SimBackend(embodiment, task, camera_size=args.camera_size)
+    view = None
     try:
-        report = deploy(backend, policy, config, log_path=log, cameras=camera_names(embodiment))
+        extra: dict[str, Any] = {}
+        if args.imagined:
+            from cortex_sdk.runtime.imagined import ImaginedView, imagined_path
+
+            view = ImaginedView.for_checkpoint(imagined_path(args.video), policy, args.checkpoint, args.decoder,
+                                               backend.sim, fps=round(1.0 / backend.control_dt))
+            extra = {"on_tick": view.on_tick}
+            print(f"note: imagined view: {view.decoder.what} of each candidate at the head's rollout step "
+                  f"(t+{view.ahead_s:.2f} s), decoder of {view.decoder.source}", file=sys.stderr)
+        report = deploy(backend, view.policy if view is not None else policy, config, log_path=log,
+                        cameras=camera_names(embodiment), **extra)
     finally:
+        if view is not None:
+            view.close()
         backend.close()
         policy.close()
+    if view is not None:
+        report["imagined_video"] = str(view.path)
+        report["imagined_frames"] = view.frames
     print_json(report) if args.json else print_report(report)
     return 0
 
@@ -187,6 +231,6 @@ def print_report(report: dict[str, Any]) -> None:
     print_table(("metric", "value"), rows)
     for item in report.get("interventions", []):
         print(f"  intervention at tick {item.get('tick')}: {item.get('cause')}: {item.get('detail')}")
-    for key in ("video", "log"):
+    for key in ("video", "imagined_video", "log"):
         if report.get(key):
             print(f"{key}: {report[key]}")

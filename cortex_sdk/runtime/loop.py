@@ -215,6 +215,8 @@ class Deployment:
         self.errors_in_row = 0
         self.last_problem: str | None = None
         self.overruns = 0
+        self.frame: np.ndarray | None = None
+        """The scene-camera frame last written to the video (``VIDEO_SIZE``), for ``on_tick`` (None without video)."""
 
     # ------------------------------------------------------------------ decisions
     def _submit(self, pool: concurrent.futures.ThreadPoolExecutor) -> None:
@@ -376,7 +378,8 @@ class Deployment:
                 if video is not None:
                     from cortex_sdk.sim.scene import SCENE_CAMERA
 
-                    video.add(backend.render(SCENE_CAMERA, *VIDEO_SIZE))
+                    self.frame = backend.render(SCENE_CAMERA, *VIDEO_SIZE)
+                    video.add(self.frame)
                 if viewer is not None:
                     if not viewer.is_running():
                         break

@@ -117,6 +117,9 @@ class LocalPolicy:
         self.description = {"preset": model.config.preset, "k": self.planner.config.k,
                             "cameras": list(model.config.cameras), "embodiments": sorted(model.config.embodiments),
                             **(description or {})}
+        self.on_decision: Any = None
+        """Called as ``on_decision(decision)`` with each :class:`~cortex_sdk.planning.Decision` on the planner
+        thread, before :meth:`plan` returns (the imagined-futures view keeps its candidates); None: nothing."""
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -206,6 +209,8 @@ class LocalPolicy:
         """Packet -> :class:`PlanResult` (module docstring)."""
         start = time.perf_counter()
         decision = self.planner.decide(self.batch(packet), generator=self.generator)
+        if self.on_decision is not None:
+            self.on_decision(decision)
         chunk = self.actions.snap_gripper(self.actions.unnormalize(decision.chunk[0])).double().cpu().numpy()
         timings = dict(decision.timings_ms)
         timings["inference"] = (time.perf_counter() - start) * 1e3
