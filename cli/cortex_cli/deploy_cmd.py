@@ -103,6 +103,11 @@ def _check_imagined(args: argparse.Namespace) -> None:
     if args.checkpoint is None:
         raise ConfigError("--imagined decodes a trained model's futures with its encoder's decoder; pass "
                           "--checkpoint (a Cortex finetune checkpoint)")
+    from cortex_sdk.runtime.imagined import require_imagining
+    from cortex_sdk.training import Checkpoint
+    from cortex_sdk.training.loading import record_model_config
+
+    require_imagining(record_model_config(Checkpoint.open(args.checkpoint)))
 
 
 def _policy(args: argparse.Namespace, embodiment: Any, task: Any) -> Any:
@@ -150,26 +155,29 @@ def _run_sim(args: argparse.Namespace) -> int:
                           blend=args.blend,
                           video=None if args.video is None else str(args.video), viewer=args.viewer)
     log = args.log or Path("runs/deploy") / f"{embodiment.name}-{task.name}-seed{args.seed}.jsonl"
-    policy = _policy(args, embodiment, task)
     backend = SimBackend(embodiment, task, camera_size=args.camera_size)
-    view = None
+    policy = view = None
     try:
-        extra: dict[str, Any] = {}
-        if args.imagined:
-            from cortex_sdk.runtime.imagined import ImaginedView, imagined_path
+        decoder = None
+        if args.imagined:  # the decoder is checked before the model is loaded (a refusal comes first)
+            from cortex_sdk.runtime.imagined import ImaginedView, ViewDecoder, imagined_path
 
-            view = ImaginedView.for_checkpoint(imagined_path(args.video), policy, args.checkpoint, args.decoder,
-                                               backend.sim, fps=round(1.0 / backend.control_dt))
+            decoder = ViewDecoder(args.checkpoint, args.decoder, backend.sim)
+        policy = _policy(args, embodiment, task)
+        extra: dict[str, Any] = {}
+        if decoder is not None:
+            view = ImaginedView(imagined_path(args.video), decoder, policy, fps=round(1.0 / backend.control_dt))
             extra = {"on_tick": view.on_tick}
-            print(f"note: imagined view: {view.decoder.what} of each candidate at the head's rollout step "
-                  f"(t+{view.ahead_s:.2f} s), decoder of {view.decoder.source}", file=sys.stderr)
+            print(f"note: imagined view: {decoder.what} of each candidate at the head's rollout step "
+                  f"(t+{view.ahead_s:.2f} s), decoder of {decoder.source}", file=sys.stderr)
         report = deploy(backend, view.policy if view is not None else policy, config, log_path=log,
                         cameras=camera_names(embodiment), **extra)
     finally:
         if view is not None:
             view.close()
         backend.close()
-        policy.close()
+        if policy is not None:
+            policy.close()
     if view is not None:
         report["imagined_video"] = str(view.path)
         report["imagined_frames"] = view.frames

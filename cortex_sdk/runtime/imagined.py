@@ -229,9 +229,10 @@ class ViewDecoder:
 
 
 # ---------------------------------------------------------------------- the video
-def require_imagining(model: Any) -> None:
-    """Raise :class:`~cortex_sdk.errors.ConfigError` unless ``model`` imagines candidate futures (not reactive)."""
-    if model.config.reactive:
+def require_imagining(config: Any) -> None:
+    """Raise :class:`~cortex_sdk.errors.ConfigError` unless the model of ``config`` (a
+    :class:`~cortex_sdk.models.config.ModelConfig`) imagines candidate futures (is not reactive)."""
+    if config.reactive:
         raise ConfigError("--imagined shows the candidate futures of each decision, and a reactive checkpoint "
                           "imagines none (no world model, no PRO); deploy a Cortex checkpoint, or drop --imagined")
 
@@ -257,7 +258,7 @@ class ImaginedView:
 
     def __init__(self, path: str | Path, decoder: ViewDecoder, policy: Any, fps: int = 30) -> None:
         model = policy.model
-        require_imagining(model)
+        require_imagining(model.config)
         self.path = Path(path)
         self.decoder = decoder
         self.step = model.config.goal_step - 1
@@ -275,14 +276,6 @@ class ImaginedView:
         self.frames = 0
         policy.on_decision = self._keep
         self.policy = _Numbered(policy, self)
-
-    @classmethod
-    def for_checkpoint(cls, path: str | Path, policy: Any, checkpoint: str | Path, decoder: str | Path | None = None,
-                       sim: Any = None, fps: int = 30) -> "ImaginedView":
-        """The view of ``policy`` (a :class:`LocalPolicy` of ``checkpoint``), its decoder from ``decoder`` or the
-        recorded parent encoder; a reactive model is refused before any decoder is read."""
-        require_imagining(policy.model)
-        return cls(path, ViewDecoder(checkpoint, decoder, sim), policy, fps)
 
     def _begin(self) -> None:
         """Planner thread, before each plan call: a slot for this decision (stays None if it fails early)."""
