@@ -24,7 +24,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from cli_helpers import run_cli  # noqa: E402
 
 from cortex_sdk.errors import CheckpointError, CheckpointMismatchError, ConfigError  # noqa: E402
-from cortex_sdk.runtime.imagined import PANEL, ViewDecoder, imagined_path, require_imagining  # noqa: E402
+from cortex_sdk.runtime.imagined import PANEL, TEXT_H, ViewDecoder, imagined_path, require_imagining  # noqa: E402
 from cortex_sdk.runtime.loop import VIDEO_SIZE  # noqa: E402
 
 torch.set_num_threads(1)
@@ -85,7 +85,7 @@ def test_the_imagined_video_matches_the_real_one_frame_for_frame(chain, tmp_path
     real, imagined = _frames(video), _frames(imagined_path(video))
     assert len(real) == len(imagined) == report["imagined_frames"] == 30
     k = report["k"]
-    assert imagined[0].shape == (max(VIDEO_SIZE[1] + 36, PANEL[1] + 56), VIDEO_SIZE[0] + k * PANEL[0], 3)
+    assert imagined[0].shape == (max(VIDEO_SIZE[1] + 36, PANEL[1] + TEXT_H), VIDEO_SIZE[0] + k * PANEL[0], 3)
     # The left of each imagined frame is that tick's real frame (up to the codec's loss).
     assert np.abs(imagined[-1][:VIDEO_SIZE[1], :VIDEO_SIZE[0]].astype(int) - real[-1].astype(int)).mean() < 6
     assert ("decoded scene camera" if mode == "vision" else "decoded state, drawn in the scene") in answer.err

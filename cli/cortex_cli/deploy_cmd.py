@@ -168,8 +168,8 @@ def _run_sim(args: argparse.Namespace) -> int:
         if decoder is not None:
             view = ImaginedView(imagined_path(args.video), decoder, policy, fps=round(1.0 / backend.control_dt))
             extra = {"on_tick": view.on_tick}
-            print(f"note: imagined view: {decoder.what} of each candidate at the head's rollout step "
-                  f"(t+{view.ahead_s:.2f} s), decoder of {decoder.source}", file=sys.stderr)
+            print(f"note: imagined view: each candidate at the head's rollout step ({view.ahead_s:.2f} s ahead), "
+                  f"{decoder.what} (decoder of {decoder.source})", file=sys.stderr)
         report = deploy(backend, view.policy if view is not None else policy, config, log_path=log,
                         cameras=camera_names(embodiment), **extra)
     finally:

@@ -55,7 +55,7 @@ import torch
 from cortex_sdk.data.format import ENV_STATE_KEY, STATE_KEY
 from cortex_sdk.errors import CheckpointError, CheckpointMismatchError, ConfigError
 
-PANEL = (160, 120)
+PANEL = (240, 180)
 """Width, height of one candidate's picture in the imagined video."""
 TEXT_H = 56
 """Pixels of text under each picture (four lines)."""
@@ -126,6 +126,9 @@ class ViewDecoder:
             raise CheckpointError(f"encoder checkpoint {self.source} holds no decoder.* weights; pass --decoder with "
                                   "an encoder checkpoint written by `cortex pretrain-encoder`")
         want, have = ft.record.get("encoder_digest"), _encoder_digest_of(enc)
+        if not want:
+            raise CheckpointMismatchError(f"checkpoint {checkpoint} records no encoder_digest, so no decoder can be "
+                                          "shown to fit its latent space; finetune it again with this SDK")
         if want != have:
             raise CheckpointMismatchError(
                 f"decoder checkpoint {self.source} is encoder {have}, but {checkpoint} was finetuned on encoder "
@@ -358,7 +361,7 @@ class ImaginedView:
         draw, font = ImageDraw.Draw(canvas), _font()
         note = f"tick {tick}  {self._caption}" + ("  (holding)" if holding else "")
         draw.text((4, VIDEO_SIZE[1] + 4), note, fill=(230, 230, 230), font=font)
-        draw.text((4, VIDEO_SIZE[1] + 18), f"real | {self.decoder.what} at t+{self.ahead_s:.2f} s",
+        draw.text((4, VIDEO_SIZE[1] + 18), f"left: real | right: {self.decoder.what}, {self.ahead_s:.2f} s ahead",
                   fill=(230, 230, 230), font=font)
         return np.asarray(canvas)
 
