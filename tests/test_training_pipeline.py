@@ -242,7 +242,8 @@ def test_recipe_runs_every_part_and_a_rerun_skips_them(runs, tmp_path):
     run = tmp_path / "recipe"
     shutil.copytree(runs["data"], run / "data")  # the recipe collects only when RUN/data is empty
     config = RecipeConfig(task="pick_place", embodiment="single_ur", out=str(run), preset="tiny", encoder_steps=6,
-                          pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8, progress=False)
+                          pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8, goal_dropout=0.25,
+                          progress=False)
     summary = run_recipe(config)
     assert set(summary["seconds"]) == {"encoder", "pro", "cortex", "reactive"}
     peaks = [summary["peak_rss_mb"][p] for p in ("encoder", "pro", "cortex", "reactive")]
@@ -250,6 +251,7 @@ def test_recipe_runs_every_part_and_a_rerun_skips_them(runs, tmp_path):
     for part in ("encoder", "pro", "cortex", "reactive"):
         assert Checkpoint.open(run / part).step == 6
     assert Checkpoint.open(run / "reactive").record["model"]["reactive"] is True
+    assert Checkpoint.open(run / "cortex").record["model"]["goal_dropout"] == 0.25  # passed through to the head
     again = run_recipe(config)
     assert again["seconds"] == summary["seconds"]  # nothing re-ran
 

@@ -47,6 +47,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="how a new chunk takes over from the running one (default crossfade)")
     parser.add_argument("--temperature", type=types.nonneg_float, default=1.0,
                         help="scale of the action head's starting noise (0: deterministic chunks; default 1)")
+    parser.add_argument("--goal-guidance", type=types.nonneg_float, default=None,
+                        help="w in v_null + w (v_goal - v_null): how far the Cortex head trusts the chosen future "
+                             "(needs a head finetuned with --objective goal_dropout=...; default 1)")
     parser.add_argument("--camera-size", type=types.positive_int, default=96, help="rendered camera side in pixels")
     parser.add_argument("--video", type=types.out_file, help="write the scene camera to this MP4")
     parser.add_argument("--imagined", action="store_true",
@@ -114,6 +117,9 @@ def _policy(args: argparse.Namespace, embodiment: Any, task: Any) -> Any:
     from cortex_sdk.data.features import camera_names, state_names
     from cortex_sdk.runtime.policy import LocalPolicy
 
+    if args.goal_guidance is not None and (args.remote or args.checkpoint is None):
+        raise ConfigError("--goal-guidance weighs a local Cortex checkpoint's chosen future; pass --checkpoint C "
+                          "(a head finetuned with --objective goal_dropout=...), not --remote or a fresh model")
     if args.remote:
         from cortex_sdk.runtime.serve import RemotePolicy
 
@@ -123,7 +129,8 @@ def _policy(args: argparse.Namespace, embodiment: Any, task: Any) -> Any:
     torch.set_num_threads(max(1, args.threads))
     if args.checkpoint is not None:
         policy = LocalPolicy.from_checkpoint(args.checkpoint, task, seed=args.seed, k=args.k, wm_steps=args.wm_steps,
-                                             action_temperature=args.temperature, weights=args.weights)
+                                             action_temperature=args.temperature, weights=args.weights,
+                                             goal_guidance=args.goal_guidance)
         print(f"note: planning with the {weights_words(args.weights)} of {args.checkpoint} "
               f"(step {policy.description['step']})", file=sys.stderr)
         return policy

@@ -71,6 +71,9 @@ class RecipeConfig(Config):
     """How the Cortex head's loss sees failed episodes (:attr:`FinetuneConfig.head_failures`, which
     records what it measured): ``drop`` (left out, as the reactive head) or ``indicator`` (with
     ``I_t = 0``, the paper's)."""
+    goal_dropout: float = 0.0
+    """Fraction of the Cortex head's samples trained with the null rollout token
+    (:attr:`FinetuneConfig.goal_dropout`, which records what it measured)."""
     lr: float = 3e-4
     reactive: bool = True
     """Also train the reactive baseline (same budget) for the ablation."""
@@ -99,7 +102,7 @@ class RecipeConfig(Config):
                 f"recipe.observation = {self.observation!r} must be 'vision' or 'state'")
         self.finetune_stage = str(self.finetune_stage)
         # FinetuneConfig's own checks of stage and head_failures, before collection starts.
-        FinetuneConfig(stage=self.finetune_stage, head_failures=self.head_failures)
+        FinetuneConfig(stage=self.finetune_stage, head_failures=self.head_failures, goal_dropout=self.goal_dropout)
 
 
 def _train(config: RecipeConfig, steps: int, batch_size: int | None = None, keep: int = 0) -> TrainConfig:
@@ -161,7 +164,8 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
     cortex = part("cortex", lambda out, resume: finetune(
         data, config.task, out, encoder=run / "encoder", pro=run / "pro", embodiment=config.embodiment,
         train=_train(config, config.finetune_steps, config.finetune_batch_size, keep),
-        objective=FinetuneConfig(stage=config.finetune_stage, head_failures=config.head_failures), resume=resume),
+        objective=FinetuneConfig(stage=config.finetune_stage, head_failures=config.head_failures,
+                                 goal_dropout=config.goal_dropout), resume=resume),
         config.finetune_steps)
     summary["results"] = {"encoder": enc.get("final_val"), "pro_heldout": pro.get("pro_heldout"),
                           "cortex_val": cortex.get("final_val"),
