@@ -227,7 +227,8 @@ def goal_error(run: Path, method: str, frames: int = 1500) -> dict:
     """The Cortex head's chunk error (cm, deterministic sample) on held-out frames of clean episodes with
     ``z*`` the encoded real future (what it trains on), a world-model sample, the PRO-best of the
     task's k candidates (what it acts on), and ``z_t`` itself; ``imagined_vs_real`` is the ratio of the
-    PRO-best's error to the real future's (issue 17's aim: at most 1.25)."""
+    PRO-best's error to the real future's (issue 17's aim: at most 1.25). A head trained with
+    ``goal_dropout`` also gets ``null_cm``: its error given the null token ``z* = 0``."""
     from cortex_sdk import registry
     from cortex_sdk.planning import PlannerConfig, advantage
     from cortex_sdk.training import Checkpoint
@@ -246,6 +247,8 @@ def goal_error(run: Path, method: str, frames: int = 1500) -> dict:
         chosen, _ = advantage(scores.float())
         goals = {"real": d["future"], "imagined": cands[:, 0, cfg.goal_step - 1],
                  "pro_best": cands[torch.arange(b), chosen, cfg.goal_step - 1], "no_change": d["z"]}
+        if cfg.goal_dropout:  # a head trained with the null rollout token (FinetuneConfig.goal_dropout)
+            goals["null"] = torch.zeros_like(d["z"])
         errors = {}
         for name, goal in goals.items():
             chunk = actions.unnormalize(model.policy.sample(d["z"], d["s"], d["embodiment"], goal=goal, indicator=1.0,

@@ -150,23 +150,25 @@ def test_stage1_insulation_leaves_encoder_and_text_unchanged(runs):
 def test_a_head_trained_on_imagined_futures_learns_and_records_it(runs):
     """FinetuneConfig.goal = "imagined" (z* a world-model sample in training, as at deployment),
     head_failures = "indicator" (failed episodes' frames in the head's loss with I_t = 0, the paper's; the
-    default drops them) and goal_dropout (the null z* on half the samples): the head still learns, the
-    model config records the dropout, and only such a head plans with goal guidance."""
+    default drops them) and goal_dropout = 0 (never the null z*; the default drops half): the head still
+    learns, the model config records what it saw, and only a head that saw the null token plans with
+    goal guidance."""
     from cortex_sdk.planning import Planner, PlannerConfig
 
     out = runs["out"] / "imagined"
     finetune(runs["data"], "pick_place", out, encoder=runs["encoder"], pro=runs["pro"], train=fast(60),
-             objective=FinetuneConfig(stage="1", goal="imagined", head_failures="indicator", goal_dropout=0.5))
+             objective=FinetuneConfig(stage="1", goal="imagined", head_failures="indicator", goal_dropout=0.0))
     curve = val_curve(out, "fm")
     assert curve[-1] < curve[0], curve
     record = Checkpoint.open(out).record
     assert record["objective"]["goal"] == "imagined" and record["objective"]["head_failures"] == "indicator"
-    assert record["model"]["goal_dropout"] == 0.5
-    Planner(load_model(out)[0], PlannerConfig(device="cpu", goal_guidance=0.5))
+    assert record["model"]["goal_dropout"] == 0.0
     with pytest.raises(ConfigError, match="goal_dropout"):
-        Planner(load_model(runs["both"])[0], PlannerConfig(device="cpu", goal_guidance=0.5))
+        Planner(load_model(out)[0], PlannerConfig(device="cpu", goal_guidance=0.5))
+    assert Checkpoint.open(runs["both"]).record["model"]["goal_dropout"] == FinetuneConfig.goal_dropout > 0
+    Planner(load_model(runs["both"])[0], PlannerConfig(device="cpu", goal_guidance=0.5))
     with pytest.raises(ConfigError, match="goal_dropout"):
-        FinetuneConfig(reactive=True, goal_dropout=0.5)
+        FinetuneConfig(goal_dropout=1.0)
 
 
 def test_reactive_ablation_same_budget_no_world_model(runs):
@@ -176,7 +178,8 @@ def test_reactive_ablation_same_budget_no_world_model(runs):
     curve = val_curve(out, "fm")
     assert curve[-1] < curve[0], curve
     rec, planning = Checkpoint.open(out).record, Checkpoint.open(runs["both"]).record
-    assert rec["model"]["reactive"] is True
+    assert rec["model"]["reactive"] is True and rec["model"]["goal_dropout"] == 0.0  # no rollout token to drop
+    assert planning["model"]["goal_dropout"] == FinetuneConfig.goal_dropout
     assert rec["train"] == planning["train"] and rec["dataset"] == planning["dataset"]
     assert not any(k.startswith(("world_model.", "pro.")) for k in Checkpoint.open(out).tensors("model"))
     assert "pro_heldout_anchor_encoder" not in results

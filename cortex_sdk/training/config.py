@@ -182,13 +182,19 @@ class FinetuneConfig(Config):
     acts on at deployment, so that it learns how much such a sample tells (issue 17's train/deploy
     mismatch). Measured once on pick_place (``runs/d7``'s data): 3/10 validation seeds against 4/10
     with real futures, so that mismatch alone does not explain why Cortex trails its reactive twin."""
-    goal_dropout: float = 0.0
+    goal_dropout: float = 0.5
     """Fraction of the Cortex head's samples whose rollout token ``z*`` is replaced by the null token
     (zeros), so that one head learns both ``p(a | z_t, s_t, z*)`` and ``p(a | z_t, s_t)`` (classifier-free
     guidance's condition dropout). The planner then acts on
     ``v = v_null + w (v_goal - v_null)`` (:attr:`~cortex_sdk.planning.PlannerConfig.goal_guidance`):
     ``w = 1`` the goal-conditioned head, ``w = 0`` the same head reacting, between them a head that
-    trusts an imagined future only as far as ``w`` says. Recorded in the model config."""
+    trusts an imagined future only as far as ``w`` says. Recorded in the model config. Measured on
+    pick_place/single_ur in the state mode (``runs/d8``'s data, encoder and PRO; validation seeds
+    50000-50019, k = 2, temperature 0): 0.5 and ``w = 1`` 19/20 (8/20 without intervention, 38
+    interventions) against 13/20 (5/20, 107) without dropout; ``w = 0`` 16/20, ``w = 0.5`` 15/20.
+    Dropout keeps the head from leaning on an imagined future that is off by more than the grasp's
+    margins (its chunk error with the real future as ``z*`` is 0.82 cm, with the PRO-best sample 1.42).
+    A reactive head has no rollout token and ignores it (its model records 0)."""
     min_action_scale: float = 0.01
     """Floor of the per-dimension scale of relative actions (a near-constant dimension is not blown up)."""
 
@@ -209,8 +215,6 @@ class FinetuneConfig(Config):
                 f"finetune.head_failures = {self.head_failures!r} must be 'indicator' or 'drop'")
         require(self.goal in ("real", "imagined"), f"finetune.goal = {self.goal!r} must be 'real' or 'imagined'")
         require(0.0 <= self.goal_dropout < 1.0, f"finetune.goal_dropout = {self.goal_dropout} must lie in [0, 1)")
-        require(not (self.reactive and self.goal_dropout),
-                "finetune.goal_dropout needs a planning head (a reactive head has no rollout token)")
         require(self.min_action_scale > 0, f"finetune.min_action_scale = {self.min_action_scale} must be > 0")
 
     def stage_at(self, step: int, total: int) -> int:

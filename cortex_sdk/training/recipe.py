@@ -71,7 +71,7 @@ class RecipeConfig(Config):
     """How the Cortex head's loss sees failed episodes (:attr:`FinetuneConfig.head_failures`, which
     records what it measured): ``drop`` (left out, as the reactive head) or ``indicator`` (with
     ``I_t = 0``, the paper's)."""
-    goal_dropout: float = 0.0
+    goal_dropout: float = FinetuneConfig.goal_dropout
     """Fraction of the Cortex head's samples trained with the null rollout token
     (:attr:`FinetuneConfig.goal_dropout`, which records what it measured)."""
     lr: float = 3e-4

@@ -455,7 +455,7 @@ def _finetune_config(encoder: str | Path | None, pro: str | Path | None, preset_
                                       f"{sorted(enc_cfg.embodiments)}, this run asks for {embodiment!r}; "
                                       "pretrain an encoder whose model.embodiments include it")
     # A new action head: the current parameterization, whatever the encoder checkpoint's record says.
-    cfg = dataclasses.replace(enc_cfg, reactive=objective.reactive, goal_dropout=objective.goal_dropout,
+    cfg = dataclasses.replace(enc_cfg, reactive=objective.reactive, goal_dropout=0.0 if objective.reactive else objective.goal_dropout,
                               action_parameterization=ModelConfig.action_parameterization)
     return model_enc, enc, digest, cfg
 
