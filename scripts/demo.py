@@ -9,6 +9,10 @@
            --set failure_rate=0.1 --set action_noise=0 --set finetune_batch_size=256 \
            --set finetune_stage=1 --out runs/demo
 
+   The shipped weights are that recipe's Cortex head (``goal_dropout`` 0.5, the default since
+   this checkpoint) finetuned on the data, encoder and PRO of the recipe run ``runs/d8`` (at
+   ``d884be1``): chosen on validation seeds 50000-50019, where it succeeded 19/20 against the
+   previous demo checkpoint's 18/20 (docs/results/pick_place.md).
    Why the state mode: it is the pipeline's upper bound, and the vision policies of this recipe do
    not yet do the task reliably (docs/results/pick_place.md).
 2. ``cortex deploy`` on pick_place / single_ur for three held-out seeds (100000-100002, seeds no
@@ -54,7 +58,9 @@ def _deploy(checkpoint: Path, seed: int, *extra: str) -> dict:
     from cortex_sdk.runtime.log import summarize
 
     log = OUT / f"deploy_seed{seed}{'_remote' if '--remote' in extra else ''}.jsonl"
-    argv = ["deploy", "--embodiment", EMBODIMENT, "--task", TASK, "--seed", str(seed), "--log", str(log), *extra]
+    # Deterministic chunks (--temperature 0), as every evaluation in the reports runs.
+    argv = ["deploy", "--embodiment", EMBODIMENT, "--task", TASK, "--seed", str(seed), "--log", str(log),
+            *([] if "--remote" in extra else ["--temperature", "0"]), *extra]
     if "--remote" not in extra:
         argv += ["--checkpoint", str(checkpoint)]
     print(f"\n$ cortex {' '.join(argv)}", flush=True)
@@ -98,7 +104,7 @@ def main() -> int:
     from cortex_sdk.runtime.serve import PolicyServer
 
     torch.set_num_threads(1)
-    policy = LocalPolicy.from_checkpoint(checkpoint, registry.load_task(TASK), seed=0)
+    policy = LocalPolicy.from_checkpoint(checkpoint, registry.load_task(TASK), seed=0, action_temperature=0.0)
     with PolicyServer(policy, "127.0.0.1", 0) as server:
         print(f"\n(policy server on {server.url}, as `cortex serve --checkpoint {checkpoint.name}` runs it)")
         runs.append(_deploy(checkpoint, seeds[0], "--remote", server.url, "--seconds", "5"))

@@ -211,9 +211,16 @@ def test_bad_configurations_name_the_fix(tmp_path):
                                   failure="nope"), progress=False)
     with pytest.raises(ConfigError, match="applies to planning methods"):
         EvalConfig(task="pick_place", embodiment="single_ur", out=str(tmp_path), method="expert", goal_guidance=0.5)
+    import shutil
+
+    plain = tmp_path / "no_dropout"  # the demo's weights, recorded as a head that never saw the null token
+    shutil.copytree(DEMO, plain)
+    record = json.loads((plain / "record.json").read_text())
+    record["model"]["goal_dropout"] = 0.0
+    (plain / "record.json").write_text(json.dumps(record))
     out = tmp_path / "guided"
-    with pytest.raises(ConfigError, match="never saw the null rollout token"):  # the demo head has no goal dropout
-        run_evaluation(EvalConfig(task="pick_place", embodiment="single_ur", out=str(out), checkpoint=str(DEMO),
+    with pytest.raises(ConfigError, match="never saw the null rollout token"):
+        run_evaluation(EvalConfig(task="pick_place", embodiment="single_ur", out=str(out), checkpoint=str(plain),
                                   goal_guidance=0.5), progress=False)
     assert not out.exists()  # refused before any trial, nothing written
 
