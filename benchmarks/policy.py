@@ -380,7 +380,7 @@ def main() -> None:
                          *((("goal_error", lambda: goal_error(args.run, args.method)),
                             ("world_model_error_vs_no_change", lambda: world_model_error(args.run, args.method)),
                             ("candidate_spread_vs_noise_spread", lambda: candidate_spread(args.run, args.method)))
-                           if args.method == "cortex" else ())):
+                           if not record["model"].get("reactive", False) else ())):
             if args.only and name not in args.only.split(","):
                 continue
             start = time.perf_counter()
