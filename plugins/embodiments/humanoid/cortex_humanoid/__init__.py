@@ -9,7 +9,9 @@
   45 degrees down from the forearm so top-down grasps sit mid-range of the wrist.
   (The ``with_hand`` URDF's 7-DoF Dex3 hands are not used.)
 * The IK keeps each arm (upper arm to gripper) 1.5 cm off the torso; wrist yaw is limited to
-  +-1.2 rad so the gripper cannot fold into its own forearm.
+  +-1.2 rad so the gripper cannot fold into its own forearm, wrist pitch to +-1.4 rad (the wrist's own links touch
+  beyond +-1.5), and shoulder roll to >= 0.1 rad away from the torso (the shoulder's roll link presses the torso
+  below -0.05 rad with the arm raised).
 * Velocities: the URDF lists motor no-load speeds (20-37 rad/s); the arm is
   limited to 3 rad/s for tabletop work.
 """
@@ -77,7 +79,15 @@ class Humanoid(URDFEmbodiment):
             max_velocity=3.0,
             # Beyond +-1.2 rad of wrist yaw the gripper folds into its own forearm (wrist_roll_link):
             # at +-1.6 they touch, at +-1.2 they keep >= 1.4 cm over the whole wrist-pitch range.
-            position={f"{side}_wrist_yaw_joint": (-1.2, 1.2) for side in ("left", "right")},
+            # Wrist pitch and shoulder roll likewise (pairs the contact model keeps but the IK cannot see): beyond
+            # +-1.5 rad of wrist pitch wrist_roll_link touches wrist_yaw_link (at +-1.4: >= 4.6 mm at any wrist
+            # yaw); a shoulder roll below -0.05 rad (left; mirrored right) presses shoulder_roll_link into the torso
+            # once the arm is raised (at 0.1: >= 4.7 mm for shoulder pitch -2.0 to -0.4). Carrying across the
+            # body, the IK drove both there: 580-1200 N and a saturated shoulder or wrist, a protective stop in
+            # 8 of 20 humanoid pick_place trials (seeds 1000-1019).
+            position={f"{side}_wrist_yaw_joint": (-1.2, 1.2) for side in ("left", "right")}
+            | {f"{side}_wrist_pitch_joint": (-1.4, 1.4) for side in ("left", "right")}
+            | {"left_shoulder_roll_joint": (0.1, 2.2515), "right_shoulder_roll_joint": (-2.2515, -0.1)},
         )
 
 

@@ -59,8 +59,12 @@ def test_ik_keeps_the_arm_off_the_torso():
     import dataclasses
 
     goals = [(0.05, -0.05, 0.02), (0.05, 0.0, 0.2), (0.1, -0.2, 0.05)]  # left hand across or in front of the body
-    for body_links, check in ((("torso_link",), lambda gap: gap >= 0.01), ((), lambda gap: gap < 0.0)):
-        emb = Humanoid(dataclasses.replace(Humanoid.default_config(), body_links=body_links))
+    config = Humanoid.default_config()
+    # The control case also drops the shoulder-roll limits (which alone keep the upper arm out of the torso here).
+    unlimited_roll = {n: r for n, r in config.position.items() if "shoulder_roll" not in n}
+    for changes, check in ((dict(), lambda gap: gap >= 0.01),
+                           (dict(body_links=(), position=unlimited_roll), lambda gap: gap < 0.0)):
+        emb = Humanoid(dataclasses.replace(config, **changes))
         mapper = emb.action_mapper()
         q0 = emb.home_configuration
         for xyz in goals:
@@ -68,4 +72,39 @@ def test_ik_keeps_the_arm_off_the_torso():
             goal[0, :3, 3] = xyz
             q, _ = mapper.solve_pose(q0, goal)
             gap = _torso_gap(Humanoid(), q)
-            assert check(gap), (body_links, xyz, gap)  # without the limit the upper arm enters the torso
+            assert check(gap), (changes, xyz, gap)  # without the limit the upper arm enters the torso
+
+
+def test_joint_limits_keep_the_shoulder_and_wrist_links_apart():
+    """At the shoulder-roll limit (any raised shoulder pitch) the roll link stays off the torso; at the
+    wrist-pitch limits (any wrist yaw) the wrist's roll and yaw links stay apart: contacts the IK's clearances
+    do not cover, which pressed with 580-1200 N in humanoid pick_place before these limits."""
+    emb = Humanoid()
+    model = emb.kinematic_model()
+    data = mujoco.MjData(model)
+    names, lim = emb.joint_names, emb.limits.joints
+    fromto = np.zeros(6)
+
+    def geoms(body):
+        return [g for g in range(model.ngeom) if model.body(model.geom_bodyid[g]).name == body]
+
+    def gap(q, a, b):
+        data.qpos[:] = q
+        mujoco.mj_kinematics(model, data)
+        return min(mujoco.mj_geomDistance(model, data, i, j, 0.5, fromto) for i in geoms(a) for j in geoms(b))
+
+    q0 = emb.home_configuration
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        roll = names.index(f"{side}_shoulder_roll_joint")
+        pitch = names.index(f"{side}_shoulder_pitch_joint")
+        wrist_pitch, wrist_yaw = names.index(f"{side}_wrist_pitch_joint"), names.index(f"{side}_wrist_yaw_joint")
+        limit_roll = lim.lower[roll] if sign > 0 else lim.upper[roll]
+        for p in np.arange(-2.5, 0.01, 0.1):
+            q = q0.copy()
+            q[pitch], q[roll] = p, limit_roll
+            assert gap(q, f"{side}_shoulder_roll_link", "torso_link") > 0.003, (side, p)
+        for y in np.linspace(lim.lower[wrist_yaw], lim.upper[wrist_yaw], 13):
+            for wp in (lim.lower[wrist_pitch], lim.upper[wrist_pitch]):
+                q = q0.copy()
+                q[wrist_pitch], q[wrist_yaw] = wp, y
+                assert gap(q, f"{side}_wrist_roll_link", f"{side}_wrist_yaw_link") > 0.003, (side, wp, y)
