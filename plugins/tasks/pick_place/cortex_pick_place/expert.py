@@ -38,6 +38,21 @@ inertia), not the gripper's full 120 N: squeezed that hard, a grasp a few degree
 while the arm still descended, pressed the item into the bin floor past 150 N."""
 
 
+PLACE_AT_HOME_YAW = ("humanoid",)
+"""Embodiments whose expert turns the item to the arm's home tool yaw on the way to the target (the item's yaw
+in the bin is free): the G1's arm carries the item across its body to the target bin, and kept at the grasp
+yaw (up to 90 degrees off home, its wrist yaw limited to +-1.2 rad) it wound the arm up (shoulder yaw and waist
+roll at their limits), a self-collision or a saturated wrist placing seed 1017's item (yaw 85 degrees). The UR
+arms' wrists turn freely: they keep the grasp yaw."""
+
+
+def home_yaw(scene, arm: int) -> float:
+    """Yaw (:func:`~cortex_sdk.sim.expert.top_down_rotation`'s, folded to [-pi/2, pi/2)) of arm ``arm``'s tool at home."""
+    closing = scene.home_ee_poses()[arm][:3, 1]
+    yaw = float(np.arctan2(-closing[0], closing[1]))
+    return (yaw + np.pi / 2) % np.pi - np.pi / 2
+
+
 def expert(scene, rng, failure=None) -> WaypointExpert:
     n_arms = len(scene.embodiment.arms)
     source, target, table = scene.layout.source, scene.layout.target, scene.layout.table
@@ -49,6 +64,7 @@ def expert(scene, rng, failure=None) -> WaypointExpert:
             ee = scene.ee_poses()[:, :3, 3]
             arm = int(np.argmin(np.linalg.norm(ee[:, :2] - p[:2], axis=1)))
             place = target.center + [0, 0, ITEM.half_height + 0.015]
+            place_yaw = home_yaw(scene, arm) if scene.embodiment.name in PLACE_AT_HOME_YAW else None
             perturb = (pick_place_perturbation(failure, rng, source.center + [0, 0, ITEM.half_height + 0.015])
                        if failure else None)
             gripper = scene.embodiment.arms[arm].gripper
@@ -61,7 +77,7 @@ def expert(scene, rng, failure=None) -> WaypointExpert:
             pre = pregrasp_command(ITEM.grasp_width, gripper.stroke) if gripper else 0.0
             hold = hold_command(ITEM.grasp_width, gripper.stroke, gripper.max_force, SQUEEZE_N) if gripper else 1.0
             yield from pick_place_moves(arm, n_arms, grasp, yaw, place, CLEARANCE_Z + table.top_z,
-                                        perturb, pregrasp=pre, grip=hold, settle_s=SETTLE_S,
+                                        perturb, pregrasp=pre, grip=hold, settle_s=SETTLE_S, place_yaw=place_yaw,
                                         park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
                                                             scene.embodiment.limits.workspace))
             if target.contains(item_position(scene), margin=0.005):
