@@ -104,3 +104,26 @@ def test_expert_frees_a_bottle_lying_against_the_tote_wall_and_sorts_it(sim):
     assert "push" in labels
     assert task.outcome(sim).success
     assert not [i for i in sim.interventions if i.cause == InterventionCause.COLLISION]
+
+
+CUP = 5  # slot 5 is a cup (trash), 2.8 cm in radius, 7 cm tall
+
+
+def test_a_standing_cup_under_a_slanted_housing_footprint_counts(sim):
+    """pile_top with a rectangle footprint at a slant: a cup whose rim reaches 3 mm under the housing's side.
+
+    The footprint test once took the absolute value of the projected half extents, which cancel at a
+    slant: at 26 degrees the cup reached 1.3 cm across the rectangle instead of its 2.8 cm, the grasp was
+    not raised for it, and the housing came down on its rim (seed 1002: ``right | object_01`` 379 N).
+    """
+    tote = sim.layout.tote
+    floor = float(tote.center[2])
+    angle = np.deg2rad(26.0)
+    across = np.array([-np.sin(angle), np.cos(angle)])
+    r, h = category(CUP).size
+    centre = tote.center[:2] - 0.05 * across
+    only(sim, CUP, [*(centre + 0.055 * across), floor + h + 0.001], [1, 0, 0, 0])
+    top = pile_top(sim, centre, 0.0, floor, box=(0.0625, 0.03, float(angle)))
+    assert top == pytest.approx(floor + 2 * h + 0.001, abs=2e-3)
+    # Beyond the rectangle and the cup's reach, nothing.
+    assert pile_top(sim, centre - 0.05 * across, 0.0, floor, box=(0.0625, 0.03, float(angle))) == floor

@@ -355,7 +355,11 @@ def pile_top(scene, center_xy: np.ndarray, radius: float, floor_z: float, exclud
         c, s = np.cos(box[2]), np.sin(box[2])
         R = np.array([[c, -s], [s, c]])
         local = offset @ R  # rows: offsets in the rectangle's frame
-        reach = np.abs(half[:, :2] @ R)  # each footprint's extent along the rectangle's axes (conservative)
+        # Each footprint's extent along the rectangle's axes: |R|^T half (conservative). The abs of the
+        # projection, |R^T half|, let the half extents cancel at a slant: a cup 6 cm beside a grasp at
+        # 26 degrees reached 1.3 cm across instead of 3.7, and the housing came down on it (sorting
+        # seed 1002: ``right | object_01`` 379 N).
+        reach = half[:, :2] @ np.abs(R)
         over = np.all(np.abs(local) <= np.array(box[:2]) + reach, axis=1)
     tops = centre[over, 2] + half[over, 2]
     return float(max([floor_z, *tops[tops > floor_z - 0.05]])) if len(tops) else float(floor_z)
