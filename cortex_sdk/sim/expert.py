@@ -495,6 +495,44 @@ class ReplanningExpert(WaypointExpert):
         return super().__call__(obs)
 
 
+def wrist_safe_yaw(scene, arm, yaw: float, points, margin: float = 0.8) -> float:
+    """``yaw`` or ``yaw + pi`` (the jaws are symmetric): whichever keeps the last wrist joint inside its range.
+
+    A top-down tool's yaw is the shoulder pan less the last wrist joint (plus a constant), and the
+    differential IK follows the wrist continuously: turned from one shoe's yaw to the next, the wrist
+    can end up near a full turn, and the pan's change on the way to the bin then drives it into its
+    limit (shoebox seed 1000: ``right_wrist_3_joint`` at -2 pi, the transport stalled at y = -0.356 until the
+    deadlock detector stopped it). The wrist angle at each of ``points`` is predicted from its angle now,
+    the tool's turn (the shortest one, as a :class:`Move` turns) and the pan's change (the TCP's bearing
+    from the arm's base); the other yaw is taken only when ``yaw``'s comes within ``margin`` (rad) of
+    the limit and the other's does not come as close.
+    """
+    spec = scene.embodiment.arms[arm]
+    try:
+        pan_joint, wrist = scene.model.joint(spec.joints[0]), scene.model.joint(spec.joints[-1])
+        base = scene.data.body(spec.base_frame).xpos
+    except (KeyError, IndexError):
+        return yaw
+    if not bool(np.asarray(wrist.limited).ravel()[0]):
+        return yaw
+    limit = float(min(abs(wrist.range[0]), abs(wrist.range[1])))
+    T = scene.ee_poses()[arm]
+    yaw_now = float(np.arctan2(-T[0, 1], T[1, 1]))
+    w_now = float(scene.data.qpos[wrist.qposadr[0]])
+
+    def bearing(p):
+        return float(np.arctan2(p[1] - base[1], p[0] - base[0]))
+
+    def worst(candidate):
+        turn = (candidate - yaw_now + np.pi) % (2 * np.pi) - np.pi
+        return max(abs(w_now + bearing(p) - bearing(T[:3, 3]) - turn) for p in points)
+
+    other = yaw + np.pi if yaw < 0 else yaw - np.pi
+    if worst(yaw) > limit - margin and worst(other) < worst(yaw):
+        return other
+    return yaw
+
+
 def closing_direction(yaw: float) -> np.ndarray:
     """World xy direction the fingers close along for :func:`top_down_rotation` ``(yaw)``."""
     return np.array([-np.sin(yaw), np.cos(yaw)])

@@ -30,6 +30,7 @@ from cortex_sdk.sim.expert import (
     pile_top,
     pregrasp_command,
     top_down_rotation,
+    wrist_safe_yaw,
 )
 
 from cortex_shoebox.checks import delivered_steps, paper_crease, shoe_delivered
@@ -109,7 +110,8 @@ SHOE_SQUEEZE_N = 30.0
 carried shoe alone stood near the protective stop, and turning the corners around the lid put it over
 (``right | shoe_a`` 153-163 N on transport)."""
 WRIST_MARGIN = 0.8
-"""The last wrist joint is kept this far inside its range (rad): see :func:`wrist_safe_yaw`."""
+"""The last wrist joint is kept this far inside its range (rad): see
+:func:`~cortex_sdk.sim.expert.wrist_safe_yaw`."""
 HAND_RADIUS = 0.06
 """Half extent of the open hand (fingers and housing) about the tool centre along world x and y (m)."""
 LID_MARGIN = 0.03
@@ -479,7 +481,7 @@ def move_shoe(scene, rng, one_arm, go_home, n_arms, slip=False):
     support = pile_top(scene, spot, 0.0, b.center[2], exclude=(scene.object_names.index(shoe),),
                        box=(SHOE.sole[0], SHOE.sole[1] + 0.01, float(np.arctan2(R_shoe[1, 0], R_shoe[0, 0]))))
     place = np.array([*spot, support + SHOE_RELEASE_HEIGHT + (grasp[2] - body.xpos[2])])
-    yaw = wrist_safe_yaw(scene, arm, yaw, [grasp, place])
+    yaw = wrist_safe_yaw(scene, arm, yaw, [grasp, place], WRIST_MARGIN)
     perturb = Perturbation(release_early=True) if slip else None
     pre = pregrasp_command(SHOE.width, gripper.stroke)
     # The carried shoe's half extents along world x and y about the tool centre (it reaches
@@ -500,44 +502,6 @@ def move_shoe(scene, rng, one_arm, go_home, n_arms, slip=False):
                 via.positions[arm] = waypoint
                 yield via
         yield move
-
-
-def wrist_safe_yaw(scene, arm, yaw: float, points) -> float:
-    """``yaw`` or ``yaw + pi`` (the jaws are symmetric): whichever keeps the last wrist joint inside its range.
-
-    A top-down tool's yaw is the shoulder pan less the last wrist joint (plus a constant), and the
-    differential IK follows the wrist continuously: turned from one shoe's yaw to the next, the wrist
-    can end up near a full turn, and the pan's change on the way to the bin then drives it into its
-    limit (seed 1000: ``right_wrist_3_joint`` at -2 pi, the transport stalled at y = -0.356 until the
-    deadlock detector stopped it). The wrist angle at each of ``points`` is predicted from its angle now,
-    the tool's turn (the shortest one, as a :class:`Move` turns) and the pan's change (the TCP's bearing
-    from the arm's base); the other yaw is taken only when ``yaw``'s comes within :data:`WRIST_MARGIN` of
-    the limit and the other's does not come as close.
-    """
-    spec = scene.embodiment.arms[arm]
-    try:
-        pan_joint, wrist = scene.model.joint(spec.joints[0]), scene.model.joint(spec.joints[-1])
-        base = scene.data.body(spec.base_frame).xpos
-    except (KeyError, IndexError):
-        return yaw
-    if not bool(np.asarray(wrist.limited).ravel()[0]):
-        return yaw
-    limit = float(min(abs(wrist.range[0]), abs(wrist.range[1])))
-    T = scene.ee_poses()[arm]
-    yaw_now = float(np.arctan2(-T[0, 1], T[1, 1]))
-    w_now = float(scene.data.qpos[wrist.qposadr[0]])
-
-    def bearing(p):
-        return float(np.arctan2(p[1] - base[1], p[0] - base[0]))
-
-    def worst(candidate):
-        turn = (candidate - yaw_now + np.pi) % (2 * np.pi) - np.pi
-        return max(abs(w_now + bearing(p) - bearing(T[:3, 3]) - turn) for p in points)
-
-    other = yaw + np.pi if yaw < 0 else yaw - np.pi
-    if worst(yaw) > limit - WRIST_MARGIN and worst(other) < worst(yaw):
-        return other
-    return yaw
 
 
 def lid_footprint(scene) -> tuple[np.ndarray, float, float]:

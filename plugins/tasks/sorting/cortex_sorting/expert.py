@@ -8,12 +8,21 @@ a lying cylinder rolled or pushed along its axis, others dragged by their
 top), at most :data:`MAX_NUDGES` times. The release point is the lattice
 spot on the bin floor with the widest gap to what already lies there
 (:func:`place_point`). The expert replans after every intervention.
+
+No move may reach the protective stop (issue 18): a grasp's centre moves off a
+wall (:func:`grasp_centre`), its yaw keeps the wrist inside its range
+(:func:`~cortex_sdk.sim.expert.wrist_safe_yaw`), the descent aims where a rolling
+object will be (:func:`intercept`), the pads squeeze with :data:`SQUEEZE_N`, the
+carried object comes down in steps until it touches (:func:`lower_moves`), and a
+nudge touches down and pushes in steps under a force limit (:func:`nudge_moves`).
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 
+import mujoco
 import numpy as np
 
 from cortex_sdk.sim.expert import (
@@ -23,7 +32,9 @@ from cortex_sdk.sim.expert import (
     ReplanningExpert,
     closing_direction,
     finger_clearance,
+    geom_world_half_extents,
     grasp_height,
+    hold_command,
     object_yaw,
     park_positions,
     pick_place_moves,
@@ -31,9 +42,11 @@ from cortex_sdk.sim.expert import (
     pile_top,
     pregrasp_command,
     top_down_rotation,
+    wall_safe_offset,
+    wrist_safe_yaw,
 )
 
-from cortex_sorting.checks import position, undelivered
+from cortex_sorting.checks import is_sorted, position, undelivered
 from cortex_sorting.scene import SLOTS, category
 
 HOUSING_HALF = (0.0625, 0.03)
@@ -53,15 +66,41 @@ NUDGE_PRESS = 0.002
 """How far (m) the closed fingers press into an object's top while rolling or dragging it: with hard contacts
 the arm's servo turns each millimetre into about 30 N (5 mm tripped the 150 N protective stop)."""
 MAX_NUDGES = 3
+PUSH_WALL_GAP = 0.01
+PUSH_STEP = 0.005
+"""Steps (m) of a push, between which the arm's contact force is read."""
+PUSH_TOUCH_ABOVE = 0.003
+"""The fingers come down in steps from this far (m) above the planned press height ..."""
+PUSH_TOUCH_STEP = 0.001
+"""Steps (m) of that descent (a millimetre of press is 60-80 N; the expert is asked for a chunk every 0.2 s)."""
+PUSH_TOUCH_N = 10.0
+"""... until they touch this hard (N): the drag then keeps that height."""
+PUSH_FORCE_LIMIT = 60.0
+"""A push ends early once the arm presses this hard (N) on what it touches."""
+"""A nudged object's predicted leading end stays this far (m) inside its container's walls."""
 """Nudges per object before the expert tries its best grasp anyway."""
 SETTLE_CHECKS = 8
 """After a nudge, wait up to this many 0.2 s holds for the object to come to rest before planning its grasp."""
+GRASP_SHIFT_MAX = 0.006
+"""Furthest a grasp's centre is shifted from the object's, away from a wall (m): the pads still clear it by
+6.5 mm."""
+DESCEND_LOOK = 0.04
+"""The grasp's descent pauses this far (m) above the grasp point to check the object has not moved."""
 REPLAN_DRIFT = 0.01
 """An object that moved this far (m) between planning its grasp and the descent is planned for again."""
 CLEARANCE_Z = 0.2
 """Carrying height above the table top (m)."""
 WORKSPACE_MARGIN = 0.01
 """Release points stay this far (m) inside the embodiment's workspace box."""
+SQUEEZE_N = 40.0
+"""Squeeze per finger on a held object (N; the heaviest weighs 150 g). With the full command (120 N) a pad
+closing on a tilted can's rim pressed it with the other's into the pile it lay on (seed 1004:
+``right | object_09`` 211 N on close)."""
+LOWER_FAST_TO = 0.02
+"""The carried object comes down fast to this far (m) above its planned release height, then in steps."""
+LOWER_STEP = 0.006
+"""Steps (m) of the last descent to the release: lowering stops once the held object touches anything but
+the gripper."""
 
 
 def footprint(scene, slot: int) -> float:
@@ -98,10 +137,11 @@ def grasp_z(scene, slot: int, support: float, tip: float, yaw: float | None = No
     return max(grasp_height(p[2], support, tip), top - HOUSING_BOTTOM + HOUSING_CLEARANCE)
 
 
-def fingers_land_free(scene, slot: int, yaw: float, width: float, z: float, tip: float) -> bool:
+def fingers_land_free(scene, slot: int, yaw: float, width: float, z: float, tip: float, xy=None) -> bool:
     """Whether both open fingers descend to ``z - tip`` beside the object without landing on a neighbour
-    (checked on the neighbours' real extents: a leaning bottle reaches beyond its footprint circle)."""
-    p = position(scene, slot)
+    (checked on the neighbours' real extents: a leaning bottle reaches beyond its footprint circle);
+    ``xy``: the grasp centre (default the object's)."""
+    p = position(scene, slot) if xy is None else np.asarray(xy, dtype=float)
     d = closing_direction(yaw)
     offset = ((width + 0.025) / 2 + FINGER_HALF_THICKNESS) * d  # pregrasp_command's opening
     held = scene.object_names.index(SLOTS[slot])
@@ -124,12 +164,29 @@ def best_grasp(scene, slot: int) -> tuple[int, float, float, float]:
     scored = []
     for yaw, w in grasp_options(scene, slot):
         z = grasp_z(scene, slot, support, tip, yaw)
+        xy = grasp_centre(scene, slot, yaw, w)
         # A grasp whose fingers cannot reach the object under a tall neighbour's top, or would land on a
         # neighbour, waits (other objects first, or a nudge).
-        feasible = reaches(scene, slot, z, tip) and fingers_land_free(scene, slot, yaw, w, z, tip)
-        scored.append((yaw, w, grasp_clearance(scene.layout, p[:2], yaw, w, z, near) if feasible else -1.0))
+        feasible = reaches(scene, slot, z, tip) and fingers_land_free(scene, slot, yaw, w, z, tip, xy)
+        scored.append((yaw, w, grasp_clearance(scene.layout, xy, yaw, w, z, near) if feasible else -1.0))
     yaw, width, clearance = max(scored, key=lambda t: t[2])
     return slot, yaw, width, clearance
+
+
+def grasp_centre(scene, slot: int, yaw: float, width: float) -> np.ndarray:
+    """The grasp's centre: the object's, shifted along the closing direction away from the wall of the
+    container it lies in (:func:`~cortex_sdk.sim.expert.wall_safe_offset`: up to half the opening's margin).
+    An object 2 cm from the tote's wall left no unshifted grasp whose fingers cleared the wall; nudged
+    and still against it, the best grasp anyway put a finger on the wall's top (seed 1005: ``left | tote``
+    545 N on descend)."""
+    p = position(scene, slot)
+    box = next((b for b in scene.layout.containers if b.contains(p, margin=-0.02)), None)
+    if box is None:
+        return p[:2].copy()
+    # At most GRASP_SHIFT_MAX: shifted by the full 1.25 cm the near pad landed on a paper box's edge (seed 1005,
+    # ``left | object_06`` 237 N).
+    shift = float(np.clip(wall_safe_offset(box, p[:2], yaw, width), -GRASP_SHIFT_MAX, GRASP_SHIFT_MAX))
+    return p[:2] + shift * closing_direction(yaw)
 
 
 def grasp_options(scene, slot: int) -> list[tuple[float, float]]:
@@ -165,23 +222,29 @@ def nudge(scene, slot: int, clearance: float):
     top = p[2] + half_height(scene, slot)
     press_z = top - NUDGE_PRESS + tip
     near = neighbours(scene, slot, p)
-    candidates = []  # (direction, start xy, TCP z, TCP travel, predicted object shift)
+    candidates = []  # (direction, start xy, TCP z, TCP travel, predicted object shift, object's reach along it)
     if c.shape == "cylinder" and abs(R[2, 2]) < 0.7:
         axis = R[:2, 2] / max(np.linalg.norm(R[:2, 2]), 1e-9)
         across = np.array([-axis[1], axis[0]])
         for u in (across, -across):
-            candidates.append((u, p[:2] - 0.012 * u, press_z, 0.07, 0.035))
+            candidates.append((u, p[:2] - 0.012 * u, press_z, 0.07, 0.035, c.size[0]))
         low = support + tip + 0.016
         for u in (axis, -axis):
             back = c.size[1] + 0.03
             for shift in (0.05, 0.1, 0.15, 0.2):
-                candidates.append((u, p[:2] - back * u, low, back - 0.016 + shift, shift))
+                candidates.append((u, p[:2] - back * u, low, back - 0.016 + shift, shift, c.size[1]))
     else:
         for ang in np.linspace(0, 2 * np.pi, 8, endpoint=False):
             u = np.array([np.cos(ang), np.sin(ang)])
-            candidates.append((u, p[:2].copy(), press_z, 0.05, 0.035))
+            candidates.append((u, p[:2].copy(), press_z, 0.05, 0.035, footprint(scene, slot)))
+    box = next((b for b in scene.layout.containers if b.contains(p, margin=-0.02)), None)
     best = None
-    for u, start, z, travel, shift in candidates:
+    for u, start, z, travel, shift, ext in candidates:
+        # The pushed object must not be driven into a wall: its leading end stays PUSH_WALL_GAP inside
+        # (seed 1007: a lying bottle pushed along its axis into the tote's wall, ``right | object_00`` 187 N).
+        if box is not None and np.any(np.abs(p[:2] + (shift + ext) * u - box.center[:2])
+                                      > box.inner_half - PUSH_WALL_GAP):
+            continue
         yaw = float(np.arctan2(u[1], u[0]))  # closing across the push: the wide side of the closed fingers leads
         end = start + travel * u
         pusher = min(wall_clearance(scene.layout, q, yaw, -0.025, z) for q in (start, end))
@@ -323,7 +386,10 @@ def half_height(scene, slot: int) -> float:
     c = category(slot)
     R = scene.data.body(SLOTS[slot]).xmat.reshape(3, 3)
     if c.shape == "cylinder":
-        return c.size[0] if abs(R[2, 2]) < 0.7 else c.size[1]
+        # Its end disc's rim at a tilt (a can leaning on a pile reaches higher than its half length or
+        # radius: the housing came down on one's rim, seed 1004: ``right | object_09`` 200 N on close).
+        a = abs(R[2, 2])
+        return float(a * c.size[1] + c.size[0] * np.sqrt(max(1.0 - a * a, 0.0)))
     return float(np.abs(R[2, :]) @ np.asarray(c.size))
 
 
@@ -335,7 +401,10 @@ def expert(scene, rng, failure=None):
 
     def plan():
         while True:
-            left = undelivered(scene)
+            # An object placed on what already lies in its bin (the strict check has no height limit) stands
+            # higher than delivered() looks: picked out of the pile again, it was squeezed against the pile
+            # (seed 1004: a can re-picked twice, then off the table).
+            left = [s for s in undelivered(scene) if not is_sorted(scene, s)]
             if not left:
                 return
             candidates = [best_grasp(scene, s) for s in left]
@@ -348,13 +417,14 @@ def expert(scene, rng, failure=None):
                     start, end, push_yaw = push
                     ee = scene.ee_poses()[:, :3, 3]
                     arm = int(np.argmin(np.linalg.norm(ee[:, :2] - start[:2], axis=1)))
+                    push_yaw = wrist_safe_yaw(scene, arm, push_yaw, [start, end])
                     yield from nudge_moves(arm, n_arms, start, end, push_yaw, CLEARANCE_Z + table.top_z,
                                            park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
-                                                               scene.embodiment.limits.workspace))
+                                                               scene.embodiment.limits.workspace), scene=scene)
                     # A rolled cylinder keeps rolling: plan the grasp where it comes to rest, or a finger
                     # descends onto it (300 N on its side, measured) where it was when the push ended.
                     for _ in range(SETTLE_CHECKS):
-                        if scene.at_rest(SLOTS[slot]):
+                        if scene.at_rest(SLOTS[slot], speed=0.01):
                             break
                         yield Move([None] * n_arms, [None] * n_arms, [0.0] * n_arms, dwell_s=0.2, label="settle")
                     continue
@@ -367,6 +437,7 @@ def expert(scene, rng, failure=None):
             p = position(scene, slot)
             support = support_z(scene, slot)
             grasp = p.copy()
+            grasp[:2] = grasp_centre(scene, slot, yaw, width)
             grasp[2] = grasp_z(scene, slot, support, tip, yaw)
             perturb = None
             if failure is not None and not injected["done"]:
@@ -375,15 +446,137 @@ def expert(scene, rng, failure=None):
             pre = pregrasp_command(width, gripper.stroke) if gripper else 0.0
             place = place_point(scene, target_bin, slot, width, yaw, tip, rng, held_above_centre=grasp[2] - p[2])
             let_go = pregrasp_command(width, gripper.stroke, RELEASE_MARGIN) if gripper else 0.0
+            # The jaws are symmetric: the yaw (or its half turn) that keeps the last wrist joint inside its
+            # range (seed 1006: ``left_wrist_3_joint`` at 2 pi, the arm stalled short of the trash bin until
+            # the deadlock detector stopped it).
+            yaw = wrist_safe_yaw(scene, arm, yaw, [grasp, place])
+            # How far the object reaches below the TCP as planned (its centre under the grasp point, as it lies).
+            planned_below = float(grasp[2] - p[2] + half_height(scene, slot))
+            hold = hold_command(width, gripper.stroke, gripper.max_force, SQUEEZE_N) if gripper else 1.0
+            released_at = None
             for move in pick_place_moves(arm, n_arms, grasp, yaw, place,
                                          CLEARANCE_Z + table.top_z, perturb, pregrasp=pre, release=let_go,
+                                         grip=hold,
                                          park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
                                                              scene.embodiment.limits.workspace)):
-                if move.label == "descend" and np.linalg.norm(position(scene, slot)[:2] - p[:2]) > REPLAN_DRIFT:
-                    break  # it rolled since the grasp was planned (a finger would land on it): plan afresh
+                if move.label == "descend":
+                    # A lying cylinder on the flat floor rolls on until a wall turns it back (the contacts have no
+                    # rolling friction): a finger landed on one where it had rolled to (seed 1007: ``right |
+                    # object_00`` 256 N on descend), and one replanned for each time it had moved rolled for a
+                    # minute. Aim where it will be when the fingers get there, most of the way down, then again.
+                    shift = grasp[:2] - p[:2]  # the grasp centre off the object's (grasp_centre)
+                    aim = intercept(scene, slot, yaw, width, float(grasp[2]), p[:2],
+                                    (CLEARANCE_Z + table.top_z - grasp[2]) / 0.15 + 0.3, shift)
+                    if aim is None:
+                        break  # it moved otherwise since the grasp was planned: plan afresh
+                    part = dataclasses.replace(move, positions=list(move.positions), tolerance=0.01,
+                                               label="descend")
+                    part.positions[arm] = np.array([*(aim + shift), grasp[2] + DESCEND_LOOK])
+                    yield part
+                    aim = intercept(scene, slot, yaw, width, float(grasp[2]), aim, DESCEND_LOOK / 0.15 + 0.3,
+                                    shift)
+                    if aim is None:
+                        break
+                    grasp[:2] = aim + shift
+                    move.positions[arm] = grasp.copy()
+                if move.label in ("close", "lift"):
+                    move.positions[arm][:2] = grasp[:2]
+                if move.label == "lower" and perturb is None:
+                    released_at = yield from lower_moves(scene, arm, move, slot, float(target_bin.center[2]),
+                                                          planned_below)
+                    continue
+                if move.label == "release" and released_at is not None:
+                    move.positions[arm] = released_at
                 yield move
 
     return ReplanningExpert(plan, scene, n_arms=n_arms, control_dt=scene.config.control_dt, max_moves_s=4.0)
+
+
+def intercept(scene, slot: int, yaw: float, width: float, z: float, planned_xy, t: float, shift=(0.0, 0.0)):
+    """Where the object will be ``t`` seconds from now: where it is, moved on at its speed if it rolls along
+    the closing direction (a lying cylinder), or None if it has moved otherwise more than half
+    :data:`REPLAN_DRIFT` from ``planned_xy``, or the grasp there (its centre ``shift`` off the object's)
+    would put a finger on a wall or a neighbour."""
+    q = position(scene, slot)
+    v = np.zeros(6)
+    mujoco.mj_objectVelocity(scene.model, scene.data, mujoco.mjtObj.mjOBJ_BODY,
+                             scene.model.body(SLOTS[slot]).id, v, 0)
+    d = closing_direction(yaw)
+    rolling = float(v[3:5] @ d) * d
+    aim = q[:2] + rolling * min(t, 1.5)
+    moved = aim - np.asarray(planned_xy, dtype=float)
+    across = moved - (moved @ d) * d
+    if np.linalg.norm(across) > REPLAN_DRIFT / 2 or abs(moved @ d) > 0.1:
+        return None
+    if np.linalg.norm(moved) > REPLAN_DRIFT / 2:
+        near = neighbours(scene, slot, q)
+        if grasp_clearance(scene.layout, aim + np.asarray(shift), yaw, width, z, near) < 0:
+            return None
+    return aim
+
+
+def touches_support(scene, slot: int) -> bool:
+    """Whether the slot's object touches anything but the robot (what it is being lowered onto)."""
+    index = scene.index
+    obj = scene.object_names.index(SLOTS[slot])
+    d = scene.data
+    for i in range(d.ncon):
+        g1, g2 = d.contact[i].geom1, d.contact[i].geom2
+        for a, b in ((g1, g2), (g2, g1)):
+            if index.object_of_geom[a] == obj and not index.robot_geom[b]:
+                return True
+    return False
+
+
+def lower_moves(scene, arm: int, lower: Move, slot: int, floor: float, planned_below: float):
+    """The carried object down to its release: fast to :data:`LOWER_FAST_TO` above where it would touch
+    down, then in :data:`LOWER_STEP` steps until it touches what lies under it. Returns the TCP point to
+    release at.
+
+    The release height is planned before the grasp, for the object held as planned; one that slipped or
+    turned in the pads hangs lower and wider, and was pressed into the bin floor or onto a neighbour
+    (seeds 1005, 1006: ``object_08 | item_bin`` 366 N, ``object_01 | item_bin`` 169 N on lower; seed
+    1006: a cup hanging tilted lowered onto the cup beside its spot, ``left | object_12`` 162 N; seed 1002:
+    the shoulder at its torque limit). So, above the bin, the held object's world bounding box is measured:
+    the TCP goes as much higher than planned as the object reaches further below it than planned (never
+    lower: the planned point keeps the fingers' and the housing's clearances), and comes down fast only
+    while the object's bottom stays a centimetre above the highest surface under its box's footprint at the
+    release point (:func:`pile_top`); below that, in steps, each after checking for a touch
+    (:func:`touches_support`). The expert is asked for a chunk every 0.2 s: a step is what the arm travels
+    in about that time, and the whole, from the grasp to the release, stays inside the deadlock
+    detector's 7.5 s window for progress.
+    """
+    target = np.asarray(lower.positions[arm], dtype=float).copy()
+    held = scene.object_names.index(SLOTS[slot])
+    geoms = np.flatnonzero(scene.index.object_of_geom == held)
+    half = geom_world_half_extents(scene.model, scene.data, geoms)
+    centre = scene.data.geom_xpos[geoms]
+    tcp = scene.ee_poses()[arm][:3, 3]
+    below = float(tcp[2] - np.min(centre[:, 2] - half[:, 2]))  # the object's bottom under the TCP
+    lo, hi = np.min(centre[:, :2] - half[:, :2], axis=0), np.max(centre[:, :2] + half[:, :2], axis=0)
+    foot = target[:2] + (lo + hi) / 2 - tcp[:2]
+    ext = (hi - lo) / 2 + 0.005
+    support = pile_top(scene, foot, 0.0, floor, exclude=(held,), box=(float(ext[0]), float(ext[1]), 0.0))
+    # Slipped or turned in the pads: the object reaches further below the TCP than planned; the TCP stays
+    # that much higher.
+    target[2] += max(0.0, below - planned_below)
+    near = target.copy()
+    # Fast only while the object's bottom stays a centimetre above whatever lies under its footprint (the
+    # footprint's box is wider than the circle the release spot was chosen by: below it, in steps).
+    near[2] = max(target[2] + LOWER_FAST_TO, support + below + 0.01)
+    fast = dataclasses.replace(lower, positions=list(lower.positions), label="lower")
+    fast.positions[arm] = near
+    yield fast
+    step = near.copy()
+    while step[2] > target[2] + 1e-9:
+        if touches_support(scene, slot):
+            break
+        step[2] = max(step[2] - LOWER_STEP, target[2])
+        move = dataclasses.replace(lower, positions=list(lower.positions), speed=0.04, tolerance=0.004,
+                                   label="lower onto the bin floor")
+        move.positions[arm] = step.copy()
+        yield move
+    return scene.ee_poses()[arm][:3, 3].copy()
 
 
 def _wall_distance(box, q: np.ndarray, tip_z: float) -> float:
@@ -402,9 +595,31 @@ def _wall_distance(box, q: np.ndarray, tip_z: float) -> float:
     return -float(np.min(np.where(d >= inner, np.minimum(d - inner, outer - d), np.inf)))
 
 
+def arm_force(scene, arm: int) -> float:
+    """Net contact force (N) of arm ``arm`` on everything but the robot, as its wrist sensor would read it."""
+    index, m, d = scene.index, scene.model, scene.data
+    total = np.zeros(3)
+    f6 = np.zeros(6)
+    for i in range(d.ncon):
+        c = d.contact[i]
+        a1, a2 = index.arm_of_geom[c.geom1] == arm, index.arm_of_geom[c.geom2] == arm
+        if a1 == a2 or index.robot_geom[c.geom2 if a1 else c.geom1]:
+            continue
+        mujoco.mj_contactForce(m, d, i, f6)
+        normal = c.frame[:3] * f6[0]  # the frame's first row is the normal, from geom1 to geom2
+        total += normal if a1 else -normal
+    return float(np.linalg.norm(total))
+
+
 def nudge_moves(arm: int, n_arms: int, start: np.ndarray, end: np.ndarray, yaw: float, clearance_z: float,
-                park: list[np.ndarray | None] | None = None):
-    """Moves for a push with the closed fingers: above ``start``, down to it, slowly along to ``end``, up."""
+                park: list[np.ndarray | None] | None = None, scene=None):
+    """Moves for a push with the closed fingers: above ``start``, down to it, slowly along to ``end``, up.
+
+    With ``scene``, the push goes in :data:`PUSH_STEP` steps and ends early once the arm's net contact
+    force (:func:`arm_force`) passes :data:`PUSH_FORCE_LIMIT`: an object that tilts under the pressing
+    fingers, or jams against a neighbour or a wall, is pressed harder at every millimetre (seeds 1005,
+    1007: ``left | object_06`` 198 N, ``right | object_00`` 184 N on push).
+    """
     R = top_down_rotation(yaw)
 
     def move(pos, speed, tol, label, idle=None):
@@ -419,6 +634,25 @@ def nudge_moves(arm: int, n_arms: int, start: np.ndarray, end: np.ndarray, yaw: 
         idle = [None if j == arm or park[j] is None else np.asarray(park[j], float) for j in range(n_arms)]
     above = np.array([start[0], start[1], clearance_z])
     yield move(above, 0.4, 0.008, "approach push", idle)
-    yield move(start, 0.1, 0.005, "descend to push")
-    yield move(end, 0.05, 0.01, "push")
-    yield move(np.array([end[0], end[1], clearance_z]), 0.25, 0.015, "lift from push")
+    if scene is None:
+        yield move(start, 0.1, 0.005, "descend to push")
+        yield move(end, 0.05, 0.01, "push")
+    else:
+        # Down to the press height in half-millimetre steps, stopping at the first touch: the servo turns each
+        # millimetre of press into 60-80 N (2 mm on a paper box's top: 160 N, seed 1005).
+        touch = start.copy()
+        touch[2] += PUSH_TOUCH_ABOVE
+        yield move(touch + [0, 0, 0.02], 0.1, 0.005, "descend to push")
+        while touch[2] > start[2] + 1e-9 and arm_force(scene, arm) < PUSH_TOUCH_N:
+            touch[2] = max(touch[2] - PUSH_TOUCH_STEP, start[2])
+            step = move(touch, 0.02, 0.003, "descend to push")
+            step.dwell_s = 0.05  # arrived at once (within 3 mm): the reference moves on meanwhile
+            yield step
+        offset = touch - start
+        n = max(1, int(np.ceil(np.linalg.norm(end - start) / PUSH_STEP)))
+        for t in np.linspace(0, 1, n + 1)[1:]:
+            if arm_force(scene, arm) > PUSH_FORCE_LIMIT:
+                break
+            yield move(start + offset + t * (end - start), 0.03, 0.003, "push")
+    here = scene.ee_poses()[arm][:3, 3] if scene is not None else end
+    yield move(np.array([here[0], here[1], clearance_z]), 0.25, 0.015, "lift from push")
