@@ -66,6 +66,8 @@ NUDGE_PRESS = 0.002
 """How far (m) the closed fingers press into an object's top while rolling or dragging it: with hard contacts
 the arm's servo turns each millimetre into about 30 N (5 mm tripped the 150 N protective stop)."""
 MAX_NUDGES = 3
+ROOMY = 0.008
+"""A grasp with this much finger clearance (m) or more counts as roomy: among those, the tallest object first."""
 PUSH_WALL_GAP = 0.01
 PUSH_STEP = 0.005
 """Steps (m) of a push, between which the arm's contact force is read."""
@@ -408,8 +410,12 @@ def expert(scene, rng, failure=None):
             if not left:
                 return
             candidates = [best_grasp(scene, s) for s in left]
-            # The object with the most room around its fingers first.
-            slot, yaw, width, clearance = max(candidates, key=lambda c: c[3])
+            # Among the grasps with room to spare, the tallest object first, else the one with the most room
+            # around its fingers: a bin holds about six objects on its floor and a trial brings up to eight
+            # items; the tall ones stand on the floor, the short ones (stable on a flat top) go on top last. A
+            # bottle released on a pile toppled out of the bin and off the table (seed 1006).
+            slot, yaw, width, clearance = max(
+                candidates, key=lambda c: (c[3] >= ROOMY, round(2 * half_height(scene, c[0]), 2), c[3]))
             if clearance < 0 and nudges[slot] < MAX_NUDGES and failure is None:
                 push = nudge(scene, slot, clearance)
                 if push is not None:
