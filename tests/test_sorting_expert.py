@@ -12,6 +12,7 @@ from cortex_sdk.sim.env import Simulation
 from cortex_sdk.sim.expert import FINGER_HALF_THICKNESS, FINGER_HALF_WIDTH, closing_direction, pile_top
 from cortex_sdk.sim.objects import set_free_pose
 from cortex_sdk.sim.scene import SimConfig
+from cortex_sdk.sim.trial import run_trial
 from cortex_sorting.expert import RELEASE_MARGIN, best_grasp, place_point, wall_clearance
 from cortex_sorting.scene import SLOTS, category, item_spec, storage
 
@@ -127,3 +128,15 @@ def test_a_standing_cup_under_a_slanted_housing_footprint_counts(sim):
     assert top == pytest.approx(floor + 2 * h + 0.001, abs=2e-3)
     # Beyond the rectangle and the cup's reach, nothing.
     assert pile_top(sim, centre - 0.05 * across, 0.0, floor, box=(0.0625, 0.03, float(angle))) == floor
+
+
+@pytest.mark.slow
+def test_expert_sorts_a_development_seed_without_a_protective_stop(sim):
+    # Development seed 1006 (issue 18), 13 objects, 7 of them items: before, the housing came down on a standing
+    # neighbour of a slanted grasp (pile_top's footprint test, ``right | object_04`` 353-395 N, five times), a
+    # held item was pressed into the bin floor on lower (169 N), the left wrist ran into its limit on the way to
+    # the trash bin, and a bottle released on a pile toppled off the table. Now every object is sorted and no
+    # intervention is needed.
+    result = run_trial(sim, lambda s: s.task.expert(s, s.rng), seed=1006)
+    assert result.success and result.credit == 1.0, result.detail
+    assert result.interventions == [], [i.detail for i in result.interventions]
