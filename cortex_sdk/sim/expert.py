@@ -355,7 +355,11 @@ def pile_top(scene, center_xy: np.ndarray, radius: float, floor_z: float, exclud
         c, s = np.cos(box[2]), np.sin(box[2])
         R = np.array([[c, -s], [s, c]])
         local = offset @ R  # rows: offsets in the rectangle's frame
-        reach = np.abs(half[:, :2] @ R)  # each footprint's extent along the rectangle's axes (conservative)
+        # Each footprint's extent along the rectangle's axes: |R|^T half (conservative). The abs of the
+        # projection, |R^T half|, let the half extents cancel at a slant: a cup 6 cm beside a grasp at
+        # 26 degrees reached 1.3 cm across instead of 3.7, and the housing came down on it (sorting
+        # seed 1002: ``right | object_01`` 379 N).
+        reach = half[:, :2] @ np.abs(R)
         over = np.all(np.abs(local) <= np.array(box[:2]) + reach, axis=1)
     tops = centre[over, 2] + half[over, 2]
     return float(max([floor_z, *tops[tops > floor_z - 0.05]])) if len(tops) else float(floor_z)
@@ -489,6 +493,44 @@ class ReplanningExpert(WaypointExpert):
             self._interventions_seen = count
             self._plan, self.goal, self.finished = None, None, False
         return super().__call__(obs)
+
+
+def wrist_safe_yaw(scene, arm, yaw: float, points, margin: float = 0.8) -> float:
+    """``yaw`` or ``yaw + pi`` (the jaws are symmetric): whichever keeps the last wrist joint inside its range.
+
+    A top-down tool's yaw is the shoulder pan less the last wrist joint (plus a constant), and the
+    differential IK follows the wrist continuously: turned from one shoe's yaw to the next, the wrist
+    can end up near a full turn, and the pan's change on the way to the bin then drives it into its
+    limit (shoebox seed 1000: ``right_wrist_3_joint`` at -2 pi, the transport stalled at y = -0.356 until the
+    deadlock detector stopped it). The wrist angle at each of ``points`` is predicted from its angle now,
+    the tool's turn (the shortest one, as a :class:`Move` turns) and the pan's change (the TCP's bearing
+    from the arm's base); the other yaw is taken only when ``yaw``'s comes within ``margin`` (rad) of
+    the limit and the other's does not come as close.
+    """
+    spec = scene.embodiment.arms[arm]
+    try:
+        pan_joint, wrist = scene.model.joint(spec.joints[0]), scene.model.joint(spec.joints[-1])
+        base = scene.data.body(spec.base_frame).xpos
+    except (KeyError, IndexError):
+        return yaw
+    if not bool(np.asarray(wrist.limited).ravel()[0]):
+        return yaw
+    limit = float(min(abs(wrist.range[0]), abs(wrist.range[1])))
+    T = scene.ee_poses()[arm]
+    yaw_now = float(np.arctan2(-T[0, 1], T[1, 1]))
+    w_now = float(scene.data.qpos[wrist.qposadr[0]])
+
+    def bearing(p):
+        return float(np.arctan2(p[1] - base[1], p[0] - base[0]))
+
+    def worst(candidate):
+        turn = (candidate - yaw_now + np.pi) % (2 * np.pi) - np.pi
+        return max(abs(w_now + bearing(p) - bearing(T[:3, 3]) - turn) for p in points)
+
+    other = yaw + np.pi if yaw < 0 else yaw - np.pi
+    if worst(yaw) > limit - margin and worst(other) < worst(yaw):
+        return other
+    return yaw
 
 
 def closing_direction(yaw: float) -> np.ndarray:
