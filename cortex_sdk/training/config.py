@@ -191,7 +191,8 @@ class FinetuneConfig(Config):
     trusts an imagined future only as far as ``w`` says. Recorded in the model config. Measured on
     pick_place/single_ur in the state mode (``runs/d8``'s data, encoder and PRO; validation seeds
     50000-50019, k = 2, temperature 0): 0.5 and ``w = 1`` 19/20 (8/20 without intervention, 38
-    interventions) against 13/20 (5/20, 107) without dropout; ``w = 0`` 16/20, ``w = 0.5`` 15/20.
+    interventions) against 13/20 (5/20, 107) without dropout; ``w = 0`` 16/20, ``w = 0.5`` 15/20. On
+    pick_place/dual_ur (``runs/dd1``'s parts, same seeds) it did not replicate: 15/20 against 17/20.
     Dropout keeps the head from leaning on an imagined future that is off by more than the grasp's
     margins (its chunk error with the real future as ``z*`` is 0.82 cm, with the PRO-best sample 1.42).
     A reactive head has no rollout token and ignores it (its model records 0)."""
