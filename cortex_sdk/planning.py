@@ -177,7 +177,7 @@ class Planner:
         if cfg.action_horizon is not None and cfg.action_horizon > mcfg.action_horizon:
             raise ConfigError(f"planner.action_horizon = {cfg.action_horizon} exceeds the trained chunk "
                               f"{mcfg.action_horizon}; lower it")
-        if cfg.goal_guidance != 1.0 and (mcfg.reactive or not mcfg.goal_dropout):
+        if cfg.goal_guidance != 1.0 and not mcfg.knows_null_goal:
             raise ConfigError(f"planner.goal_guidance = {cfg.goal_guidance} needs a Cortex head trained with "
                               "goal_dropout > 0 (finetune --objective goal_dropout=0.5); this checkpoint's "
                               f"model has goal_dropout = {mcfg.goal_dropout}{' and is reactive' if mcfg.reactive else ''}")

@@ -430,7 +430,7 @@ def check_method(config: EvalConfig) -> None:
     if not info.reactive and config.method == "reactive":
         raise ConfigError(f"{config.checkpoint} is a plan-and-act checkpoint, not the reactive baseline; "
                           "drop --baseline reactive, or pass RUN/reactive")
-    if config.goal_guidance != 1.0 and not model.config.goal_dropout:
+    if config.goal_guidance != 1.0 and not model.config.knows_null_goal:
         raise ConfigError(f"--goal-guidance {config.goal_guidance} needs a Cortex head finetuned with goal_dropout > 0; "
                           f"{config.checkpoint} never saw the null rollout token: drop --goal-guidance, or "
                           "finetune with --objective goal_dropout=0.5")

@@ -186,6 +186,11 @@ class ModelConfig(Config):
         return tuple(sorted(self.embodiments))
 
     @property
+    def knows_null_goal(self) -> bool:
+        """A planning head trained with the null rollout token (:attr:`goal_dropout`), so goal guidance applies."""
+        return not self.reactive and self.goal_dropout > 0
+
+    @property
     def direct_dim(self) -> int:
         """Width of the observation vector the action head reads directly (0 without ``policy_observation``)."""
         return self.state_dim + self.object_state_dim if self.policy_observation else 0

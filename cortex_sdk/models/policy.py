@@ -228,7 +228,7 @@ class FlowPolicy(nn.Module):
         shape = (b, self.config.action_horizon, ACTION_DIM)
         cond = self.conditioning(z_t, s_t, goal, indicator, observation, embodiment)
         if guidance != 1.0:
-            if self.reactive or not self.config.goal_dropout:
+            if not self.config.knows_null_goal:
                 raise ModelError(f"goal guidance {guidance} needs a planning head trained with goal_dropout > 0 "
                                  "(it never saw the null rollout token); use guidance 1 or retrain with "
                                  "--objective goal_dropout=0.5")

@@ -72,14 +72,6 @@ def imagined_path(video: str | Path) -> Path:
 
 
 # ---------------------------------------------------------------------- the decoder
-def _encoder_digest_of(c: Any) -> str:
-    """Digest of the text + encoder weights (EMA, as pretraining's ``finish`` measured it) of checkpoint ``c``."""
-    from cortex_sdk.training import checkpoint as ckpt
-    from cortex_sdk.training.loading import model_state
-
-    return ckpt.weights_digest(model_state(c, "ema"), ("text.", "encoder."))
-
-
 def decoder_source(checkpoint: str | Path, decoder: str | Path | None = None) -> Path:
     """The encoder checkpoint to take the decoder from: ``decoder``, else the one ``checkpoint`` was
     finetuned from (``record.json`` ``parents.encoder.path``), refused where that is not there."""
@@ -114,7 +106,8 @@ class ViewDecoder:
 
     def __init__(self, checkpoint: str | Path, decoder: str | Path | None = None, sim: Any = None) -> None:
         from cortex_sdk.training import Checkpoint
-        from cortex_sdk.training.loading import load_decoder, load_input_normalization, record_model_config
+        from cortex_sdk.training.loading import load_decoder, load_input_normalization, model_state, record_model_config
+        from cortex_sdk.training.stages import encoder_digest
 
         ft = Checkpoint.open(checkpoint)
         self.source = decoder_source(checkpoint, decoder)
@@ -125,7 +118,8 @@ class ViewDecoder:
         if not any(k.startswith("decoder.") for k in enc.tensors("model")):
             raise CheckpointError(f"encoder checkpoint {self.source} holds no decoder.* weights; pass --decoder with "
                                   "an encoder checkpoint written by `cortex pretrain-encoder`")
-        want, have = ft.record.get("encoder_digest"), _encoder_digest_of(enc)
+        # EMA weights: the ones pretraining's ``finish`` digested.
+        want, have = ft.record.get("encoder_digest"), encoder_digest(model_state(enc, "ema"))
         if not want:
             raise CheckpointMismatchError(f"checkpoint {checkpoint} records no encoder_digest, so no decoder can be "
                                           "shown to fit its latent space; finetune it again with this SDK")

@@ -70,9 +70,11 @@ def _named(*modules: tuple[str, nn.Module | None]) -> list[tuple[str, nn.Paramet
     return out
 
 
-def encoder_digest(model: CortexModel) -> str:
-    """Identity of the text + encoder weights (names PRO's input space and the latent cache)."""
-    return ckpt.weights_digest(model.state_dict(), ("text.", "encoder."))
+def encoder_digest(model: CortexModel | dict[str, torch.Tensor]) -> str:
+    """Identity of the text + encoder weights (names PRO's input space and the latent cache), of a model
+    or of a checkpoint's state dict."""
+    state = model if isinstance(model, dict) else model.state_dict()
+    return ckpt.weights_digest(state, ("text.", "encoder."))
 
 
 def _model_config(name: str, data_cameras: Sequence[str], overrides: Sequence[str]) -> ModelConfig:
