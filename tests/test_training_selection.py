@@ -22,6 +22,7 @@ from cortex_sdk.training.selection import (  # noqa: E402
     SelectionConfig,
     candidates,
     select_checkpoint,
+    selection_key,
 )
 from cortex_sdk.training.stages import fitting_overrides  # noqa: E402
 
@@ -61,7 +62,7 @@ def test_the_best_candidate_on_validation_seeds_becomes_a_checkpoint(reactive, t
     assert {(r["step"], r["weights"]) for r in rows} == {(s, w) for s in (100, 200, 300) for w in ("ema", "model")}
     assert result["seeds"] == [VALIDATION_SEED_START, VALIDATION_SEED_START + 1]
     best = result["chosen"]
-    assert best == max(rows, key=lambda r: (r["successes"], r["credit"] or 0.0, r["step"]))
+    assert best == max(rows, key=selection_key)
     written = Checkpoint.open(out)
     assert written.record["selection"]["chosen"] == best and written.info.reactive
     chosen = model_state(Checkpoint.open(best["checkpoint"]), best["weights"])
@@ -90,3 +91,18 @@ def test_the_recipe_keeps_the_snapshots_it_is_asked_for():
         kept = [s for s in range(every, steps, every)]
         assert len(kept) == min(keep, steps - 1), (steps, keep, kept)
     assert _train(config, 6000).keep_every == 0  # no selection, no snapshots
+
+
+def test_selection_prefers_fewer_rescues_when_successes_tie():
+    """Two heads with the same successes: the one that needed fewer interventions wins, before credit;
+    a full tie goes to the later step."""
+    def row(step, successes, clean, interventions, credit):
+        return {"step": step, "successes": successes, "successes_without_intervention": clean,
+                "interventions": interventions, "credit": credit}
+    rescued = row(4000, 9, 3, 15, 0.95)
+    clean = row(2000, 9, 6, 5, 0.90)
+    assert max([rescued, clean], key=selection_key) is clean
+    assert max([clean, row(2000, 9, 5, 2, 0.99)], key=selection_key) is clean  # clean successes first
+    assert max([row(8000, 10, 0, 40, 0.5), clean], key=selection_key)["step"] == 8000  # successes first
+    late = row(6000, 9, 6, 5, 0.90)
+    assert max([clean, late], key=selection_key) is late

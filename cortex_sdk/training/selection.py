@@ -16,8 +16,13 @@ validation seeds that reach the evaluation range, and the evaluation protocol
 refuses any that were training seeds, so nothing is ever tuned on the seeds a
 result is reported on.
 
-Best: the most successes, then the higher mean credit, then the later step
-(the run's end on a tie).
+Best (:func:`selection_key`): the most successes, then the most successes without
+intervention, then the fewest interventions, then the higher mean credit, then the later step
+(the run's end on a tie). A rescued trial counts as a success, and ten or twenty trials rarely
+separate two heads by successes alone; how often the robot needed rescuing does. Measured on
+pick_place/single_ur (state, ``runs/d8``'s reactive head, validation seeds 50000-50049): the
+step-4000 EMA weights 44/50 with 17 without intervention and 153 interventions, the step-10000
+ones 46/50 with 29 and 56.
 """
 
 from __future__ import annotations
@@ -80,6 +85,13 @@ def candidates(checkpoint: str | Path) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
+def selection_key(row: dict[str, Any]) -> tuple:
+    """Order of candidates (larger is better): successes, successes without intervention, fewer
+    interventions, mean credit, later step."""
+    return (row["successes"], row["successes_without_intervention"], -row["interventions"],
+            row["credit"] or 0.0, row["step"])
+
+
 def select_checkpoint(config: SelectionConfig, progress: bool = False) -> dict[str, Any]:
     """Run every candidate on the validation seeds; write the best to ``config.out``; return the table."""
     from cortex_sdk.evaluation import EvalConfig, run_evaluation
@@ -106,9 +118,10 @@ def select_checkpoint(config: SelectionConfig, progress: bool = False) -> dict[s
                 group = results["groups"][0]
                 rows.append({"step": step, "weights": weights, "checkpoint": str(path),
                              "successes": group["successes"], "trials": group["trials"],
-                             "credit": group["credit"]["value"],
+                             "successes_without_intervention": group["successes_without_intervention"],
+                             "interventions": group["interventions"], "credit": group["credit"]["value"],
                              "trials_with_intervention": group["trials_with_intervention"]})
-    best = max(rows, key=lambda r: (r["successes"], r["credit"] or 0.0, r["step"]))
+    best = max(rows, key=selection_key)
     selection = {"method": method, "seeds": [config.seed_start, config.seed_start + config.trials],
                  "action_temperature": config.action_temperature, "chosen": best, "candidates": rows}
     write_selected(Path(best["checkpoint"]), best["weights"], out, selection)
