@@ -235,6 +235,12 @@ def test_more_clients_than_the_bound_get_503(world):
         with contextlib.ExitStack() as held:
             for _ in range(MAX_CONNECTIONS):
                 held.enter_context(connect(server.url))
+            # The server counts a client when its handler thread starts, just after the handshake the
+            # client returned from: wait until all are counted, or the next one can race past the gate.
+            deadline = time.monotonic() + 10
+            while server.connections < MAX_CONNECTIONS and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert server.connections == MAX_CONNECTIONS
             with pytest.raises(ConfigError, match="HTTP 503"):
                 RemotePolicy(server.url).health()
         deadline = time.monotonic() + 10
