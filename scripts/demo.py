@@ -7,12 +7,13 @@
        cortex train --task pick_place --embodiment single_ur --obs state --preset tiny --episodes 200 \
            --encoder-steps 600 --pro-steps 400 --finetune-steps 10000 --no-reactive \
            --set failure_rate=0.1 --set action_noise=0 --set finetune_batch_size=256 \
-           --set finetune_stage=1 --out runs/demo
+           --set finetune_stage=1 --model policy_dim=256 --model policy_layers=3 --out runs/demo
 
-   The shipped weights are that recipe's Cortex head (``goal_dropout`` 0.5, the default since
-   this checkpoint) finetuned on the data, encoder and PRO of the recipe run ``runs/d8`` (at
-   ``d884be1``): chosen on validation seeds 50000-50019, where it succeeded 19/20 against the
-   previous demo checkpoint's 18/20 (docs/results/pick_place.md).
+   The shipped weights are that recipe's Cortex head (``goal_dropout`` 0.5; a 256-wide, 3-layer
+   action head) trained on the data of the recipe run ``runs/d8`` (at ``d884be1``), with an encoder and
+   PRO pretrained there for that head: chosen on validation seeds 50000-50049, where it succeeded
+   50/50 (38 without intervention) against the previous demo checkpoint's 45/50 (18)
+   (docs/results/pick_place.md).
    Why the state mode: it is the pipeline's upper bound, and the vision policies of this recipe do
    not yet do the task reliably (docs/results/pick_place.md).
 2. ``cortex deploy`` on pick_place / single_ur for three held-out seeds (100000-100002, seeds no
@@ -39,7 +40,7 @@ OUT = ROOT / "outputs" / "demo"
 TASK, EMBODIMENT = "pick_place", "single_ur"
 RECIPE = dict(task=TASK, embodiment=EMBODIMENT, preset="tiny", observation="state", episodes=200, failure_rate=0.1,
               action_noise=0.0, encoder_steps=600, pro_steps=400, finetune_steps=10000, finetune_batch_size=256,
-              finetune_stage="1", reactive=False)
+              finetune_stage="1", reactive=False, model=("policy_dim=256", "policy_layers=3"))
 SEEDS = (100000, 100001, 100002)
 """Held-out seeds: no demonstration of the recipe (seeds 0-199) was recorded with them."""
 
