@@ -82,6 +82,8 @@ PUSH_FORCE_LIMIT = 60.0
 """A nudged object's predicted leading end stays this far (m) inside its container's walls."""
 """Nudges per object before the expert tries its best grasp anyway."""
 SETTLE_CHECKS = 8
+STRAY_REST_CHECKS = 5
+"""An object released in its bin but not placed is picked again once it has rested this many 0.2 s checks."""
 """After a nudge, wait up to this many 0.2 s holds for the object to come to rest before planning its grasp."""
 GRASP_SHIFT_MAX = 0.006
 """Furthest a grasp's centre is shifted from the object's, away from a wall (m): the pads still clear it by
@@ -400,6 +402,7 @@ def expert(scene, rng, failure=None):
     layout, table = scene.layout, scene.layout.table
     injected = {"done": False}
     nudges = collections.Counter()
+    rests = collections.Counter()
 
     def plan():
         while True:
@@ -408,7 +411,20 @@ def expert(scene, rng, failure=None):
             # (seed 1004: a can re-picked twice, then off the table).
             left = [s for s in undelivered(scene) if not is_sorted(scene, s)]
             if not left:
-                return
+                # Released in its bin but not placed: still settling, or come to rest over a wall (on the rim,
+                # leaning out). The plan waits for it to settle, then picks it again (seed 1002: a box at rest on
+                # the item bin's rim; the plan had ended and the arms stood still to the time limit).
+                unsorted = [s for s in scene.task_state["active"] if not is_sorted(scene, s)]
+                if not unsorted:
+                    return
+                resting = [s for s in unsorted if not scene.held(SLOTS[s]) and scene.at_rest(SLOTS[s], speed=0.01)]
+                rested = collections.Counter({s: rests[s] + 1 for s in resting})
+                rests.clear()
+                rests.update(rested)
+                left = [s for s in resting if rests[s] >= STRAY_REST_CHECKS]
+                if not left:
+                    yield Move([None] * n_arms, [None] * n_arms, [0.0] * n_arms, dwell_s=0.2, label="settle")
+                    continue
             candidates = [best_grasp(scene, s) for s in left]
             # Among the grasps with room to spare, the tallest object first, else the one with the most room
             # around its fingers: a bin holds about six objects on its floor and a trial brings up to eight
