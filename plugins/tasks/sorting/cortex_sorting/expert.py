@@ -305,67 +305,59 @@ def wall_clearance(layout, xy, yaw: float, width: float, grasp_z: float) -> floa
     return float(best)
 
 
+PLACE_TURNS = (0.0, np.pi / 4, -np.pi / 4, np.pi / 2)
+"""Turns (rad) of the tool between the grasp and the release the expert considers: the fingers of a release
+closing diagonally fit between neighbours that a release closing along a wall's normal would land on."""
+PACK_GAP = 0.005
+"""A floor spot counts as free when the item and the open fingers beside it clear every footprint in the bin
+by this much (m); among free spots the one hugging the walls (a corner first) wins, so the floor packs."""
+PACK_LATTICE = 15
+"""Candidate release spots per axis over the bin floor."""
+
+
 def place_point(scene, target_bin, slot: int, width: float, yaw: float, tip: float, rng,
                 held_above_centre: float = 0.0) -> np.ndarray:
-    """TCP release point on the bin floor where the item lands clear of what already lies there.
+    """TCP release point for a release with the grasp's ``yaw`` (:func:`release_pose` with no turn)."""
+    return release_pose(scene, target_bin, slot, width, yaw, tip, rng, held_above_centre, turns=(0.0,))[0]
 
-    Candidate spots form a lattice over the bin floor, kept away from the walls by what opens
-    there: along the fingers' closing direction the fingers opening around an item ``width``
-    wide, across it the item's own footprint; spots outside the embodiment's workspace box
-    (less :data:`WORKSPACE_MARGIN`) are dropped while any is left. The spot with the widest gap to the footprints
-    already in the bin wins (the corners fill first and items stand on the floor, not on one
-    another: an item released on a pile topples and may bounce out of the bin). The release is
-    1 cm above the floor, or above whatever lies under the item's footprint if no spot is free.
+
+def release_pose(scene, target_bin, slot: int, width: float, yaw: float, tip: float, rng,
+                 held_above_centre: float = 0.0, turns=PLACE_TURNS) -> tuple[np.ndarray, float]:
+    """(TCP release point, release yaw) on the bin floor where the item lands clear of what already lies there.
+
+    Candidate spots form a lattice over the bin floor for each release yaw (the grasp's ``yaw`` turned by
+    each of ``turns``), kept away from the walls by what opens there: along the fingers' closing direction
+    the fingers opening around an item ``width`` wide, across it the item's own footprint; spots outside the
+    embodiment's workspace box (less :data:`WORKSPACE_MARGIN`) are dropped while any is left. A spot where
+    the item goes down to the floor beats any raised one. Among floor spots whose gap (the item and the
+    fingers beside it to the footprints already in the bin) is at least :data:`PACK_GAP`, the one nearest
+    the walls wins (a corner, then along a wall next to what stands there: the floor packs; the widest-gap
+    spot spread the first items over the floor and left room for about five, while a trial brings up to
+    eight items); with none, the widest gap. The release is 1 cm above the floor, or above whatever lies
+    under the item's footprint if no spot is free.
     The finger tips stay above whatever lies under the fingers, the housing above whatever lies under
-    it (a standing neighbour is taller than the fingers are long); spots where the item still goes
-    down to the floor come first. ``held_above_centre`` is how far the TCP holds above the item's
-    centre (a grasp raised for the finger tips or the housing): the TCP goes that much higher, or
-    the item is driven into the floor.
+    it (a standing neighbour is taller than the fingers are long). ``held_above_centre`` is how far the TCP
+    holds above the item's centre (a grasp raised for the finger tips or the housing): the TCP goes that
+    much higher, or the item is driven into the floor.
     """
     own = footprint(scene, slot)
     inside = [s for s in scene.task_state["active"] if s != slot and target_bin.contains(position(scene, s))]
     pos = [position(scene, s) for s in inside]
     radii = [footprint(scene, s) for s in inside]
-    close = np.abs(closing_direction(yaw))
-    finger_reach = (width + RELEASE_MARGIN) / 2 + FINGER_HALF_THICKNESS * 2 + 0.006
-    across = own + 0.006
-    margin = np.maximum(close * finger_reach + (1 - close) * across, across)
-    span = np.maximum(target_bin.inner_half - margin, 0.0)
-    gx, gy = np.meshgrid(np.linspace(-1, 1, 9), np.linspace(-1, 1, 9))
-    spots = target_bin.center[:2] + np.stack([gx.ravel(), gy.ravel()], axis=1) * span
-    spots = spots + rng.uniform(-0.002, 0.002, spots.shape)
-    # Only spots the TCP can reach: the IK keeps it inside the workspace box, and a release point
-    # beyond it is never arrived at (the humanoid's bins reach 8 cm past its box: the arm strained
-    # at the limit until the oscillation detector fired). A bin wholly inside the box keeps every spot.
+    floor = float(target_bin.center[2])
+    held = scene.object_names.index(SLOTS[slot])
+    lowest = max(floor + RELEASE_HEIGHT + half_height(scene, slot) + held_above_centre, floor + tip + 0.004)
     box = scene.embodiment.limits.workspace
-    reachable = np.all((spots >= box.lower[:2] + WORKSPACE_MARGIN) & (spots <= box.upper[:2] - WORKSPACE_MARGIN), axis=1)
-    if np.any(reachable):
-        spots = spots[reachable]
-
     half_span = (width + RELEASE_MARGIN) / 2 + FINGER_HALF_THICKNESS
-    finger_offset = half_span * closing_direction(yaw)
 
-    def gap(xy):
+    def gap(xy, finger_offset):
         """Room between the item (and the fingers beside it) and the footprints already in the bin."""
         item = min((float(np.linalg.norm(q[:2] - xy)) - r - own for q, r in zip(pos, radii)), default=1.0)
         fingers = min((float(np.linalg.norm(q[:2] - (xy + sign * finger_offset))) - r - FINGER_HALF_WIDTH
                        for q, r in zip(pos, radii) for sign in (1.0, -1.0)), default=1.0)
         return min(item, fingers)
 
-    tall = half_height(scene, slot) > target_bin.wall_height / 2
-
-    def score(xy):
-        # A tall item (taller than the walls when standing) may topple at release: away from the walls.
-        wall = float(np.min(target_bin.inner_half - np.abs(xy - target_bin.center[:2])))
-        g = gap(xy)
-        return min(g, 0.02) + 0.5 * wall if tall else g
-
-    floor = float(target_bin.center[2])
-    held = scene.object_names.index(SLOTS[slot])
-    angle = float(np.arctan2(finger_offset[1], finger_offset[0]))
-    lowest = max(floor + RELEASE_HEIGHT + half_height(scene, slot) + held_above_centre, floor + tip + 0.004)
-
-    def release_z(xy) -> float:
+    def release_z(xy, finger_offset) -> float:
         pile = [q[2] + half_height(scene, s) for s, q, r in zip(inside, pos, radii)
                 if np.linalg.norm(q[:2] - xy) < r + own - 0.01]  # footprints are circumscribed circles
         bottom = max([floor, *pile]) + RELEASE_HEIGHT
@@ -374,15 +366,59 @@ def place_point(scene, target_bin, slot: int, width: float, yaw: float, tip: flo
         # floor (300 N measured) while lowering.
         under_fingers = max(pile_top(scene, xy + sign * finger_offset, FINGER_HALF_WIDTH + 0.004, floor,
                                      exclude=(held,)) for sign in (1.0, -1.0))
+        angle = float(np.arctan2(finger_offset[1], finger_offset[0]))
         under_housing = pile_top(scene, xy, 0.0, floor, exclude=(held,),
                                  box=(HOUSING_HALF[0], HOUSING_HALF[1], angle))
         return max(bottom + half_height(scene, slot) + held_above_centre, floor + tip + 0.004,
                    under_fingers + tip + 0.004, under_housing - HOUSING_BOTTOM + HOUSING_CLEARANCE)
 
-    heights = [release_z(xy) for xy in spots]
-    # A spot where the item can go down to the floor beats any raised one; among those, the widest gap.
-    best = int(np.argmax([score(xy) - (1.0 if z > lowest + 1e-6 else 0.0) for xy, z in zip(spots, heights)]))
-    return np.array([*spots[best], heights[best]])
+    options = []  # (rank, score, xy, z, yaw)
+    for k, turn in enumerate(turns):
+        place_yaw = yaw + turn
+        d = closing_direction(place_yaw)
+        close = np.abs(d)
+        finger_reach = np.abs(d) * ((width + RELEASE_MARGIN) / 2 + FINGER_HALF_THICKNESS * 2 + 0.006) \
+            + np.abs(d[::-1]) * (FINGER_HALF_WIDTH + 0.006)  # an open finger's corner, along each axis
+        across = own + 0.006
+        margin = np.maximum(finger_reach, across)
+        span = np.maximum(target_bin.inner_half - margin, 0.0)
+        g = np.linspace(-1, 1, PACK_LATTICE)
+        gx, gy = np.meshgrid(g, g)
+        spots = target_bin.center[:2] + np.stack([gx.ravel(), gy.ravel()], axis=1) * span
+        spots = spots + rng.uniform(-0.002, 0.002, spots.shape)
+        # Only spots the TCP can reach: the IK keeps it inside the workspace box, and a release point
+        # beyond it is never arrived at (the humanoid's bins reach 8 cm past its box: the arm strained
+        # at the limit until the oscillation detector fired). A bin wholly inside the box keeps every spot.
+        reachable = np.all((spots >= box.lower[:2] + WORKSPACE_MARGIN) & (spots <= box.upper[:2] - WORKSPACE_MARGIN),
+                           axis=1)
+        if np.any(reachable):
+            spots = spots[reachable]
+        finger_offset = half_span * d
+        del close
+        for xy in spots:
+            gp = gap(xy, finger_offset)
+            if gp < PACK_GAP and options and options[0][0] == 2:
+                continue  # a packed floor spot is already known: skip the costlier height checks
+            z = release_z(xy, finger_offset)
+            on_floor = z <= lowest + 1e-6
+            wall = np.sort(target_bin.inner_half - np.abs(xy - target_bin.center[:2]))
+            if on_floor and gp >= PACK_GAP:
+                # Nearest a wall, then nearest the corner along it; the grasp's own yaw breaks ties.
+                option = (2, -float(wall[0]) - 0.3 * float(wall[1]) - 0.002 * k, xy, z, place_yaw)
+            elif on_floor:
+                option = (1, gp, xy, z, place_yaw)
+            else:
+                # On what already lies there: a flat support under the item's footprint (a can's or a box's top,
+                # not the edge between two), low, and away from the walls (an item released on the edge of a
+                # pile tipped onto the bin's rim, seed 1002, or leaned out over it, seeds 1004 and 1012).
+                ring = [pile_top(scene, xy + 0.7 * own * np.array([np.cos(a), np.sin(a)]), 0.0, floor,
+                                 exclude=(held,)) for a in np.linspace(0, 2 * np.pi, 6, endpoint=False)]
+                flat = max(ring) - min(ring)
+                option = (0, -flat - 0.3 * (z - lowest) + 0.3 * float(wall[0]), xy, z, place_yaw)
+            if not options or option[:2] > options[0][:2]:
+                options = [option]
+    _, _, xy, z, place_yaw = options[0]
+    return np.array([*xy, z]), float(place_yaw)
 
 
 def half_height(scene, slot: int) -> float:
@@ -466,19 +502,24 @@ def expert(scene, rng, failure=None):
                 injected["done"] = True
                 perturb = pick_place_perturbation(failure, rng, layout.bin_for(not cat.trash).center + [0, 0, 0.08])
             pre = pregrasp_command(width, gripper.stroke) if gripper else 0.0
-            place = place_point(scene, target_bin, slot, width, yaw, tip, rng, held_above_centre=grasp[2] - p[2])
+            place, place_yaw = release_pose(scene, target_bin, slot, width, yaw, tip, rng,
+                                            held_above_centre=grasp[2] - p[2])
             let_go = pregrasp_command(width, gripper.stroke, RELEASE_MARGIN) if gripper else 0.0
             # The jaws are symmetric: the yaw (or its half turn) that keeps the last wrist joint inside its
             # range (seed 1006: ``left_wrist_3_joint`` at 2 pi, the arm stalled short of the trash bin until
             # the deadlock detector stopped it).
+            turn = place_yaw - yaw
             yaw = wrist_safe_yaw(scene, arm, yaw, [grasp, place])
+            # The release's turn from the grasp (the jaws are symmetric: at most a quarter turn), its yaw kept
+            # inside the wrist's range too.
+            place_yaw = wrist_safe_yaw(scene, arm, yaw + (turn + np.pi / 2) % np.pi - np.pi / 2, [place])
             # How far the object reaches below the TCP as planned (its centre under the grasp point, as it lies).
             planned_below = float(grasp[2] - p[2] + half_height(scene, slot))
             hold = hold_command(width, gripper.stroke, gripper.max_force, SQUEEZE_N) if gripper else 1.0
             released_at = None
             for move in pick_place_moves(arm, n_arms, grasp, yaw, place,
                                          CLEARANCE_Z + table.top_z, perturb, pregrasp=pre, release=let_go,
-                                         grip=hold,
+                                         grip=hold, place_yaw=place_yaw,
                                          park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
                                                              scene.embodiment.limits.workspace)):
                 if move.label == "descend":
