@@ -291,8 +291,11 @@ def wall_clearance(layout, xy, yaw: float, width: float, grasp_z: float) -> floa
     n = np.array([-d[1], d[0]])
     reach = (width + 0.025) / 2 + 2 * FINGER_HALF_THICKNESS  # outer face of an open finger
     # Along each finger's closing sweep, not only where it lands: a finger outside a wall would close through it.
+    # Every 3 mm of it, across its whole thickness too: sampled at its outer face and at 0.4 and 0.7 of its
+    # reach, a finger straddling the tote's 1 cm wall passed with 1.6 mm to spare (seed 1011: ``left | tote``
+    # 575-652 N on descend, 88 stops).
     fingers = [np.asarray(xy) + a * f * reach * d + b * FINGER_HALF_WIDTH * n
-               for a in (1, -1) for b in (1, -1) for f in (0.4, 0.7, 1.0)]
+               for a in (1, -1) for b in (1, -1) for f in np.linspace(0.4, 1.0, 13)]
     housing = [np.asarray(xy) + a * HOUSING_HALF[0] * d + b * HOUSING_HALF[1] * n
                for a in (1, 0, -1) for b in (1, -1)]
     tip_z = grasp_z - TIP_DEPTH  # the project gripper (GripperConfig defaults)
@@ -439,8 +442,14 @@ def expert(scene, rng, failure=None):
     injected = {"done": False}
     nudges = collections.Counter()
     rests = collections.Counter()
+    stops = collections.Counter()
+    current = {"slot": None, "seen": 0}
 
     def plan():
+        # The plan restarts after every intervention: one that stopped a pick or a nudge counts against its object.
+        if len(scene.interventions) > current["seen"] and current["slot"] is not None:
+            stops[current["slot"]] += 1
+        current["seen"], current["slot"] = len(scene.interventions), None
         while True:
             # An object placed on what already lies in its bin (the strict check has no height limit) stands
             # higher than delivered() looks: picked out of the pile again, it was squeezed against the pile
@@ -466,8 +475,16 @@ def expert(scene, rng, failure=None):
             # around its fingers: a bin holds about six objects on its floor and a trial brings up to eight
             # items; the tall ones stand on the floor, the short ones (stable on a flat top) go on top last. A
             # bottle released on a pile toppled out of the bin and off the table (seed 1006).
+            # An object whose pick or nudge was stopped by an intervention waits behind the others, and one with
+            # no wall- and neighbour-free grasp behind those that have one: removing a neighbour often frees it
+            # (seed 1011: a cup 1.6 cm from the tote's wall, a wrapper beside it; the taller cup was chosen, its
+            # grasp put a finger on the wall, 87 stops, while the wrapper had a free grasp).
+            # Among those with none, the flattest first: its nudge drags a low object, not a tall one that tips
+            # under the pressing fingers (the cup's push stopped at 168 N; the wrapper's moved it free).
             slot, yaw, width, clearance = max(
-                candidates, key=lambda c: (c[3] >= ROOMY, round(2 * half_height(scene, c[0]), 2), c[3]))
+                candidates, key=lambda c: (-stops[c[0]], c[3] >= ROOMY, c[3] >= 0,
+                                           (1 if c[3] >= 0 else -1) * round(2 * half_height(scene, c[0]), 2), c[3]))
+            current["slot"] = slot
             if clearance < 0 and nudges[slot] < MAX_NUDGES and failure is None:
                 push = nudge(scene, slot, clearance)
                 if push is not None:
