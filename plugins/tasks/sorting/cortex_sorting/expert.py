@@ -160,13 +160,25 @@ def reaches(scene, slot: int, z: float, tip: float) -> bool:
     return z - tip <= position(scene, slot)[2] + half_height(scene, slot) - 0.015
 
 
-def best_grasp(scene, slot: int) -> tuple[int, float, float, float]:
-    """(slot, yaw, grasp width, finger clearance) of the best top-down grasp of an object."""
+def best_grasp(scene, slot: int, avoid=()) -> tuple[int, float, float, float]:
+    """(slot, yaw, grasp width, finger clearance) of the best top-down grasp of an object; a grasp within
+    0.2 rad (the jaws are symmetric: modulo a half turn) of a yaw in ``avoid`` (one an intervention stopped)
+    comes after every other, while there is another."""
+    options = grasp_options(scene, slot)
+
+    def avoided(yaw):
+        return any(abs((yaw - a + np.pi / 2) % np.pi - np.pi / 2) < 0.2 for a in avoid)
+
+    if all(avoided(yaw) for yaw, _ in options):
+        avoid = ()
     p = position(scene, slot)
     near = neighbours(scene, slot, p)
     support, tip = support_z(scene, slot), tip_depth(scene)
     scored = []
-    for yaw, w in grasp_options(scene, slot):
+    for yaw, w in options:
+        if avoided(yaw):
+            scored.append((yaw, w, -2.0))
+            continue
         z = grasp_z(scene, slot, support, tip, yaw)
         xy = grasp_centre(scene, slot, yaw, w)
         # A grasp whose fingers cannot reach the object under a tall neighbour's top, or would land on a
@@ -443,13 +455,16 @@ def expert(scene, rng, failure=None):
     nudges = collections.Counter()
     rests = collections.Counter()
     stops = collections.Counter()
-    current = {"slot": None, "seen": 0}
+    current = {"slot": None, "seen": 0, "yaw": None}
+    failed = collections.defaultdict(list)  # per object, the grasp yaws an intervention stopped
 
     def plan():
         # The plan restarts after every intervention: one that stopped a pick or a nudge counts against its object.
         if len(scene.interventions) > current["seen"] and current["slot"] is not None:
             stops[current["slot"]] += 1
-        current["seen"], current["slot"] = len(scene.interventions), None
+            if current["yaw"] is not None:
+                failed[current["slot"]].append(current["yaw"])
+        current["seen"], current["slot"], current["yaw"] = len(scene.interventions), None, None
         while True:
             # An object placed on what already lies in its bin (the strict check has no height limit) stands
             # higher than delivered() looks: picked out of the pile again, it was squeezed against the pile
@@ -470,7 +485,7 @@ def expert(scene, rng, failure=None):
                 if not left:
                     yield Move([None] * n_arms, [None] * n_arms, [0.0] * n_arms, dwell_s=0.2, label="settle")
                     continue
-            candidates = [best_grasp(scene, s) for s in left]
+            candidates = [best_grasp(scene, s, failed[s]) for s in left]
             # Among the grasps with room to spare, the tallest object first, else the one with the most room
             # around its fingers: a bin holds about six objects on its floor and a trial brings up to eight
             # items; the tall ones stand on the floor, the short ones (stable on a flat top) go on top last. A
@@ -484,8 +499,11 @@ def expert(scene, rng, failure=None):
             slot, yaw, width, clearance = max(
                 candidates, key=lambda c: (-stops[c[0]], c[3] >= ROOMY, c[3] >= 0,
                                            (1 if c[3] >= 0 else -1) * round(2 * half_height(scene, c[0]), 2), c[3]))
-            current["slot"] = slot
-            if clearance < 0 and nudges[slot] < MAX_NUDGES and failure is None:
+            current["slot"], current["yaw"] = slot, None
+            # Each stopped attempt earns the object another nudge (up to three more): the grasp that was
+            # stopped comes after every other, and a nudge may free it (seed 1005: a grasp with a finger
+            # on the tote's wall repeated 100 times).
+            if clearance < 0 and nudges[slot] < MAX_NUDGES + min(stops[slot], 3) and failure is None:
                 push = nudge(scene, slot, clearance)
                 if push is not None:
                     nudges[slot] += 1
@@ -503,6 +521,7 @@ def expert(scene, rng, failure=None):
                             break
                         yield Move([None] * n_arms, [None] * n_arms, [0.0] * n_arms, dwell_s=0.2, label="settle")
                     continue
+            current["yaw"] = yaw
             cat = category(slot)
             target_bin = layout.bin_for(cat.trash)
             ee = scene.ee_poses()[:, :3, 3]
