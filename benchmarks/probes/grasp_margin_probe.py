@@ -8,6 +8,11 @@ scripted expert's grasp puts the TCP at the item centre, the tips 1 cm above the
 palm 1 cm above the item top (pick_place, project gripper).
 
     python benchmarks/probes/grasp_margin_probe.py --checkpoint RUN/reactive --seeds 50000,50019
+
+``--ticks N`` also prints the N ticks before each stop: the running chunk's commanded TCP height
+against the measured one, the gripper command, and the hand against the item. The scripted expert
+holds its height still between closing the gripper and lifting (relative z 0.00 cm in the recorded
+chunks), so a target below the measured TCP there is the policy pushing down on what it grasps.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ def main() -> None:
     parser.add_argument("--task", default="pick_place")
     parser.add_argument("--embodiment", default="single_ur")
     parser.add_argument("--window", type=int, default=30, help="ticks before a stop to look at")
+    parser.add_argument("--ticks", type=int, default=0, help="print this many ticks before each stop (0: none)")
     args = parser.parse_args()
     embodiment = registry.load_embodiment(args.embodiment)
     task, _ = registry.check_pairing(args.task, embodiment)
@@ -44,6 +50,7 @@ def main() -> None:
         layout = scene.layout
         gripper = embodiment.arms[0].gripper
         track: list[tuple[int, float, float, float]] = []
+        commands: list[dict] = []
 
         def on_tick(dep: Deployment) -> None:
             from cortex_pick_place.checks import item_position
@@ -52,6 +59,13 @@ def main() -> None:
             item = item_position(scene)
             track.append((dep.tick, float(tcp[2] - item[2]), float(tcp[2] - gripper.tip_depth - layout.source.center[2]),
                           float(np.linalg.norm(tcp[:2] - item[:2]))))
+            row = {"tick": dep.tick, "target_minus_tcp_cm": None, "grip": None,
+                   "tcp_minus_item_cm": round(100 * track[-1][1], 2), "xy_offset_cm": round(100 * track[-1][3], 2)}
+            if dep.running is not None:
+                row0, targets = dep.running
+                i = min(max(dep.tick - row0, 0), len(targets) - 1)
+                row["target_minus_tcp_cm"], row["grip"] = round(100 * float(targets[i, 2] - tcp[2]), 2), round(float(targets[i, 9]), 2)
+            commands.append(row)
 
         log = DecisionLog(f"/tmp/grasp_probe_{seed}.jsonl")
         try:
@@ -71,6 +85,8 @@ def main() -> None:
                    "xy_offset_at_lowest_cm": round(100 * low[3], 2)}
             out.append(row)
             print(json.dumps(row))
+            for tick in (c for c in commands if ev["tick"] - args.ticks <= c["tick"] < ev["tick"]):
+                print("    " + json.dumps(tick))
         print(json.dumps({"seed": seed, "success": report.get("success"), "interventions": len(events)}))
         backend.close()
         policy.close()
