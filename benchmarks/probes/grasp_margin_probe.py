@@ -50,7 +50,7 @@ def main() -> None:
         layout = scene.layout
         gripper = embodiment.arms[0].gripper
         track: list[tuple[int, float, float, float]] = []
-        commands: list[dict] = []
+        commands: list[tuple[float | None, float | None]] = []
 
         def on_tick(dep: Deployment) -> None:
             from cortex_pick_place.checks import item_position
@@ -59,13 +59,12 @@ def main() -> None:
             item = item_position(scene)
             track.append((dep.tick, float(tcp[2] - item[2]), float(tcp[2] - gripper.tip_depth - layout.source.center[2]),
                           float(np.linalg.norm(tcp[:2] - item[:2]))))
-            row = {"tick": dep.tick, "target_minus_tcp_cm": None, "grip": None,
-                   "tcp_minus_item_cm": round(100 * track[-1][1], 2), "xy_offset_cm": round(100 * track[-1][3], 2)}
+            command = (None, None)  # (target z - TCP z, gripper), aligned with track
             if dep.running is not None:
                 row0, targets = dep.running
                 i = min(max(dep.tick - row0, 0), len(targets) - 1)
-                row["target_minus_tcp_cm"], row["grip"] = round(100 * float(targets[i, 2] - tcp[2]), 2), round(float(targets[i, 9]), 2)
-            commands.append(row)
+                command = (round(100 * float(targets[i, 2] - tcp[2]), 2), round(float(targets[i, 9]), 2))
+            commands.append(command)
 
         log = DecisionLog(f"/tmp/grasp_probe_{seed}.jsonl")
         try:
@@ -85,8 +84,11 @@ def main() -> None:
                    "xy_offset_at_lowest_cm": round(100 * low[3], 2)}
             out.append(row)
             print(json.dumps(row))
-            for tick in (c for c in commands if ev["tick"] - args.ticks <= c["tick"] < ev["tick"]):
-                print("    " + json.dumps(tick))
+            for (tick, tcp_item, _, xy), (target, grip) in zip(track, commands):
+                if ev["tick"] - args.ticks <= tick < ev["tick"]:
+                    print("    " + json.dumps({"tick": tick, "target_minus_tcp_cm": target, "grip": grip,
+                                               "tcp_minus_item_cm": round(100 * tcp_item, 2),
+                                               "xy_offset_cm": round(100 * xy, 2)}))
         print(json.dumps({"seed": seed, "success": report.get("success"), "interventions": len(events)}))
         backend.close()
         policy.close()
