@@ -391,7 +391,6 @@ def release_pose(scene, target_bin, slot: int, width: float, yaw: float, tip: fl
     for k, turn in enumerate(turns):
         place_yaw = yaw + turn
         d = closing_direction(place_yaw)
-        close = np.abs(d)
         finger_reach = np.abs(d) * ((width + RELEASE_MARGIN) / 2 + FINGER_HALF_THICKNESS * 2 + 0.006) \
             + np.abs(d[::-1]) * (FINGER_HALF_WIDTH + 0.006)  # an open finger's corner, along each axis
         across = own + 0.006
@@ -409,7 +408,6 @@ def release_pose(scene, target_bin, slot: int, width: float, yaw: float, tip: fl
         if np.any(reachable):
             spots = spots[reachable]
         finger_offset = half_span * d
-        del close
         for xy in spots:
             gp = gap(xy, finger_offset)
             if gp < PACK_GAP and options and options[0][0] == 2:
