@@ -106,7 +106,7 @@ def test_pro_losses_fall_and_heldout_scores_are_reported(runs):
     assert seen["value_progress_corr"] > 0.8 and seen["risk_auroc"] > 0.9 and seen["termination_auroc"] > 0.9, seen
     held = runs["pro_results"]["pro_heldout"]
     assert held["risk_positive_fraction"] > 0
-    for key in ("risk_auroc", "termination_auroc", "value_progress_corr"):
+    for key in ("risk_auroc", "termination_auroc", "termination_auroc_decided", "value_progress_corr"):
         assert held[key] is not None and np.isfinite(held[key]), held
     record = Checkpoint.open(runs["pro"]).record
     assert record["results"]["pro_heldout"] == held

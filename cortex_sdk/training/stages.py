@@ -190,13 +190,25 @@ def evaluate_pro(pro: PRO, latents: torch.Tensor, data: TrainingData, episodes: 
     """Held-out PRO quality on ``episodes``: risk AUROC, termination AUROC, value-progress correlation.
 
     ``latents`` ``(N_frames, d_z)`` are the encoder latents PRO reads (rows of other episodes are ignored).
+
+    Termination is trained against the episode's success, so a failed episode's windows before its first
+    failure event can look exactly like a successful episode's: ``termination_auroc`` over all windows
+    has a ceiling below 1. ``termination_auroc_decided`` ranks the windows whose outcome is visible:
+    successful episodes' against failed episodes' windows whose horizon reaches the first failure event.
     """
     if not episodes:
         return {"windows": 0}
     windows = WindowDataset(data.reader, data.loader_config, episodes=episodes,
                             latents=LatentCache(latents, Path("."), "eval"), normalizer=data.normalizer)
     pos = np.unique(np.linspace(0, len(windows) - 1, min(len(windows), max_windows)).round().astype(np.int64))
-    risk, term, value, labels_r, labels_s, progress = [], [], [], [], [], []
+    risk, term, value, labels_r, labels_s, progress, decided = [], [], [], [], [], [], []
+    horizon = int(windows.future_offsets[-1]) if len(windows.future_offsets) else 0
+    first_failure = np.full(data.reader.num_episodes, np.iinfo(np.int64).max)
+    for e in episodes:
+        lo, hi = (int(v) for v in data.reader.bounds[e])
+        events = np.nonzero(windows.failure[lo:hi].numpy() > 0)[0]
+        if len(events):
+            first_failure[e] = lo + events[0]
     device = pro.risk_head.weight.device
     for start in range(0, len(pos), 512):
         b = windows.__getitems__(pos[start:start + 512].tolist())
@@ -207,14 +219,17 @@ def evaluate_pro(pro: PRO, latents: torch.Tensor, data: TrainingData, episodes: 
         labels_r.append(b["risk"])
         labels_s.append(b["success"])
         progress.append(b["progress"])
+        decided.append(torch.from_numpy(b["index"].numpy() + horizon >= first_failure[b["episode_index"].numpy()]))
     risk_t, term_t, value_t = torch.cat(risk), torch.cat(term), torch.cat(value)
     lr, ls, prog = torch.cat(labels_r), torch.cat(labels_s), torch.cat(progress)
     known_s, known_p = torch.isfinite(ls), torch.isfinite(prog)
+    visible = known_s & ((ls > 0.5) | torch.cat(decided))
     return {
         "windows": int(len(pos)),
         "risk_auroc": auroc(risk_t.numpy(), lr.numpy()),
         "risk_positive_fraction": float(lr.mean()),
         "termination_auroc": auroc(term_t[known_s].numpy(), ls[known_s].numpy()),
+        "termination_auroc_decided": auroc(term_t[visible].numpy(), ls[visible].numpy()),
         "success_fraction": float(ls[known_s].mean()) if bool(known_s.any()) else None,
         "value_progress_corr": pearson(value_t[known_p].numpy(), prog[known_p].numpy()),
         "value_mae": float((value_t[known_p] - prog[known_p]).abs().mean()) if bool(known_p.any()) else None,
