@@ -9,11 +9,29 @@ import pytest
 from cortex_sdk import registry
 from cortex_sdk.contract import InterventionCause
 from cortex_sdk.sim.env import Simulation
-from cortex_sdk.sim.expert import FINGER_HALF_THICKNESS, FINGER_HALF_WIDTH, closing_direction, pile_top
+from cortex_sdk.sim.expert import (
+    FINGER_HALF_THICKNESS,
+    FINGER_HALF_WIDTH,
+    closing_direction,
+    pile_top,
+    top_down_rotation,
+)
 from cortex_sdk.sim.objects import set_free_pose
 from cortex_sdk.sim.scene import SimConfig
 from cortex_sdk.sim.trial import run_trial
-from cortex_sorting.expert import RELEASE_MARGIN, best_grasp, place_point, wall_clearance
+from cortex_sorting.expert import (
+    CLEARANCE_Z,
+    GRASP_WORKSPACE_MARGIN,
+    REACH_TOL,
+    RELEASE_MARGIN,
+    best_grasp,
+    ik_chain,
+    into_workspace,
+    place_point,
+    reachable_grasp,
+    reachable_pick,
+    wall_clearance,
+)
 from cortex_sorting.scene import SLOTS, category, item_spec, storage
 
 BOTTLE = 0  # slot 0 is a bottle (an item: the right bin)
@@ -140,3 +158,56 @@ def test_expert_sorts_a_development_seed_without_a_protective_stop(sim):
     result = run_trial(sim, lambda s: s.task.expert(s, s.rng), seed=1006)
     assert result.success and result.credit == 1.0, result.detail
     assert result.interventions == [], [i.detail for i in result.interventions]
+
+
+@pytest.fixture(scope="module")
+def humanoid():
+    s = Simulation(registry.load_embodiment("humanoid"), registry.load_task("sorting"), SimConfig(render=False))
+    yield s
+    s.close()
+
+
+def test_humanoid_item_across_the_body_is_reached_by_the_near_arm_only(humanoid):
+    # An item (a bottle lying along y: its one grasp closes along x) in the tote's near corner on the trash side
+    # (+y): the item bin's arm (right) ends centimetres short of it, the left arm reaches it.
+    tote = humanoid.layout.tote
+    along_y = [np.sqrt(0.5), -np.sqrt(0.5), 0.0, 0.0]
+    only(humanoid, BOTTLE, [tote.center[0] - 0.11, tote.center[1] + 0.12, tote.center[2] + 0.025], along_y)
+    right, left = 1, 0
+    assert humanoid.layout.item_bin.center[1] < 0  # the item bin on the right arm's side
+    _, yaw, width, clearance = best_grasp(humanoid, BOTTLE)
+    assert reachable_grasp(humanoid, right, BOTTLE, yaw, width, clearance)[3] > REACH_TOL
+    assert reachable_grasp(humanoid, left, BOTTLE, yaw, width, clearance)[3] <= REACH_TOL
+
+
+def test_humanoid_release_in_the_item_bin_is_reached(humanoid):
+    # The release the expert plans for an item reaches: the IK takes the arm above it and down to it within
+    # REACH_TOL (the bins reach past the humanoid's workspace box).
+    tote = humanoid.layout.tote
+    only(humanoid, BOTTLE, [tote.center[0], tote.center[1] - 0.07, tote.center[2] + 0.046], [1, 0, 0, 0])
+    arm, target = 1, humanoid.layout.item_bin
+    _, yaw, width, clearance = best_grasp(humanoid, BOTTLE)
+    yaw, width, _, error = reachable_grasp(humanoid, arm, BOTTLE, yaw, width, clearance)
+    assert error <= REACH_TOL
+    p = np.array(humanoid.data.body(SLOTS[BOTTLE]).xpos)
+    grasp = np.array([*p[:2], p[2]])
+    rng = np.random.default_rng(0)
+    # A release yaw a quarter turn off the grasp's half turn: the left-handed wrist winding the expert had chosen.
+    yaw, place, place_yaw = reachable_pick(humanoid, arm, BOTTLE, target, grasp, yaw, target.center + [0, 0, 0.06],
+                                           yaw + np.pi, width, 0.02, rng, 0.0)
+    assert np.all(np.abs(place[:2] - target.center[:2]) <= target.inner_half)
+    up = np.array([place[0], place[1], humanoid.table.top_z + CLEARANCE_Z])
+    errors, _ = ik_chain(humanoid, arm, [(up, top_down_rotation(place_yaw)), (place, top_down_rotation(place_yaw))])
+    assert max(errors) <= REACH_TOL
+
+
+def test_humanoid_grasp_beyond_the_workspace_box_moves_in_along_the_fingers(humanoid):
+    box = humanoid.embodiment.limits.workspace
+    outside = np.array([box.upper[0] + 0.008, 0.0])
+    # Closing along y (yaw 0): the fingers' width lies along x, the centre moves inside by 1.1 cm.
+    moved = into_workspace(humanoid, outside, 0.0)
+    assert box.lower[0] < moved[0] <= box.upper[0] - GRASP_WORKSPACE_MARGIN + 1e-9 and moved[1] == 0.0
+    # Closing along x: moving along the fingers' width does not help; the grasp stays.
+    assert np.allclose(into_workspace(humanoid, outside, np.pi / 2), outside)
+    inside = np.array([0.2, 0.1])
+    assert np.allclose(into_workspace(humanoid, inside, 0.0), inside)

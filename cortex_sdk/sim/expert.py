@@ -59,6 +59,9 @@ class Move:
     """Time to wait once arrived (e.g. for the gripper to close)."""
     tolerance: float = 0.01
     label: str = ""
+    timeout_s: float | None = None
+    """Time (s) after which the plan moves on though the goal is not reached (default: the expert's
+    ``max_moves_s``): a short step the arm stalls a few millimetres short of need not wait that long."""
 
 
 Plan = Generator[Move, Observation, None]
@@ -143,7 +146,8 @@ class WaypointExpert:
         for _ in range(8):
             if self.goal is None:
                 break
-            timed_out = obs.time_s - self._goal_started > self.max_move_s
+            limit = self.max_move_s if self.goal.timeout_s is None else min(self.goal.timeout_s, self.max_move_s)
+            timed_out = obs.time_s - self._goal_started > limit
             if self._arrived(obs) or timed_out:
                 if self._arrived_at is None:
                     self._arrived_at = obs.time_s

@@ -95,6 +95,10 @@ REPLAN_DRIFT = 0.01
 CLEARANCE_Z = 0.2
 """Carrying height above the table top (m)."""
 WORKSPACE_MARGIN = 0.01
+GRASP_WORKSPACE_MARGIN = 0.003
+"""Grasp centres stay this far (m) inside the workspace box (the descent's tolerance is 5 mm)."""
+OFF_CENTRE_MAX = 0.012
+"""Furthest (m) a grasp's centre moves across the closing direction to come inside the workspace box."""
 """Release points stay this far (m) inside the embodiment's workspace box."""
 SQUEEZE_N = 40.0
 """Squeeze per finger on a held object (N; the heaviest weighs 150 g). With the full command (120 N) a pad
@@ -102,6 +106,11 @@ closing on a tilted can's rim pressed it with the other's into the pile it lay o
 ``right | object_09`` 211 N on close)."""
 LOWER_FAST_TO = 0.02
 """The carried object comes down fast to this far (m) above its planned release height, then in steps."""
+STEP_TIMEOUT_S = 1.5
+"""A step of a push, of the touch-down before it or of the last descent into the bin (a few millimetres, a
+fraction of a second) moves on after this long (s) though its 3 to 4 mm tolerance is not met: the humanoid's
+arm holds 4 to 7 mm off such steps, and each waited the 4 s move limit (development seed 1000: a 5 cm push
+took 42 s and the deadlock detector fired)."""
 LOWER_STEP = 0.006
 """Steps (m) of the last descent to the release: lowering stops once the held object touches anything but
 the gripper."""
@@ -164,6 +173,12 @@ def best_grasp(scene, slot: int, avoid=()) -> tuple[int, float, float, float]:
     """(slot, yaw, grasp width, finger clearance) of the best top-down grasp of an object; a grasp within
     0.2 rad (the jaws are symmetric: modulo a half turn) of a yaw in ``avoid`` (one an intervention stopped)
     comes after every other, while there is another."""
+    yaw, width, clearance = max(grasp_scores(scene, slot, avoid), key=lambda t: t[2])
+    return slot, yaw, width, clearance
+
+
+def grasp_scores(scene, slot: int, avoid=()) -> list[tuple[float, float, float]]:
+    """(yaw, grasp width, finger clearance) of each top-down grasp of an object (:func:`best_grasp`)."""
     options = grasp_options(scene, slot)
 
     def avoided(yaw):
@@ -185,8 +200,7 @@ def best_grasp(scene, slot: int, avoid=()) -> tuple[int, float, float, float]:
         # neighbour, waits (other objects first, or a nudge).
         feasible = reaches(scene, slot, z, tip) and fingers_land_free(scene, slot, yaw, w, z, tip, xy)
         scored.append((yaw, w, grasp_clearance(scene.layout, xy, yaw, w, z, near) if feasible else -1.0))
-    yaw, width, clearance = max(scored, key=lambda t: t[2])
-    return slot, yaw, width, clearance
+    return scored
 
 
 def grasp_centre(scene, slot: int, yaw: float, width: float) -> np.ndarray:
@@ -198,11 +212,40 @@ def grasp_centre(scene, slot: int, yaw: float, width: float) -> np.ndarray:
     p = position(scene, slot)
     box = next((b for b in scene.layout.containers if b.contains(p, margin=-0.02)), None)
     if box is None:
-        return p[:2].copy()
+        return into_workspace(scene, p[:2].copy(), yaw)
     # At most GRASP_SHIFT_MAX: shifted by the full 1.25 cm the near pad landed on a paper box's edge (seed 1005,
     # ``left | object_06`` 237 N).
     shift = float(np.clip(wall_safe_offset(box, p[:2], yaw, width), -GRASP_SHIFT_MAX, GRASP_SHIFT_MAX))
-    return p[:2] + shift * closing_direction(yaw)
+    return into_workspace(scene, p[:2] + shift * closing_direction(yaw), yaw)
+
+
+def into_workspace(scene, xy: np.ndarray, yaw: float) -> np.ndarray:
+    """A grasp centre outside the embodiment's workspace box (less :data:`GRASP_WORKSPACE_MARGIN`), moved into it
+    along the fingers' width (across the closing direction) by at most :data:`OFF_CENTRE_MAX`; one that this
+    does not bring inside stays (the IK then ends short of it: :func:`reachable_grasp` takes another yaw).
+
+    The humanoid's box ends at x = 0.05 and 0.30 m while the tote's near and far rows lie at 0.055 and
+    0.295 m, 1 cm jittered: the TCP held 1 to 1.2 cm short of a grasp at x = 0.31 until each move timed out
+    (development seed 1000). The fingers still close on the object, 1.1 cm wide each, up to a centimetre
+    off its centre. A grasp inside the box (every one on the UR arms) stays where it is."""
+    box = scene.embodiment.limits.workspace
+    lo, hi = box.lower[:2] + GRASP_WORKSPACE_MARGIN, box.upper[:2] - GRASP_WORKSPACE_MARGIN
+    xy = np.asarray(xy, dtype=float)
+    if np.all((xy >= lo) & (xy <= hi)):
+        return xy
+    d = closing_direction(yaw)
+    n = np.array([-d[1], d[0]])
+    t_lo, t_hi = -OFF_CENTRE_MAX, OFF_CENTRE_MAX
+    for i in range(2):
+        if abs(n[i]) < 1e-9:
+            if not lo[i] <= xy[i] <= hi[i]:
+                return xy
+            continue
+        a, b = sorted(((lo[i] - xy[i]) / n[i], (hi[i] - xy[i]) / n[i]))
+        t_lo, t_hi = max(t_lo, a), min(t_hi, b)
+    if t_lo > t_hi:
+        return xy
+    return xy + float(np.clip(0.0, t_lo, t_hi)) * n
 
 
 def grasp_options(scene, slot: int) -> list[tuple[float, float]]:
@@ -254,6 +297,7 @@ def nudge(scene, slot: int, clearance: float):
             u = np.array([np.cos(ang), np.sin(ang)])
             candidates.append((u, p[:2].copy(), press_z, 0.05, 0.035, footprint(scene, slot)))
     box = next((b for b in scene.layout.containers if b.contains(p, margin=-0.02)), None)
+    ws = scene.embodiment.limits.workspace
     best = None
     for u, start, z, travel, shift, ext in candidates:
         # The pushed object must not be driven into a wall: its leading end stays PUSH_WALL_GAP inside
@@ -263,6 +307,11 @@ def nudge(scene, slot: int, clearance: float):
             continue
         yaw = float(np.arctan2(u[1], u[0]))  # closing across the push: the wide side of the closed fingers leads
         end = start + travel * u
+        # The pusher must get there: a push outside the workspace box is never arrived at (the humanoid's bins
+        # reach past its box: development seed 1001, a push at y = 0.405 ended 5.5 cm short, a deadlock).
+        if not all(np.all((q >= ws.lower[:2] + GRASP_WORKSPACE_MARGIN) & (q <= ws.upper[:2] - GRASP_WORKSPACE_MARGIN))
+                   for q in (start, end)):
+            continue
         pusher = min(wall_clearance(scene.layout, q, yaw, -0.025, z) for q in (start, end))
         if pusher < 0.004:
             continue
@@ -328,6 +377,22 @@ PACK_GAP = 0.005
 by this much (m); among free spots the one hugging the walls (a corner first) wins, so the floor packs."""
 PACK_LATTICE = 15
 """Candidate release spots per axis over the bin floor."""
+REACH_TOL = 0.008
+"""A pose counts as reachable when the IK, iterated towards it for a move's time, brings the TCP this close (m)."""
+REACH_TRIES = 24
+"""Release options checked for reach, best first, before the closest one is taken."""
+REACH_PICKS = 6
+"""Leading objects whose grasps are checked for reach by their bin's arm before one is moved for it."""
+MAX_DRAGS = 2
+"""Drags into the workspace box per object."""
+DRAG_INSIDE = 0.02
+"""A drag into the workspace box brings the object's centre this far (m) inside it."""
+MAX_RELOCATIONS = 2
+"""Times an object is moved to the middle of the tote for the other arm."""
+RELOCATE_HALF_Y = 0.06
+"""Half width (m) across the arms of the middle of the tote where an object is put down for the other arm."""
+REACH_TICKS = 120
+"""Control ticks (4 s, a move's time limit) the IK is iterated towards each pose of a reach check."""
 
 
 def place_point(scene, target_bin, slot: int, width: float, yaw: float, tip: float, rng,
@@ -337,7 +402,8 @@ def place_point(scene, target_bin, slot: int, width: float, yaw: float, tip: flo
 
 
 def release_pose(scene, target_bin, slot: int, width: float, yaw: float, tip: float, rng,
-                 held_above_centre: float = 0.0, turns=PLACE_TURNS) -> tuple[np.ndarray, float]:
+                 held_above_centre: float = 0.0, turns=PLACE_TURNS, reach=None, container=None
+                 ) -> tuple[np.ndarray, float]:
     """(TCP release point, release yaw) on the bin floor where the item lands clear of what already lies there.
 
     Candidate spots form a lattice over the bin floor for each release yaw (the grasp's ``yaw`` turned by
@@ -354,9 +420,18 @@ def release_pose(scene, target_bin, slot: int, width: float, yaw: float, tip: fl
     it (a standing neighbour is taller than the fingers are long). ``held_above_centre`` is how far the TCP
     holds above the item's centre (a grasp raised for the finger tips or the housing): the TCP goes that
     much higher, or the item is driven into the floor.
+
+    ``reach``: ``reach(point, yaw) -> (error, yaw)``, how close (m) the arm gets to a release and the yaw it
+    gets there with (the given one or its half turn: the jaws are symmetric). With it, the options are tried
+    best first (at most :data:`REACH_TRIES`) and the first the arm reaches within :data:`REACH_TOL` wins, else
+    the one it comes closest to: the humanoid's bins reach past its workspace box, and a release yaw that
+    winds its wrist the wrong way ends 3 to 20 cm short (the arm strained there until the move timed out).
+    ``container``: what the neighbours counted lie in, when ``target_bin`` is only a part of it (a region of
+    the tote an object is moved to for the other arm).
     """
     own = footprint(scene, slot)
-    inside = [s for s in scene.task_state["active"] if s != slot and target_bin.contains(position(scene, s))]
+    holder = target_bin if container is None else container  # what the neighbours lie in
+    inside = [s for s in scene.task_state["active"] if s != slot and holder.contains(position(scene, s))]
     pos = [position(scene, s) for s in inside]
     radii = [footprint(scene, s) for s in inside]
     floor = float(target_bin.center[2])
@@ -388,6 +463,7 @@ def release_pose(scene, target_bin, slot: int, width: float, yaw: float, tip: fl
                    under_fingers + tip + 0.004, under_housing - HOUSING_BOTTOM + HOUSING_CLEARANCE)
 
     options = []  # (rank, score, xy, z, yaw)
+    packed = False  # a packed floor spot is known
     for k, turn in enumerate(turns):
         place_yaw = yaw + turn
         d = closing_direction(place_yaw)
@@ -410,7 +486,7 @@ def release_pose(scene, target_bin, slot: int, width: float, yaw: float, tip: fl
         finger_offset = half_span * d
         for xy in spots:
             gp = gap(xy, finger_offset)
-            if gp < PACK_GAP and options and options[0][0] == 2:
+            if gp < PACK_GAP and packed:
                 continue  # a packed floor spot is already known: skip the costlier height checks
             z = release_z(xy, finger_offset)
             on_floor = z <= lowest + 1e-6
@@ -428,10 +504,52 @@ def release_pose(scene, target_bin, slot: int, width: float, yaw: float, tip: fl
                                  exclude=(held,)) for a in np.linspace(0, 2 * np.pi, 6, endpoint=False)]
                 flat = max(ring) - min(ring)
                 option = (0, -flat - 0.3 * (z - lowest) + 0.3 * float(wall[0]), xy, z, place_yaw)
-            if not options or option[:2] > options[0][:2]:
+            packed = packed or option[0] == 2
+            if reach is not None:
+                options.append(option)
+            elif not options or option[:2] > options[0][:2]:
                 options = [option]
-    _, _, xy, z, place_yaw = options[0]
-    return np.array([*xy, z]), float(place_yaw)
+    if reach is None:
+        _, _, xy, z, place_yaw = options[0]
+        return np.array([*xy, z]), float(place_yaw)
+    options.sort(key=lambda o: o[:2], reverse=True)
+    best = None
+    for _, _, xy, z, place_yaw in options[:REACH_TRIES]:
+        point = np.array([*xy, z])
+        error, reach_yaw = reach(point, float(place_yaw))
+        if best is None or error < best[0]:
+            best = (error, point, float(reach_yaw))
+        if error <= REACH_TOL:
+            break
+    return best[1], best[2]
+
+
+def ik_chain(scene, arm: int, poses, idle=None, q=None, ticks: int = REACH_TICKS):
+    """(position errors, configuration): the embodiment's IK (with its joint, workspace and clearance limits)
+    iterated from ``q`` (default: the measured joints) towards each of ``poses`` (``(point, rotation)``) in turn
+    for ``ticks`` control ticks, arm ``arm`` driven, the others held at ``idle`` (their entries; None: where they
+    are). Without an IK mapper, every error is 0."""
+    mapper = getattr(scene, "mapper", None)
+    if mapper is None or not hasattr(mapper, "solve_pose"):
+        return [0.0] * len(poses), q
+    q = scene.joint_positions.copy() if q is None else np.asarray(q, dtype=float)
+    targets = np.array(mapper.ee_poses(q), dtype=float)
+    for j, p in enumerate(idle or ()):
+        if j != arm and p is not None:
+            targets[j][:3, 3] = p
+    errors = []
+    for point, R in poses:
+        targets[arm][:3, 3] = point
+        if R is not None:
+            targets[arm][:3, :3] = R
+        q, _ = mapper.solve_pose(q, targets, ticks)
+        errors.append(float(np.linalg.norm(mapper.ee_poses(q)[arm][:3, 3] - np.asarray(point))))
+    return errors, q
+
+
+def half_turn(yaw: float) -> float:
+    """The same top-down grasp turned half round (the jaws are symmetric), within [-pi, pi)."""
+    return float((yaw + 2 * np.pi) % (2 * np.pi) - np.pi)
 
 
 def half_height(scene, slot: int) -> float:
@@ -454,6 +572,14 @@ def expert(scene, rng, failure=None):
     rests = collections.Counter()
     stops = collections.Counter()
     current = {"slot": None, "seen": 0, "yaw": None}
+    moves_for = collections.Counter()  # per object, how often it was moved for another arm
+    drags = collections.Counter()  # per object, how often it was dragged into the workspace box
+
+    def bin_arm(slot: int) -> int:
+        """The arm nearest the object's bin: the one that carries it there."""
+        ee = scene.ee_poses()[:, :3, 3]
+        return int(np.argmin(np.linalg.norm(ee[:, :2] - layout.bin_for(category(slot).trash).center[:2], axis=1)))
+
     failed = collections.defaultdict(list)  # per object, the grasp yaws an intervention stopped
 
     def plan():
@@ -494,14 +620,67 @@ def expert(scene, rng, failure=None):
             # grasp put a finger on the wall, 87 stops, while the wrapper had a free grasp).
             # Among those with none, the flattest first: its nudge drags a low object, not a tall one that tips
             # under the pressing fingers (the cup's push stopped at 168 N; the wrapper's moved it free).
-            slot, yaw, width, clearance = max(
+            ranked = sorted(
                 candidates, key=lambda c: (-stops[c[0]], c[3] >= ROOMY, c[3] >= 0,
-                                           (1 if c[3] >= 0 else -1) * round(2 * half_height(scene, c[0]), 2), c[3]))
+                                           (1 if c[3] >= 0 else -1) * round(2 * half_height(scene, c[0]), 2), c[3]),
+                reverse=True)  # stable: the first of equals leads, as max() took it
+            slot, yaw, width, clearance = ranked[0]
+            # The arm of the object's bin must reach its grasp: the first of the leading objects whose grasp
+            # (some grasp yaw, or its half turn) it reaches goes first. With none, another arm moves one of
+            # them to the middle of the tote, where the bin's arm reaches it (:func:`relocation_region`).
+            # The humanoid's arms reach 8 to 20 cm short of the tote's far side and of its near corners
+            # (development seed 1000: the right arm sent to an item at (0.045, 0.13) stalled 14 cm short
+            # until the deadlock detector fired); the UR arms reach every grasp in the tote.
+            relocating = None
+            if failure is None:
+                unreached = []
+                for c in ranked[:REACH_PICKS]:
+                    r = reachable_grasp(scene, bin_arm(c[0]), c[0], c[1], c[2], c[3], failed[c[0]])
+                    if r[3] <= REACH_TOL:
+                        slot, yaw, width, clearance = c[0], r[0], r[1], r[2]
+                        break
+                    unreached.append(c)
+                else:
+                    for c in unreached:
+                        if moves_for[c[0]] >= MAX_RELOCATIONS:
+                            continue
+                        for other in range(n_arms):
+                            if other == bin_arm(c[0]):
+                                continue
+                            r = reachable_grasp(scene, other, c[0], c[1], c[2], c[3], failed[c[0]])
+                            if r[3] <= REACH_TOL:
+                                relocating = (other, bin_arm(c[0]))
+                                slot, yaw, width, clearance = c[0], r[0], r[1], r[2]
+                                break
+                        if relocating is not None:
+                            break
+                    else:
+                        # Out of every arm's reach (the workspace box ends short of it): dragged by its top into it.
+                        drag = next(((c[0], d) for c in unreached if drags[c[0]] < MAX_DRAGS
+                                     for d in [drag_into_reach(scene, c[0])] if d is not None), None)
+                        if drag is not None:
+                            slot, (start, end, push_yaw) = drag
+                            drags[slot] += 1
+                            current["slot"], current["yaw"] = slot, None
+                            ee = scene.ee_poses()[:, :3, 3]
+                            arm = int(np.argmin(np.linalg.norm(ee[:, :2] - start[:2], axis=1)))
+                            push_yaw = reachable_push_yaw(scene, arm, start, end, push_yaw)
+                            yield from nudge_moves(arm, n_arms, start, end, push_yaw, CLEARANCE_Z + table.top_z,
+                                                   park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
+                                                                       scene.embodiment.limits.workspace),
+                                                   scene=scene)
+                            for _ in range(SETTLE_CHECKS):
+                                if scene.at_rest(SLOTS[slot], speed=0.01):
+                                    break
+                                yield Move([None] * n_arms, [None] * n_arms, [0.0] * n_arms, dwell_s=0.2,
+                                           label="settle")
+                            continue
             current["slot"], current["yaw"] = slot, None
             # Each stopped attempt earns the object another nudge (up to three more): the grasp that was
             # stopped comes after every other, and a nudge may free it (seed 1005: a grasp with a finger
             # on the tote's wall repeated 100 times).
-            if clearance < 0 and nudges[slot] < MAX_NUDGES + min(stops[slot], 3) and failure is None:
+            if clearance < 0 and nudges[slot] < MAX_NUDGES + min(stops[slot], 3) and failure is None \
+                    and relocating is None:
                 push = nudge(scene, slot, clearance)
                 if push is not None:
                     nudges[slot] += 1
@@ -509,6 +688,7 @@ def expert(scene, rng, failure=None):
                     ee = scene.ee_poses()[:, :3, 3]
                     arm = int(np.argmin(np.linalg.norm(ee[:, :2] - start[:2], axis=1)))
                     push_yaw = wrist_safe_yaw(scene, arm, push_yaw, [start, end])
+                    push_yaw = reachable_push_yaw(scene, arm, start, end, push_yaw)
                     yield from nudge_moves(arm, n_arms, start, end, push_yaw, CLEARANCE_Z + table.top_z,
                                            park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
                                                                scene.embodiment.limits.workspace), scene=scene)
@@ -521,9 +701,12 @@ def expert(scene, rng, failure=None):
                     continue
             current["yaw"] = yaw
             cat = category(slot)
-            target_bin = layout.bin_for(cat.trash)
-            ee = scene.ee_poses()[:, :3, 3]
-            arm = int(np.argmin(np.linalg.norm(ee[:, :2] - target_bin.center[:2], axis=1)))
+            target_bin, holder, then_arm = layout.bin_for(cat.trash), None, None
+            arm = bin_arm(slot)
+            if relocating is not None:
+                arm, then_arm = relocating
+                target_bin, holder = relocation_region(layout.tote), layout.tote
+                moves_for[slot] += 1
             gripper = scene.embodiment.arms[arm].gripper
             tip = gripper.tip_depth if gripper else 0.0
             p = position(scene, slot)
@@ -537,7 +720,7 @@ def expert(scene, rng, failure=None):
                 perturb = pick_place_perturbation(failure, rng, layout.bin_for(not cat.trash).center + [0, 0, 0.08])
             pre = pregrasp_command(width, gripper.stroke) if gripper else 0.0
             place, place_yaw = release_pose(scene, target_bin, slot, width, yaw, tip, rng,
-                                            held_above_centre=grasp[2] - p[2])
+                                            held_above_centre=grasp[2] - p[2], container=holder)
             let_go = pregrasp_command(width, gripper.stroke, RELEASE_MARGIN) if gripper else 0.0
             # The jaws are symmetric: the yaw (or its half turn) that keeps the last wrist joint inside its
             # range (seed 1006: ``left_wrist_3_joint`` at 2 pi, the arm stalled short of the trash bin until
@@ -547,6 +730,9 @@ def expert(scene, rng, failure=None):
             # The release's turn from the grasp (the jaws are symmetric: at most a quarter turn), its yaw kept
             # inside the wrist's range too.
             place_yaw = wrist_safe_yaw(scene, arm, yaw + (turn + np.pi / 2) % np.pi - np.pi / 2, [place])
+            if failure is None:
+                yaw, place, place_yaw = reachable_pick(scene, arm, slot, target_bin, grasp, yaw, place, place_yaw,
+                                                       width, tip, rng, grasp[2] - p[2], holder, then_arm)
             # How far the object reaches below the TCP as planned (its centre under the grasp point, as it lies).
             planned_below = float(grasp[2] - p[2] + half_height(scene, slot))
             hold = hold_command(width, gripper.stroke, gripper.max_force, SQUEEZE_N) if gripper else 1.0
@@ -587,6 +773,134 @@ def expert(scene, rng, failure=None):
                 yield move
 
     return ReplanningExpert(plan, scene, n_arms=n_arms, control_dt=scene.config.control_dt, max_moves_s=4.0)
+
+
+def relocation_region(tote):
+    """The middle of the tote, between the arms' sides: where an object is put down for the other arm."""
+    half = np.array([tote.inner_half[0], min(tote.inner_half[1], RELOCATE_HALF_Y)])
+    return dataclasses.replace(tote, inner_half=half)
+
+
+def reachable_push_yaw(scene, arm: int, start, end, yaw: float) -> float:
+    """``yaw`` or its half turn (the closed fingers are symmetric): the first with which the IK
+    (:func:`ik_chain`) takes the arm above the push's start, down to it and along to its end within
+    :data:`REACH_TOL`, else the one it gets closer with. A UR arm reaches its push at ``yaw``, which stays;
+    the humanoid's left arm, sent to a push in its bin with its tool turned past its wrist's range, stalled
+    19 cm short (development seed 1003) and its wrist met its head."""
+    park = park_positions(scene.home_ee_poses()[:, :3, 3], arm, scene.embodiment.limits.workspace)
+    above = np.array([start[0], start[1], CLEARANCE_Z + scene.layout.table.top_z])
+    best = None
+    for candidate in (yaw, half_turn(yaw)):
+        R = top_down_rotation(candidate)
+        e, _ = ik_chain(scene, arm, [(above, R), (np.asarray(start, float), R), (np.asarray(end, float), R)], park)
+        if best is None or max(e) < best[0] - 1e-3:
+            best = (max(e), candidate)
+        if max(e) <= REACH_TOL:
+            break
+    return best[1]
+
+
+def drag_into_reach(scene, slot: int):
+    """(start, end, yaw) TCP points of a drag by the object's top (:func:`nudge_moves`) that brings its
+    centre :data:`DRAG_INSIDE` inside the workspace box, or None: when it lies inside, or the box ends more
+    than its top's reach less 8 mm short of it (the closed fingers must press on its top).
+
+    On the humanoid an object knocked against the tote's near wall lay at x = 0.038 m, 1.2 cm short of the
+    box (development seed 1002): both arms' grasps ended short of it until the deadlock detector fired."""
+    box = scene.embodiment.limits.workspace
+    lo, hi = box.lower[:2] + GRASP_WORKSPACE_MARGIN, box.upper[:2] - GRASP_WORKSPACE_MARGIN
+    p = position(scene, slot)
+    start = np.clip(p[:2], lo, hi)
+    if np.linalg.norm(start - p[:2]) < 1e-6 or np.linalg.norm(start - p[:2]) > footprint(scene, slot) - 0.008:
+        return None
+    goal = np.clip(p[:2], lo + DRAG_INSIDE, hi - DRAG_INSIDE)
+    u = (goal - p[:2]) / np.linalg.norm(goal - p[:2])
+    z = p[2] + half_height(scene, slot) - NUDGE_PRESS + tip_depth(scene)
+    # A lying cylinder rolls (its centre moves half the fingers' way), anything else slides with them.
+    c = category(slot)
+    rolls = c.shape == "cylinder" and abs(scene.data.body(SLOTS[slot]).xmat.reshape(3, 3)[2, 2]) < 0.7
+    travel = min((2.0 if rolls else 1.0) * float(np.linalg.norm(goal - p[:2])) + 0.005, 0.06)
+    end = start + travel * u
+    return np.array([*start, z]), np.array([*end, z]), float(np.arctan2(u[1], u[0]))
+
+
+def reachable_grasp(scene, arm: int, slot: int, yaw: float, width: float, clearance: float, avoid=()):
+    """(yaw, width, clearance, error): the grasp the arm reaches (:func:`ik_chain`: above the object, then
+    down to the grasp, the idle arms at their park), the given one first, then its half turn, then the
+    object's other grasps as good or free (:func:`grasp_scores`), best first; with none within
+    :data:`REACH_TOL`, the one the arm gets closest to, with its error (m)."""
+    tip, support = tip_depth(scene), support_z(scene, slot)
+    park = park_positions(scene.home_ee_poses()[:, :3, 3], arm, scene.embodiment.limits.workspace)
+    carry = CLEARANCE_Z + scene.layout.table.top_z
+    tries = [(yaw, width, clearance)] + sorted(
+        ((y, w, c) for y, w, c in grasp_scores(scene, slot, avoid)
+         if c >= min(0.0, clearance) and abs((y - yaw + np.pi / 2) % np.pi - np.pi / 2) > 1e-6),
+        key=lambda t: -t[2])
+    best = None
+    for y, w, c in tries:
+        for candidate in (y, half_turn(y)):
+            g = np.array([*grasp_centre(scene, slot, candidate, w), grasp_z(scene, slot, support, tip, candidate)])
+            e, _ = ik_chain(scene, arm, [(np.array([g[0], g[1], carry]), top_down_rotation(candidate)),
+                                         (g, top_down_rotation(candidate))], park)
+            if best is None or max(e) < best[3] - 1e-3:
+                best = (candidate, w, c, max(e))
+            if max(e) <= REACH_TOL:
+                return best
+    return best
+
+
+def reachable_pick(scene, arm: int, slot: int, target_bin, grasp, yaw: float, place, place_yaw: float,
+                   width: float, tip: float, rng, held_above_centre: float, container=None, then_arm=None):
+    """(grasp yaw, release point, release yaw) the arm reaches: the plan as made when the IK (:func:`ik_chain`,
+    the idle arms at their park) takes the arm through it, above the grasp, down, up, above the release and
+    down, within :data:`REACH_TOL`; else the grasp yaw or its half turn, whichever the arm gets closer to the
+    grasp with, and the best release :func:`release_pose` finds that the arm reaches from there.
+
+    On the humanoid (development seed 1000) the wrist-safe yaw of a UR arm sent the left arm to the trash
+    bin with its tool turned past its wrist's range: the arm ended 2 to 5 cm short of the carrying pose
+    above the bin, and 10 to 20 cm short of a pose lower down, until the move timed out and the deadlock
+    detector fired. The UR arms reach their plans as made, which then stay as they were.
+
+    ``then_arm``: the arm that picks the object from its release (it is moved for that arm, into a region of
+    ``container``); the release must be in that arm's reach too.
+    """
+    park = park_positions(scene.home_ee_poses()[:, :3, 3], arm, scene.embodiment.limits.workspace)
+    carry = CLEARANCE_Z + scene.layout.table.top_z
+
+    def up(point):
+        return np.array([point[0], point[1], carry])
+
+    R = top_down_rotation
+    errors, _ = ik_chain(scene, arm, [(up(grasp), R(yaw)), (grasp, R(yaw)), (up(grasp), R(yaw)),
+                                      (up(place), R(place_yaw)), (place, R(place_yaw))], park)
+    if max(errors) <= REACH_TOL and then_arm is None:
+        return yaw, place, place_yaw
+    best = None
+    for candidate in (yaw, half_turn(yaw)):
+        e, q_lift = ik_chain(scene, arm, [(up(grasp), R(candidate)), (grasp, R(candidate)),
+                                          (up(grasp), R(candidate))], park)
+        if best is None or max(e) < best[0] - 1e-3:
+            best = (max(e), candidate, q_lift)
+    _, yaw, q_lift = best
+
+    def reach(point, candidate_yaw):
+        out = None
+        for candidate in (candidate_yaw, half_turn(candidate_yaw)):
+            e, _ = ik_chain(scene, arm, [(up(point), R(candidate)), (point, R(candidate))], park, q=q_lift)
+            if out is None or max(e) < out[0]:
+                out = (max(e), candidate)
+            if max(e) <= REACH_TOL:
+                break
+        if then_arm is not None:  # and the arm it is moved for reaches it there, at either yaw
+            then_park = park_positions(scene.home_ee_poses()[:, :3, 3], then_arm, scene.embodiment.limits.workspace)
+            later = min(max(ik_chain(scene, then_arm, [(up(point), R(y)), (point, R(y))], then_park)[0])
+                        for y in (candidate_yaw, half_turn(candidate_yaw)))
+            out = (max(out[0], later), out[1])
+        return out
+
+    place, place_yaw = release_pose(scene, target_bin, slot, width, yaw, tip, rng, held_above_centre, reach=reach,
+                                    container=container)
+    return yaw, place, place_yaw
 
 
 def intercept(scene, slot: int, yaw: float, width: float, z: float, planned_xy, t: float, shift=(0.0, 0.0)):
@@ -670,7 +984,7 @@ def lower_moves(scene, arm: int, lower: Move, slot: int, floor: float, planned_b
             break
         step[2] = max(step[2] - LOWER_STEP, target[2])
         move = dataclasses.replace(lower, positions=list(lower.positions), speed=0.04, tolerance=0.004,
-                                   label="lower onto the bin floor")
+                                   label="lower onto the bin floor", timeout_s=STEP_TIMEOUT_S)
         move.positions[arm] = step.copy()
         yield move
     return scene.ee_poses()[arm][:3, 3].copy()
@@ -744,12 +1058,15 @@ def nudge_moves(arm: int, n_arms: int, start: np.ndarray, end: np.ndarray, yaw: 
             touch[2] = max(touch[2] - PUSH_TOUCH_STEP, start[2])
             step = move(touch, 0.02, 0.003, "descend to push")
             step.dwell_s = 0.05  # arrived at once (within 3 mm): the reference moves on meanwhile
+            step.timeout_s = STEP_TIMEOUT_S
             yield step
         offset = touch - start
         n = max(1, int(np.ceil(np.linalg.norm(end - start) / PUSH_STEP)))
         for t in np.linspace(0, 1, n + 1)[1:]:
             if arm_force(scene, arm) > PUSH_FORCE_LIMIT:
                 break
-            yield move(start + offset + t * (end - start), 0.03, 0.003, "push")
+            step = move(start + offset + t * (end - start), 0.03, 0.003, "push")
+            step.timeout_s = STEP_TIMEOUT_S
+            yield step
     here = scene.ee_poses()[arm][:3, 3] if scene is not None else end
     yield move(np.array([here[0], here[1], clearance_z]), 0.25, 0.015, "lift from push")
