@@ -203,8 +203,8 @@ def test_humanoid_release_in_the_item_bin_is_reached(humanoid):
 
 def test_humanoid_grasp_beyond_the_workspace_box_moves_in_along_the_fingers(humanoid):
     box = humanoid.embodiment.limits.workspace
-    outside = np.array([box.upper[0] + 0.008, 0.0])
-    # Closing along y (yaw 0): the fingers' width lies along x, the centre moves inside by 1.1 cm.
+    outside = np.array([box.upper[0] + 0.002, 0.0])
+    # Closing along y (yaw 0): the fingers' width lies along x, the centre moves inside by 5 mm.
     moved = into_workspace(humanoid, outside, 0.0)
     assert box.lower[0] < moved[0] <= box.upper[0] - GRASP_WORKSPACE_MARGIN + 1e-9 and moved[1] == 0.0
     # Closing along x: moving along the fingers' width does not help; the grasp stays.

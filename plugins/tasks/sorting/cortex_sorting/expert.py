@@ -97,7 +97,7 @@ CLEARANCE_Z = 0.2
 WORKSPACE_MARGIN = 0.01
 GRASP_WORKSPACE_MARGIN = 0.003
 """Grasp centres stay this far (m) inside the workspace box (the descent's tolerance is 5 mm)."""
-OFF_CENTRE_MAX = 0.012
+OFF_CENTRE_MAX = 0.006
 """Furthest (m) a grasp's centre moves across the closing direction to come inside the workspace box."""
 """Release points stay this far (m) inside the embodiment's workspace box."""
 SQUEEZE_N = 40.0
@@ -106,11 +106,11 @@ closing on a tilted can's rim pressed it with the other's into the pile it lay o
 ``right | object_09`` 211 N on close)."""
 LOWER_FAST_TO = 0.02
 """The carried object comes down fast to this far (m) above its planned release height, then in steps."""
-STEP_TIMEOUT_S = 1.5
+STEP_TIMEOUT_S = 0.6
 """A step of a push, of the touch-down before it or of the last descent into the bin (a few millimetres, a
 fraction of a second) moves on after this long (s) though its 3 to 4 mm tolerance is not met: the humanoid's
-arm holds 4 to 7 mm off such steps, and each waited the 4 s move limit (development seed 1000: a 5 cm push
-took 42 s and the deadlock detector fired)."""
+arm holds 4 to 10 mm off such steps, and each waited the 4 s move limit (development seed 1000: a 5 cm push
+took 42 s and the deadlock detector fired; at 1.5 s a push still took 16 s, seed 1004)."""
 LOWER_STEP = 0.006
 """Steps (m) of the last descent to the release: lowering stops once the held object touches anything but
 the gripper."""
@@ -226,8 +226,10 @@ def into_workspace(scene, xy: np.ndarray, yaw: float) -> np.ndarray:
 
     The humanoid's box ends at x = 0.05 and 0.30 m while the tote's near and far rows lie at 0.055 and
     0.295 m, 1 cm jittered: the TCP held 1 to 1.2 cm short of a grasp at x = 0.31 until each move timed out
-    (development seed 1000). The fingers still close on the object, 1.1 cm wide each, up to a centimetre
-    off its centre. A grasp inside the box (every one on the UR arms) stays where it is."""
+    (development seed 1000). The fingers, 1.1 cm wide each, still close on the object 6 mm off its centre
+    (1.2 cm off, a tall box pivoted in the pads into the housing, seed 1003: a 27 mm overlap, a simulation
+    fault); further out it is dragged in (:func:`drag_into_reach`). A grasp inside the box (every one on the
+    UR arms) stays where it is."""
     box = scene.embodiment.limits.workspace
     lo, hi = box.lower[:2] + GRASP_WORKSPACE_MARGIN, box.upper[:2] - GRASP_WORKSPACE_MARGIN
     xy = np.asarray(xy, dtype=float)
@@ -381,8 +383,6 @@ REACH_TOL = 0.008
 """A pose counts as reachable when the IK, iterated towards it for a move's time, brings the TCP this close (m)."""
 REACH_TRIES = 24
 """Release options checked for reach, best first, before the closest one is taken."""
-REACH_PICKS = 6
-"""Leading objects whose grasps are checked for reach by their bin's arm before one is moved for it."""
 MAX_DRAGS = 2
 """Drags into the workspace box per object."""
 DRAG_INSIDE = 0.02
@@ -574,10 +574,23 @@ def expert(scene, rng, failure=None):
     current = {"slot": None, "seen": 0, "yaw": None}
     moves_for = collections.Counter()  # per object, how often it was moved for another arm
     drags = collections.Counter()  # per object, how often it was dragged into the workspace box
+    unreachable = {}  # (slot, arm, where it lies to 5 mm) -> the closest grasp that arm has of it, out of reach
+
+    def reach_of(c, arm: int):
+        """:func:`reachable_grasp` of candidate ``c`` by ``arm``; an object found out of an arm's reach is not
+        checked again while it lies where it was (each check of one runs the IK for seconds)."""
+        key = (c[0], arm, tuple(np.round(position(scene, c[0]) / 0.005).astype(int)))
+        if key in unreachable:
+            return unreachable[key]
+        r = reachable_grasp(scene, arm, c[0], c[1], c[2], c[3], failed[c[0]])
+        if r[3] > REACH_TOL:
+            unreachable[key] = r
+        return r
 
     def bin_arm(slot: int) -> int:
-        """The arm nearest the object's bin: the one that carries it there."""
-        ee = scene.ee_poses()[:, :3, 3]
+        """The arm nearest the object's bin at home: the one that carries it there (nearest as the arms stand
+        now, the humanoid's arm that had moved an object to the middle of the tote was sent for it again)."""
+        ee = scene.home_ee_poses()[:, :3, 3]
         return int(np.argmin(np.linalg.norm(ee[:, :2] - layout.bin_for(category(slot).trash).center[:2], axis=1)))
 
     failed = collections.defaultdict(list)  # per object, the grasp yaws an intervention stopped
@@ -625,17 +638,18 @@ def expert(scene, rng, failure=None):
                                            (1 if c[3] >= 0 else -1) * round(2 * half_height(scene, c[0]), 2), c[3]),
                 reverse=True)  # stable: the first of equals leads, as max() took it
             slot, yaw, width, clearance = ranked[0]
-            # The arm of the object's bin must reach its grasp: the first of the leading objects whose grasp
+            # The arm of the object's bin must reach its grasp: the first object in that order whose grasp
             # (some grasp yaw, or its half turn) it reaches goes first. With none, another arm moves one of
-            # them to the middle of the tote, where the bin's arm reaches it (:func:`relocation_region`).
+            # them to the middle of the tote, where the bin's arm reaches it (:func:`relocation_region`); an
+            # object no arm reaches is dragged into the workspace box, else left where it lies.
             # The humanoid's arms reach 8 to 20 cm short of the tote's far side and of its near corners
             # (development seed 1000: the right arm sent to an item at (0.045, 0.13) stalled 14 cm short
             # until the deadlock detector fired); the UR arms reach every grasp in the tote.
             relocating = None
             if failure is None:
                 unreached = []
-                for c in ranked[:REACH_PICKS]:
-                    r = reachable_grasp(scene, bin_arm(c[0]), c[0], c[1], c[2], c[3], failed[c[0]])
+                for c in ranked:
+                    r = reach_of(c, bin_arm(c[0]))
                     if r[3] <= REACH_TOL:
                         slot, yaw, width, clearance = c[0], r[0], r[1], r[2]
                         break
@@ -647,7 +661,7 @@ def expert(scene, rng, failure=None):
                         for other in range(n_arms):
                             if other == bin_arm(c[0]):
                                 continue
-                            r = reachable_grasp(scene, other, c[0], c[1], c[2], c[3], failed[c[0]])
+                            r = reach_of(c, other)
                             if r[3] <= REACH_TOL:
                                 relocating = (other, bin_arm(c[0]))
                                 slot, yaw, width, clearance = c[0], r[0], r[1], r[2]
@@ -665,16 +679,24 @@ def expert(scene, rng, failure=None):
                             ee = scene.ee_poses()[:, :3, 3]
                             arm = int(np.argmin(np.linalg.norm(ee[:, :2] - start[:2], axis=1)))
                             push_yaw = reachable_push_yaw(scene, arm, start, end, push_yaw)
-                            yield from nudge_moves(arm, n_arms, start, end, push_yaw, CLEARANCE_Z + table.top_z,
-                                                   park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
-                                                                       scene.embodiment.limits.workspace),
-                                                   scene=scene)
+                            yield from park_turns(scene, nudge_moves(arm, n_arms, start, end, push_yaw,
+                                                                     CLEARANCE_Z + table.top_z,
+                                                                     park=reachable_park(scene, arm), scene=scene),
+                                                  arm)
                             for _ in range(SETTLE_CHECKS):
                                 if scene.at_rest(SLOTS[slot], speed=0.01):
                                     break
                                 yield Move([None] * n_arms, [None] * n_arms, [0.0] * n_arms, dwell_s=0.2,
                                            label="settle")
                             continue
+                        # Nothing left that an arm reaches: wait and look again, rather than strain at a grasp
+                        # the arm ends centimetres short of (development seed 1003: an object the task put back at
+                        # x = 0.015 m, 3.5 cm outside the humanoid's box, was tried 12 times, each ending in a
+                        # protective stop on it).
+                        unreachable.clear()
+                        yield Move([None] * n_arms, [None] * n_arms, [0.0] * n_arms, dwell_s=1.0,
+                                   label="wait: out of reach")
+                        continue
             current["slot"], current["yaw"] = slot, None
             # Each stopped attempt earns the object another nudge (up to three more): the grasp that was
             # stopped comes after every other, and a nudge may free it (seed 1005: a grasp with a finger
@@ -689,9 +711,9 @@ def expert(scene, rng, failure=None):
                     arm = int(np.argmin(np.linalg.norm(ee[:, :2] - start[:2], axis=1)))
                     push_yaw = wrist_safe_yaw(scene, arm, push_yaw, [start, end])
                     push_yaw = reachable_push_yaw(scene, arm, start, end, push_yaw)
-                    yield from nudge_moves(arm, n_arms, start, end, push_yaw, CLEARANCE_Z + table.top_z,
-                                           park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
-                                                               scene.embodiment.limits.workspace), scene=scene)
+                    yield from park_turns(scene, nudge_moves(arm, n_arms, start, end, push_yaw,
+                                                             CLEARANCE_Z + table.top_z,
+                                                             park=reachable_park(scene, arm), scene=scene), arm)
                     # A rolled cylinder keeps rolling: plan the grasp where it comes to rest, or a finger
                     # descends onto it (300 N on its side, measured) where it was when the push ended.
                     for _ in range(SETTLE_CHECKS):
@@ -737,11 +759,10 @@ def expert(scene, rng, failure=None):
             planned_below = float(grasp[2] - p[2] + half_height(scene, slot))
             hold = hold_command(width, gripper.stroke, gripper.max_force, SQUEEZE_N) if gripper else 1.0
             released_at = None
-            for move in pick_place_moves(arm, n_arms, grasp, yaw, place,
-                                         CLEARANCE_Z + table.top_z, perturb, pregrasp=pre, release=let_go,
-                                         grip=hold, place_yaw=place_yaw,
-                                         park=park_positions(scene.home_ee_poses()[:, :3, 3], arm,
-                                                             scene.embodiment.limits.workspace)):
+            for move in park_turns(scene, pick_place_moves(arm, n_arms, grasp, yaw, place,
+                                                           CLEARANCE_Z + table.top_z, perturb, pregrasp=pre,
+                                                           release=let_go, grip=hold, place_yaw=place_yaw,
+                                                           park=reachable_park(scene, arm)), arm):
                 if move.label == "descend":
                     # A lying cylinder on the flat floor rolls on until a wall turns it back (the contacts have no
                     # rolling friction): a finger landed on one where it had rolled to (seed 1007: ``right |
@@ -781,6 +802,30 @@ def relocation_region(tote):
     return dataclasses.replace(tote, inner_half=half)
 
 
+def reachable_park(scene, arm: int) -> list[np.ndarray | None]:
+    """:func:`~cortex_sdk.sim.expert.park_positions` for arm ``arm``'s pick."""
+    return park_positions(scene.home_ee_poses()[:, :3, 3], arm, scene.embodiment.limits.workspace)
+
+
+def park_turns(scene, moves, arm: int):
+    """``moves`` with each idle arm's tool turned to its home rotation on the way to its park where the IK
+    (:func:`ik_chain`, the tool as it is turned now) ends more than :data:`REACH_TOL` short of that park: a move
+    waits for every arm with a goal, and the humanoid's idle arm, turned as it released over its bin, ended 2 to
+    4 cm short of its park every pick (4 s each until the move timed out; development seed 1004). A UR arm
+    reaches its park as it is turned, and keeps its turn."""
+    park = reachable_park(scene, arm)
+    home = scene.home_ee_poses()
+    turn = [None] * len(park)
+    for j, p in enumerate(park):
+        if j != arm and p is not None and max(ik_chain(scene, j, [(p, None)])[0]) > REACH_TOL:
+            turn[j] = home[j][:3, :3].copy()
+    for move in moves:
+        for j, R in enumerate(turn):
+            if R is not None and move.positions[j] is not None and move.rotations[j] is None:
+                move.rotations[j] = R
+        yield move
+
+
 def reachable_push_yaw(scene, arm: int, start, end, yaw: float) -> float:
     """``yaw`` or its half turn (the closed fingers are symmetric): the first with which the IK
     (:func:`ik_chain`) takes the arm above the push's start, down to it and along to its end within
@@ -802,8 +847,8 @@ def reachable_push_yaw(scene, arm: int, start, end, yaw: float) -> float:
 
 def drag_into_reach(scene, slot: int):
     """(start, end, yaw) TCP points of a drag by the object's top (:func:`nudge_moves`) that brings its
-    centre :data:`DRAG_INSIDE` inside the workspace box, or None: when it lies inside, or the box ends more
-    than its top's reach less 8 mm short of it (the closed fingers must press on its top).
+    centre :data:`DRAG_INSIDE` inside the workspace box, or None: when it lies inside, or the box ends too far
+    short of it for the closed fingers to press on its top.
 
     On the humanoid an object knocked against the tote's near wall lay at x = 0.038 m, 1.2 cm short of the
     box (development seed 1002): both arms' grasps ended short of it until the deadlock detector fired."""
@@ -811,10 +856,17 @@ def drag_into_reach(scene, slot: int):
     lo, hi = box.lower[:2] + GRASP_WORKSPACE_MARGIN, box.upper[:2] - GRASP_WORKSPACE_MARGIN
     p = position(scene, slot)
     start = np.clip(p[:2], lo, hi)
-    if np.linalg.norm(start - p[:2]) < 1e-6 or np.linalg.norm(start - p[:2]) > footprint(scene, slot) - 0.008:
+    if np.linalg.norm(start - p[:2]) < 1e-6:
         return None
     goal = np.clip(p[:2], lo + DRAG_INSIDE, hi - DRAG_INSIDE)
     u = (goal - p[:2]) / np.linalg.norm(goal - p[:2])
+    # The closed fingers reach FINGER_HALF_WIDTH either way along the drag from the TCP: at least 6 mm of
+    # them must lie over the object's top (its world bounding box along the drag).
+    held = scene.object_names.index(SLOTS[slot])
+    geoms = np.flatnonzero(scene.index.object_of_geom == held)
+    half = geom_world_half_extents(scene.model, scene.data, geoms).max(axis=0)
+    if np.linalg.norm(start - p[:2]) > abs(u[0]) * half[0] + abs(u[1]) * half[1] + FINGER_HALF_WIDTH - 0.006:
+        return None
     z = p[2] + half_height(scene, slot) - NUDGE_PRESS + tip_depth(scene)
     # A lying cylinder rolls (its centre moves half the fingers' way), anything else slides with them.
     c = category(slot)
