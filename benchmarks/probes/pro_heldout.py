@@ -22,13 +22,12 @@ import json
 
 from cortex_sdk.training import evaluate_pro, load_model
 from cortex_sdk.training.data import TrainingData
-from cortex_sdk.training.stages import encode_frames
+from cortex_sdk.training.stages import _normalization, encode_frames
 
 
 def score(pro_dir: str, data: str) -> dict:
     model, c = load_model(pro_dir)
-    norm = c.record.get("dataset", {}).get("normalization")
-    td = TrainingData(data, model.config, 0.0, 0, normalization=norm if norm and norm.get("features") else None)
+    td = TrainingData(data, model.config, 0.0, 0, normalization=_normalization(c))
     episodes = list(range(td.reader.num_episodes))
     failed = sum(1 for e in td.reader.episodes if e.get("success") is False)
     return {"pro": pro_dir, "data": data, "episodes": len(episodes), "failed_episodes": failed,

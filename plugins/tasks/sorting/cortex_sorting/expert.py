@@ -66,9 +66,11 @@ NUDGE_PRESS = 0.002
 """How far (m) the closed fingers press into an object's top while rolling or dragging it: with hard contacts
 the arm's servo turns each millimetre into about 30 N (5 mm tripped the 150 N protective stop)."""
 MAX_NUDGES = 3
+"""Nudges per object before the expert tries its best grasp anyway."""
 ROOMY = 0.008
 """A grasp with this much finger clearance (m) or more counts as roomy: among those, the tallest object first."""
 PUSH_WALL_GAP = 0.01
+"""A nudged object's predicted leading end stays this far (m) inside its container's walls."""
 PUSH_STEP = 0.005
 """Steps (m) of a push, between which the arm's contact force is read."""
 PUSH_TOUCH_ABOVE = 0.003
@@ -79,12 +81,10 @@ PUSH_TOUCH_N = 10.0
 """... until they touch this hard (N): the drag then keeps that height."""
 PUSH_FORCE_LIMIT = 60.0
 """A push ends early once the arm presses this hard (N) on what it touches."""
-"""A nudged object's predicted leading end stays this far (m) inside its container's walls."""
-"""Nudges per object before the expert tries its best grasp anyway."""
 SETTLE_CHECKS = 8
+"""After a nudge, wait up to this many 0.2 s holds for the object to come to rest before planning its grasp."""
 STRAY_REST_CHECKS = 5
 """An object released in its bin but not placed is picked again once it has rested this many 0.2 s checks."""
-"""After a nudge, wait up to this many 0.2 s holds for the object to come to rest before planning its grasp."""
 GRASP_SHIFT_MAX = 0.006
 """Furthest a grasp's centre is shifted from the object's, away from a wall (m): the pads still clear it by
 6.5 mm."""
@@ -95,11 +95,11 @@ REPLAN_DRIFT = 0.01
 CLEARANCE_Z = 0.2
 """Carrying height above the table top (m)."""
 WORKSPACE_MARGIN = 0.01
+"""Release points stay this far (m) inside the embodiment's workspace box."""
 GRASP_WORKSPACE_MARGIN = 0.003
 """Grasp centres stay this far (m) inside the workspace box (the descent's tolerance is 5 mm)."""
 OFF_CENTRE_MAX = 0.006
 """Furthest (m) a grasp's centre moves across the closing direction to come inside the workspace box."""
-"""Release points stay this far (m) inside the embodiment's workspace box."""
 SQUEEZE_N = 40.0
 """Squeeze per finger on a held object (N; the heaviest weighs 150 g). With the full command (120 N) a pad
 closing on a tilted can's rim pressed it with the other's into the pile it lay on (seed 1004:
@@ -595,6 +595,22 @@ def expert(scene, rng, failure=None):
 
     failed = collections.defaultdict(list)  # per object, the grasp yaws an intervention stopped
 
+    def push_moves(slot: int, start, end, push_yaw: float, wrist_safe: bool):
+        """The nearest arm pushes ``slot`` from ``start`` to ``end``; then up to :data:`SETTLE_CHECKS` holds while it
+        comes to rest (a rolled cylinder keeps rolling: its grasp is planned where it rests, or a finger descends
+        onto it, 300 N on its side, measured, where it was when the push ended)."""
+        ee = scene.ee_poses()[:, :3, 3]
+        arm = int(np.argmin(np.linalg.norm(ee[:, :2] - start[:2], axis=1)))
+        if wrist_safe:
+            push_yaw = wrist_safe_yaw(scene, arm, push_yaw, [start, end])
+        push_yaw = reachable_push_yaw(scene, arm, start, end, push_yaw)
+        yield from park_turns(scene, nudge_moves(arm, n_arms, start, end, push_yaw, CLEARANCE_Z + table.top_z,
+                                                 park=reachable_park(scene, arm), scene=scene), arm)
+        for _ in range(SETTLE_CHECKS):
+            if scene.at_rest(SLOTS[slot], speed=0.01):
+                break
+            yield Move([None] * n_arms, [None] * n_arms, [0.0] * n_arms, dwell_s=0.2, label="settle")
+
     def plan():
         # The plan restarts after every intervention: one that stopped a pick or a nudge counts against its object.
         if len(scene.interventions) > current["seen"] and current["slot"] is not None:
@@ -676,18 +692,7 @@ def expert(scene, rng, failure=None):
                             slot, (start, end, push_yaw) = drag
                             drags[slot] += 1
                             current["slot"], current["yaw"] = slot, None
-                            ee = scene.ee_poses()[:, :3, 3]
-                            arm = int(np.argmin(np.linalg.norm(ee[:, :2] - start[:2], axis=1)))
-                            push_yaw = reachable_push_yaw(scene, arm, start, end, push_yaw)
-                            yield from park_turns(scene, nudge_moves(arm, n_arms, start, end, push_yaw,
-                                                                     CLEARANCE_Z + table.top_z,
-                                                                     park=reachable_park(scene, arm), scene=scene),
-                                                  arm)
-                            for _ in range(SETTLE_CHECKS):
-                                if scene.at_rest(SLOTS[slot], speed=0.01):
-                                    break
-                                yield Move([None] * n_arms, [None] * n_arms, [0.0] * n_arms, dwell_s=0.2,
-                                           label="settle")
+                            yield from push_moves(slot, start, end, push_yaw, wrist_safe=False)
                             continue
                         # Nothing left that an arm reaches: wait and look again, rather than strain at a grasp
                         # the arm ends centimetres short of (development seed 1003: an object the task put back at
@@ -707,19 +712,7 @@ def expert(scene, rng, failure=None):
                 if push is not None:
                     nudges[slot] += 1
                     start, end, push_yaw = push
-                    ee = scene.ee_poses()[:, :3, 3]
-                    arm = int(np.argmin(np.linalg.norm(ee[:, :2] - start[:2], axis=1)))
-                    push_yaw = wrist_safe_yaw(scene, arm, push_yaw, [start, end])
-                    push_yaw = reachable_push_yaw(scene, arm, start, end, push_yaw)
-                    yield from park_turns(scene, nudge_moves(arm, n_arms, start, end, push_yaw,
-                                                             CLEARANCE_Z + table.top_z,
-                                                             park=reachable_park(scene, arm), scene=scene), arm)
-                    # A rolled cylinder keeps rolling: plan the grasp where it comes to rest, or a finger
-                    # descends onto it (300 N on its side, measured) where it was when the push ended.
-                    for _ in range(SETTLE_CHECKS):
-                        if scene.at_rest(SLOTS[slot], speed=0.01):
-                            break
-                        yield Move([None] * n_arms, [None] * n_arms, [0.0] * n_arms, dwell_s=0.2, label="settle")
+                    yield from push_moves(slot, start, end, push_yaw, wrist_safe=True)
                     continue
             current["yaw"] = yaw
             cat = category(slot)
