@@ -9,7 +9,14 @@ This probe isolates that question from the rest of the pipeline: the SDK's :clas
 position (``observation.environment_state``, the simulation's privileged pose) with random-shift
 augmentation, for a fixed wall-clock budget; the held-out error is measured on the dataset's last
 15 % of episodes (disjoint from the training episodes). Reported: item-xy RMS error (cm) against
-training time and samples, samples per second, and the error of predicting the mean position.
+training time and samples, samples per second, the error of predicting the mean position, and the
+final error split into frames where the gripper holds the item and the rest by how far the gripper is
+from the item (what a grasp needs is the nearest free bin).
+
+``--frame gripper`` regresses the item in the gripper's frame, ``R_ee^T (p_item - p_ee)``, and maps
+the prediction back with the recorded gripper pose before scoring it in the world frame: a wrist
+camera sees that offset directly, where the world position also asks the net to compose it with the
+arm's pose.
 """
 
 from __future__ import annotations
@@ -27,6 +34,10 @@ import torch.nn as nn
 
 from cortex_sdk.data.reader import open_dataset
 from cortex_sdk.models.encoder import KeypointTrunk
+from cortex_sdk.control.rotations import rot6d_to_matrix
+
+SIX_D = ("r11", "r21", "r31", "r12", "r22", "r32")  # the state's 6D columns: R's first two columns
+DISTANCE_BINS_CM = (0.0, 5.0, 15.0, float("inf"))  # gripper-item xy distance: at the grasp, near, far
 
 
 def load(data: Path, cameras: list[str], size: int) -> dict[str, torch.Tensor]:
@@ -40,7 +51,11 @@ def load(data: Path, cameras: list[str], size: int) -> dict[str, torch.Tensor]:
         out[cam] = images
     out["item"] = torch.from_numpy(reader.column("observation.environment_state")[:, :3]).float()
     out["state"] = torch.from_numpy(reader.column("observation.state")).float()
+    names = reader.info["features"]["observation.state"]["names"]
+    out["ee_position"] = out["state"][:, [names.index(f"arm.ee.{a}") for a in "xyz"]]
+    out["ee_rotation"] = rot6d_to_matrix(out["state"][:, [names.index(f"arm.ee.{r}") for r in SIX_D]])
     out["episode"] = torch.from_numpy(reader.column("episode_index").reshape(-1))
+    out["held"] = torch.from_numpy(reader.column("telemetry.grasp").reshape(-1) > 0.5)
     return out
 
 
@@ -75,6 +90,8 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--shift", type=int, default=2)
     parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--frame", choices=("world", "gripper"), default="world",
+                        help="regress the item's world position, or its offset in the gripper's frame")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "vision_localisation.json")
     args = parser.parse_args()
     torch.manual_seed(0)
@@ -82,8 +99,19 @@ def main() -> None:
     cameras = args.cameras.split(",")
     d = load(args.data, cameras, args.size)
     item, state, episode = d["item"], d["state"], d["episode"].numpy()
-    mean, std = item.mean(0), item.std(0)
-    target = (item - mean) / std
+    ee_position, ee_rotation = d["ee_position"], d["ee_rotation"]
+    if args.frame == "gripper":
+        regressed = torch.einsum("nji,nj->ni", ee_rotation, item - ee_position)  # R^T (p - p_ee)
+    else:
+        regressed = item
+    mean, std = regressed.mean(0), regressed.std(0)
+    target = (regressed - mean) / std
+
+    def to_world(pred: torch.Tensor, rows: np.ndarray) -> torch.Tensor:
+        pred = pred * std + mean
+        if args.frame == "gripper":
+            return ee_position[rows] + torch.einsum("nij,nj->ni", ee_rotation[rows], pred)
+        return pred
     state = (state - state.mean(0)) / (state.std(0) + 1e-3)
     cut = int(np.ceil(0.85 * (episode.max() + 1)))
     train, val = np.where(episode < cut)[0], np.where(episode >= cut)[0]
@@ -91,14 +119,20 @@ def main() -> None:
     net = Localiser(cameras, args.size, args.channels, state.shape[1])
     opt = torch.optim.AdamW(net.parameters(), lr=args.lr, weight_decay=1e-4)
 
-    def held_out() -> float:
+    def held_out_errors() -> torch.Tensor:
+        """Item-xy error (cm) on every held-out frame, in the world frame."""
         net.eval()
         with torch.no_grad():
             pred = torch.cat([net([d[c][val[k:k + 512]] for c in cameras], state[val[k:k + 512]])
                               for k in range(0, len(val), 512)])
         net.train()
-        err = (pred * std + mean - item[val])[:, :2] * 100
-        return float(err.pow(2).sum(1).mean().sqrt())
+        return (to_world(pred, val) - item[val])[:, :2].norm(dim=1) * 100
+
+    def held_out() -> float:
+        return float(held_out_errors().pow(2).mean().sqrt())
+
+    gripper_distance_cm = (item[val] - ee_position[val])[:, :2].norm(dim=1) * 100
+    held = d["held"][val]
 
     curve, step, start = [], 0, time.perf_counter()
     while time.perf_counter() - start < 60 * args.minutes:
@@ -115,10 +149,17 @@ def main() -> None:
                           "item_xy_rms_cm": round(held_out(), 3)})
             print(json.dumps(curve[-1]), flush=True)
     seconds = time.perf_counter() - start
+    errors = held_out_errors()
+    split = {"held": held}  # frames the gripper holds the item, then the rest by gripper-item distance
+    for low, high in zip(DISTANCE_BINS_CM[:-1], DISTANCE_BINS_CM[1:]):
+        split[f"free {low:g}-{high:g}"] = ~held & (gripper_distance_cm >= low) & (gripper_distance_cm < high)
+    by_distance = {name: {"frames": int(rows.sum()), "item_xy_rms_cm": round(float(errors[rows].pow(2).mean().sqrt()), 3)}
+                   for name, rows in split.items() if rows.any()}
     baseline = float(((item[val, :2] - item[train, :2].mean(0)) * 100).pow(2).sum(1).mean().sqrt())
     out = {"data": str(args.data), "config": {k: str(v) for k, v in vars(args).items()},
            "train_episodes": int(cut), "val_episodes": int(episode.max() + 1 - cut),
-           "final_item_xy_rms_cm": round(held_out(), 3), "mean_predictor_rms_cm": round(baseline, 3),
+           "final_item_xy_rms_cm": round(float(errors.pow(2).mean().sqrt()), 3),
+           "final_by_gripper_item_distance_cm": by_distance, "mean_predictor_rms_cm": round(baseline, 3),
            "samples_per_s": round(step * args.batch / seconds, 1), "epochs": round(step * args.batch / len(train), 2),
            "curve": curve, "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
                                        "torch": torch.__version__, "load_avg": list(os.getloadavg())}}

@@ -165,6 +165,13 @@ def randomize_level(text: str) -> str:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+def add_estimator_flag(parser: argparse.ArgumentParser) -> None:
+    """``--estimator CKPT`` for the verbs that plan with a local checkpoint (eval, deploy, serve)."""
+    parser.add_argument("--estimator", type=Path, default=None,
+                        help="object-state estimator checkpoint (cortex pretrain-estimator): a --obs state "
+                             "checkpoint then reads the object poses estimated from the camera, not privileged ones")
+
+
 def add_randomize_flag(parser: argparse.ArgumentParser) -> None:
     """``--randomize none|light|full`` for the verbs that build simulations (sim run, collect, eval)."""
     parser.add_argument("--randomize", type=randomize_level, default="none", metavar="none|light|full",

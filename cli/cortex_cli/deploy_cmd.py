@@ -29,6 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="without --checkpoint or --remote: a freshly initialised model of this preset (random motions)")
     parser.add_argument("--weights", choices=("ema", "model"), default="ema",
                         help="with --checkpoint: the EMA weights (default) or the raw weights of the last step")
+    types.add_estimator_flag(parser)
     parser.add_argument("--remote", metavar="URL", help="plan on a `cortex serve` server, e.g. ws://127.0.0.1:8765")
     parser.add_argument("--token", default=None,
                         help="the --remote server's shared token (default: $CORTEX_SERVE_TOKEN)")
@@ -120,6 +121,9 @@ def _policy(args: argparse.Namespace, embodiment: Any, task: Any) -> Any:
     if args.goal_guidance is not None and (args.remote or args.checkpoint is None):
         raise ConfigError("--goal-guidance weighs a local Cortex checkpoint's chosen future; pass --checkpoint C "
                           "(a head finetuned with --objective goal_dropout=...), not --remote or a fresh model")
+    if args.estimator is not None and (args.remote or args.checkpoint is None):
+        raise ConfigError("--estimator feeds a local --obs state checkpoint's object poses; pass --checkpoint C "
+                          "(a served policy takes --estimator on its `cortex serve`)")
     if args.remote:
         from cortex_sdk.runtime.serve import RemotePolicy
 
@@ -130,7 +134,7 @@ def _policy(args: argparse.Namespace, embodiment: Any, task: Any) -> Any:
     if args.checkpoint is not None:
         policy = LocalPolicy.from_checkpoint(args.checkpoint, task, seed=args.seed, k=args.k, wm_steps=args.wm_steps,
                                              action_temperature=args.temperature, weights=args.weights,
-                                             goal_guidance=args.goal_guidance)
+                                             goal_guidance=args.goal_guidance, estimator=args.estimator)
         print(f"note: planning with the {weights_words(args.weights)} of {args.checkpoint} "
               f"(step {policy.description['step']})", file=sys.stderr)
         return policy

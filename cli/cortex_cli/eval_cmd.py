@@ -104,6 +104,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--weights", choices=("ema", "model"), default=default["weights"],
                         help=f"checkpoint weights that act: ema or model (the raw weights of the last step); "
                              f"default {default['weights']}")
+    types.add_estimator_flag(parser)
     parser.add_argument("--out", type=Path, help="output directory")
     parser.add_argument("--quiet", action="store_true", help="no per-trial progress lines")
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
@@ -163,7 +164,8 @@ def _handle(args: argparse.Namespace) -> int:
             seed_start=_eval_defaults()["seed_start"] if args.seed_start is None else args.seed_start,
             time_limit_s=args.time_limit, camera_size=args.camera_size, videos=not args.no_videos,
             failure=args.failure, threads=args.threads, blend=args.blend, action_temperature=args.temperature,
-            goal_guidance=args.goal_guidance, weights=args.weights, randomize=args.randomize)
+            goal_guidance=args.goal_guidance, weights=args.weights, randomize=args.randomize,
+            estimator=None if args.estimator is None else str(args.estimator))
         results = run_evaluation(config, progress=not args.quiet)
         if config.checkpoint is not None:
             print(f"note: evaluated the {weights_words(args.weights)} of {config.checkpoint}", file=sys.stderr)
@@ -183,8 +185,8 @@ def _check_remote_flags(args: argparse.Namespace) -> None:
     from cortex_sdk.runtime.serve import TOKEN_ENV, check_token
 
     default = _eval_defaults()
-    given = [flag for flag, value in (("--baseline", args.baseline), ("--checkpoint", args.checkpoint), ("--k", args.k))
-             if value is not None]
+    given = [flag for flag, value in (("--baseline", args.baseline), ("--checkpoint", args.checkpoint), ("--k", args.k),
+                                      ("--estimator", args.estimator)) if value is not None]
     given += [flag for flag, value, name in (("--temperature", args.temperature, "action_temperature"),
                                              ("--goal-guidance", args.goal_guidance, "goal_guidance"),
                                              ("--weights", args.weights, "weights"))

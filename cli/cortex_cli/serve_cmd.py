@@ -32,6 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--wm-steps", type=types.positive_int, default=None)
     parser.add_argument("--weights", choices=("ema", "model"), default="ema",
                         help="the checkpoint's EMA weights (default) or its raw weights of the last step")
+    types.add_estimator_flag(parser)
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda[:N]")
     parser.add_argument("--threads", type=types.positive_int, default=1, help="torch threads on CPU")
     parser.add_argument("--seed", type=types.seed, default=0)
@@ -52,7 +53,7 @@ def _serve(args: argparse.Namespace) -> int:
     task_name = args.task or Checkpoint.open(args.checkpoint).record.get("task")
     task = registry.load_task(task_name) if task_name else None
     policy = LocalPolicy.from_checkpoint(args.checkpoint, task, seed=args.seed, k=args.k, wm_steps=args.wm_steps,
-                                         device=args.device, weights=args.weights)
+                                         device=args.device, weights=args.weights, estimator=args.estimator)
     # The seeds of its training episodes, so that `cortex eval --remote` can keep its seeds disjoint from them.
     from cortex_sdk.evaluation.protocol import training_seeds
 

@@ -1,4 +1,5 @@
-"""``cortex pretrain-encoder``, ``cortex pretrain-pro``, ``cortex finetune`` and ``cortex train`` (the recipe).
+"""``cortex pretrain-encoder``, ``cortex pretrain-pro``, ``cortex finetune``, ``cortex pretrain-estimator``
+and ``cortex train`` (the recipe).
 
 Each trains into ``--out`` (a checkpoint directory) and can continue an
 interrupted run with ``--resume``. ``--nproc N`` re-runs the command under
@@ -92,7 +93,51 @@ def register(sub: argparse._SubParsersAction) -> None:
     _add(fin, flags, "--reactive", kind="flag", action="store_true",
          help="the reactive ablation: no world model, no PRO, no rollout conditioning")
     fin.set_defaults(handler=_finetune)
+    register_estimator(sub)
     register_recipe(sub)
+
+
+def register_estimator(sub: argparse._SubParsersAction) -> None:
+    est = sub.add_parser("pretrain-estimator",
+                         help="train an object-state estimator (camera + robot state -> object poses) on a "
+                              "--obs state dataset, so a state-mode policy deploys from images")
+    est.add_argument("--data", required=True, help="dataset recording the camera and observation.environment_state")
+    est.add_argument("--out", type=types.out_dir, required=True, help="checkpoint directory to write")
+    est.add_argument("--camera", default=None, help="camera to read (default: EstimatorConfig.camera, the wrist camera)")
+    est.add_argument("--size", type=types.positive_int, default=None, help="pixels it reads (default 48)")
+    est.add_argument("--steps", type=types.positive_int, default=None, help="optimiser steps (default 6000)")
+    est.add_argument("--batch-size", type=types.positive_int, default=None)
+    est.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any EstimatorConfig field")
+    est.add_argument("--train", action="append", default=[], metavar="KEY=VALUE",
+                     help="any EstimatorTrainConfig field, e.g. --train val_every=250")
+    est.add_argument("--no-progress", action="store_true", help="no per-validation lines")
+    est.add_argument("--json", action="store_true", help="print the checkpoint record as JSON")
+    est.set_defaults(handler=_pretrain_estimator)
+
+
+def _pretrain_estimator(args: argparse.Namespace) -> int:
+    import json
+    import sys
+
+    from cortex_sdk.models.estimator import EstimatorConfig
+    from cortex_sdk.training.estimator import EstimatorTrainConfig, train_estimator
+
+    config = EstimatorConfig().override(args.set)
+    config = dataclasses.replace(config, **{k: v for k, v in (("camera", args.camera), ("image_size", args.size))
+                                            if v is not None})
+    train = EstimatorTrainConfig().override(args.train)
+    train = dataclasses.replace(train, **{k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size))
+                                          if v is not None})
+    log = None if args.no_progress else (lambda entry: print(json.dumps(entry), file=sys.stderr, flush=True))
+    record = train_estimator(args.data, args.out, config, train, log=log)
+    if args.json:
+        print_json(record)
+    else:
+        v = record["validation"]
+        print(f"estimator: {args.out} (validation object xy {v['object_xy_rms_cm']} cm at step {v['step']}; "
+              + ", ".join(f"{k} cm from the gripper: {b['object_xy_rms_cm']}" for k, b in v["by_gripper_distance_cm"].items())
+              + ")")
+    return 0
 
 
 def register_recipe(sub: argparse._SubParsersAction) -> None:

@@ -115,6 +115,9 @@ class EvalConfig(Config):
     """Which weights of the checkpoint act: ``ema`` (default) or ``model`` (the raw ones); never swapped silently."""
     randomize: str = "none"
     """Robustness variation per trial (:mod:`cortex_sdk.sim.randomize`): ``none``, ``light`` or ``full``."""
+    estimator: str | None = None
+    """An object-state estimator checkpoint (``cortex pretrain-estimator``): a ``state``-mode policy then reads
+    the object poses it estimates from the camera, never the simulation's privileged ones."""
 
     def __post_init__(self) -> None:
         require(self.method in METHODS, f"eval.method = {self.method!r} must be one of {', '.join(METHODS)}")
@@ -154,6 +157,8 @@ class EvalConfig(Config):
             require(self.checkpoint is not None,
                     f"method {self.method!r} needs a finetune checkpoint (--checkpoint runs/<run>/{self.method})")
             require(self.failure is None, "--failure injects a failure into the scripted expert only")
+        require(self.estimator is None or self.method not in ("expert", "remote"),
+                f"--estimator feeds a local checkpoint's object state; it does not apply to method {self.method!r}")
         if self.method == "reactive":
             require(self.ks is None, "the reactive baseline has no world model, so k does not apply (drop --k)")
 
@@ -321,7 +326,8 @@ def _policy_trial(config: EvalConfig, k: int | None, seed: int) -> TrialRecord:
     else:
         policy = _cached(f"policy:{k}", lambda: LocalPolicy.from_checkpoint(
             config.checkpoint, task, seed=seed, k=k, action_temperature=config.action_temperature,
-            weights=config.weights, selection="random" if config.method == "cortex_random_select" else None,
+            weights=config.weights, estimator=config.estimator,
+            selection="random" if config.method == "cortex_random_select" else None,
             goal_guidance=None if config.method == "reactive" else config.goal_guidance))
         policy.generator.manual_seed(seed)  # each trial's decisions depend on its seed only, not the worker's history
     tag = config.method if k is None else f"{config.method}_k{k}"
@@ -437,6 +443,10 @@ def check_method(config: EvalConfig) -> None:
     if info.embodiments and embodiment.name not in info.embodiments:
         raise ConfigError(f"{config.checkpoint} was trained on {', '.join(info.embodiments)}, not {embodiment.name!r}; "
                           "evaluate it on the embodiment it was trained for")
+    if config.estimator is not None:  # its camera, widths and the checkpoint's mode, before any trial runs
+        from cortex_sdk.runtime import LocalPolicy
+
+        LocalPolicy.from_checkpoint(config.checkpoint, task, weights=config.weights, estimator=config.estimator)
 
 
 def check_planner(config: EvalConfig, ks: list[int | None]) -> None:
@@ -488,6 +498,7 @@ def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
     records.sort(key=lambda r: (order[r["k"]], r["seed"]))
     meta = {"task": config.task, "embodiment": config.embodiment, "method": config.method,
             "checkpoint": config.checkpoint, "weights": None if config.checkpoint is None else config.weights,
+            "estimator": config.estimator,
             "seeds": [config.seed_start, config.seed_start + config.trials],
             "training_seeds": train, "code": code,
             "remote": None if health is None else {"url": config.remote, "health": health},

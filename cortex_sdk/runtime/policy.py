@@ -11,6 +11,11 @@ as plain NumPy (locally) or JSON (over ``cortex serve``)::
     environment_state  (9 n_objects,) float | None   privileged object poses (simulation only;
                                           read by a ``state``-mode checkpoint, ignored otherwise)
 
+A ``state``-mode checkpoint deploys from images when an object-state estimator is attached
+(``estimator=``, :mod:`cortex_sdk.models.estimator`): the estimate from the estimator's camera and the
+robot state replaces the packet's ``environment_state`` (which may then be absent, as on a robot) before
+anything is normalised; the last estimate is kept in :attr:`LocalPolicy.last_estimate`.
+
 :meth:`LocalPolicy.plan` normalises state and force with the checkpoint's
 dataset statistics (``x_n = (x - shift) / scale``, exactly as training read
 them), resizes images to the model's side by area averaging (the training
@@ -42,6 +47,7 @@ from cortex_sdk.contract import ACTION_DIM, ARM_ACTION_DIM, MAX_ARMS, Task
 from cortex_sdk.control.actions import IDENTITY_ROT6D
 from cortex_sdk.data.format import ENV_STATE_KEY, FORCE_KEY, STATE_KEY
 from cortex_sdk.errors import ModelError
+from cortex_sdk.models.estimator import ObjectStateEstimator
 from cortex_sdk.models.model import CortexModel
 from cortex_sdk.planning import Planner, PlannerConfig
 from cortex_sdk.training.data import ActionNormalizer, observation_batch
@@ -108,7 +114,8 @@ class LocalPolicy:
     def __init__(self, model: CortexModel, planner: PlannerConfig | None = None,
                  actions: ActionNormalizer | None = None,
                  inputs: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
-                 seed: int = 0, description: dict[str, Any] | None = None) -> None:
+                 seed: int = 0, description: dict[str, Any] | None = None,
+                 estimator: ObjectStateEstimator | None = None) -> None:
         self.model = model.eval()
         self.planner = Planner(model, planner)
         self.actions = actions or untrained_action_normalizer()
@@ -117,6 +124,12 @@ class LocalPolicy:
         self.description = {"preset": model.config.preset, "k": self.planner.config.k,
                             "cameras": list(model.config.cameras), "embodiments": sorted(model.config.embodiments),
                             **(description or {})}
+        self.estimator = None if estimator is None else estimator.eval()
+        if estimator is not None:
+            self._check_estimator(estimator)
+            self.description["estimator_camera"] = estimator.config.camera
+        self.last_estimate: np.ndarray | None = None
+        """The estimator's last ``environment_state`` (None without an estimator)."""
         self.on_decision: Any = None
         """Called as ``on_decision(decision)`` with each :class:`~cortex_sdk.planning.Decision` on the planner
         thread, before :meth:`plan` returns (the imagined-futures view keeps its candidates); None: nothing."""
@@ -124,8 +137,11 @@ class LocalPolicy:
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_checkpoint(cls, path: str | Path, task: Task | None = None, seed: int = 0, weights: str = "ema",
-                        **planner_overrides: Any) -> "LocalPolicy":
+                        estimator: str | Path | None = None, **planner_overrides: Any) -> "LocalPolicy":
         """A finetune checkpoint's model, its normalisers, and planner settings from ``task``.
+
+        ``estimator``: an estimator checkpoint (``cortex pretrain-estimator``) whose estimate replaces the
+        packets' privileged ``environment_state`` (a ``state``-mode checkpoint deployed from images).
 
         ``weights`` picks the EMA weights (``"ema"``, the default) or the raw ones (``"model"``); a
         checkpoint without the chosen file is refused, never silently swapped
@@ -140,9 +156,38 @@ class LocalPolicy:
         overrides = {k: v for k, v in planner_overrides.items() if v is not None}
         config = (PlannerConfig.from_thresholds(task.thresholds, task.subtasks, **overrides) if task is not None
                   else PlannerConfig(**overrides))
+        net = None
+        if estimator is not None:
+            from cortex_sdk.training.estimator import load_estimator
+
+            net = load_estimator(estimator)
         return cls(model, config, actions, inputs, seed,
                    {"checkpoint": str(path), "task": ckpt.record.get("task"), "weights": weights, "step": ckpt.step,
-                    "cameras_trained": ckpt.record.get("dataset", {}).get("cameras")})
+                    "cameras_trained": ckpt.record.get("dataset", {}).get("cameras"),
+                    "estimator": None if estimator is None else str(estimator)}, estimator=net)
+
+    def _check_estimator(self, estimator: ObjectStateEstimator) -> None:
+        width = 9 * estimator.config.objects
+        if not self.model.config.object_state_dim:
+            raise ModelError("an object-state estimator was given, but this checkpoint reads no object state "
+                             "(a vision checkpoint); drop --estimator, or pair it with a `--obs state` checkpoint")
+        trained = self.inputs.get(ENV_STATE_KEY)
+        if trained is not None and trained[0].shape[-1] != width:
+            raise ModelError(f"the estimator predicts {width} environment-state values but the checkpoint was "
+                             f"trained on {trained[0].shape[-1]}; train the estimator on the same task's data")
+
+    def estimate(self, packet: dict[str, Any]) -> np.ndarray:
+        """The estimator's ``environment_state`` for one packet (raw, world frame)."""
+        assert self.estimator is not None
+        camera = self.estimator.config.camera
+        image = packet["images"].get(camera)
+        if image is None:
+            raise ModelError(f"the object-state estimator reads camera {camera!r}, which the packet lacks "
+                             f"(it has {sorted(packet['images'])}); send that camera's frames")
+        images = torch.from_numpy(np.ascontiguousarray(image, dtype=np.uint8)).permute(2, 0, 1)[None]
+        state = torch.from_numpy(np.asarray(packet["state"], dtype=np.float32).reshape(1, -1))
+        with torch.no_grad():
+            return self.estimator(images, state)[0].numpy()
 
     @classmethod
     def untrained(cls, preset_name: str, cameras: tuple[str, ...], embodiment: str, n_arms: int, state_width: int,
@@ -184,6 +229,9 @@ class LocalPolicy:
     def batch(self, packet: dict[str, Any]):
         """The :class:`~cortex_sdk.models.encoder.ObservationBatch` of one packet (validated)."""
         check_packet(packet, self.dtype)
+        if self.estimator is not None:
+            self.last_estimate = self.estimate(packet)
+            packet = {**packet, "environment_state": self.last_estimate}
         fields: dict[str, Any] = {STATE_KEY: self._normalise(STATE_KEY, packet["state"]),
                                   "embodiment": [packet["embodiment"]], "task": [packet["instruction"]]}
         if packet.get("force") is not None:

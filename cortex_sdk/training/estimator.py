@@ -1,0 +1,224 @@
+"""Training an :class:`~cortex_sdk.models.estimator.ObjectStateEstimator` on a state-mode dataset.
+
+    cortex pretrain-estimator --data RUN/data --out RUN/estimator [--steps 6000]
+
+The dataset must record the estimator's camera and ``observation.environment_state`` (what
+``cortex collect --obs state`` and ``cortex train --obs state`` write). Every frame is a sample:
+estimation is not imitation, so failure episodes teach it too. Episodes split into training and
+validation as the other stages split them (``split_episodes``); the checkpoint keeps the weights
+with the lowest validation error and records it split into the held object and the others by how far
+the gripper is from them (what a grasp needs is the nearest bin).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from cortex_sdk.config import Config, require
+from cortex_sdk.control.rotations import rot6d_to_matrix
+from cortex_sdk.data import format as fmt
+from cortex_sdk.data.loaders import split_episodes
+from cortex_sdk.data.reader import open_dataset
+from cortex_sdk.errors import CheckpointError, DatasetError
+from cortex_sdk.models.estimator import POSE_WIDTH, EstimatorConfig, ObjectStateEstimator, resize_frames
+from cortex_sdk.training import checkpoint as ckpt
+from cortex_sdk.training.data import dataset_fingerprint
+from cortex_sdk.training.objectives import random_shift
+
+KIND = "estimator"
+DISTANCE_BINS_CM = (0.0, 5.0, 15.0, float("inf"))
+"""Gripper-object xy distance bins of the validation report (objects not held): at the grasp, near, far."""
+GRASP_KEY = "telemetry.grasp"
+
+
+@dataclasses.dataclass
+class EstimatorTrainConfig(Config):
+    """How an estimator trains (defaults: what the pick_place measurements used)."""
+
+    steps: int = 6000
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    shift_pixels: int = 2
+    """Random-shift augmentation in pixels of the estimator's image size."""
+    val_fraction: float = 0.15
+    val_every: int = 500
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "val_every"):
+            require(getattr(self, name) >= 1, f"estimator_train.{name} = {getattr(self, name)} must be >= 1")
+        require(0.0 < self.val_fraction < 1.0, f"estimator_train.val_fraction = {self.val_fraction} must be in (0, 1)")
+        require(self.lr > 0 and self.shift_pixels >= 0, "estimator_train.lr must be > 0 and shift_pixels >= 0")
+
+
+def end_effector_columns(state_names: list[str]) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """Columns of the first arm's end-effector position and 6D rotation in ``observation.state``."""
+    for name in state_names:
+        if name.endswith(".ee.x"):
+            prefix = name[:-1]
+            try:
+                return (tuple(state_names.index(prefix + a) for a in "xyz"),
+                        tuple(state_names.index(prefix + r) for r in ("r11", "r21", "r31", "r12", "r22", "r32")))
+            except ValueError:
+                break
+    raise DatasetError("observation.state has no end-effector pose columns ('<arm>.ee.x' ... '<arm>.ee.r32'); "
+                       "record it with `cortex collect` (the simulation writes them)")
+
+
+@dataclasses.dataclass
+class EstimatorData:
+    """One camera's frames at the estimator's size, the raw state and environment state, per-frame episode."""
+
+    images: torch.Tensor
+    state: torch.Tensor
+    environment_state: torch.Tensor
+    episode: np.ndarray
+    grasp: torch.Tensor | None
+    """Per frame, whether the gripper holds an object (``telemetry.grasp``; None when not recorded)."""
+    config: EstimatorConfig
+    fingerprint: str
+    root: str
+
+    @classmethod
+    def load(cls, root: str | Path, config: EstimatorConfig) -> "EstimatorData":
+        reader = open_dataset(root)
+        key = f"observation.images.{config.camera}"
+        if key not in reader.features:
+            raise DatasetError(f"dataset {root} records no camera {config.camera!r} (it has "
+                               f"{sorted(k.removeprefix('observation.images.') for k in reader.camera_keys)}); "
+                               "pass --camera with one of them")
+        if fmt.ENV_STATE_KEY not in reader.features:
+            raise DatasetError(f"dataset {root} records no {fmt.ENV_STATE_KEY}; collect it with `--obs state`")
+        names = list(reader.features[fmt.STATE_KEY].get("names") or [])
+        position, rotation = end_effector_columns(names)
+        env = torch.from_numpy(reader.column(fmt.ENV_STATE_KEY)).float()
+        if env.shape[1] % POSE_WIDTH:
+            raise DatasetError(f"{fmt.ENV_STATE_KEY} has {env.shape[1]} values, not {POSE_WIDTH} per object")
+        frames = [resize_frames(torch.from_numpy(reader.episode_frames(key, e)).permute(0, 3, 1, 2), config.image_size)
+                  for e in range(reader.num_episodes)]
+        state = torch.from_numpy(reader.column(fmt.STATE_KEY)).float()
+        config = dataclasses.replace(config, state_dim=state.shape[1], objects=env.shape[1] // POSE_WIDTH,
+                                     ee_position=position, ee_rotation=rotation)
+        grasp = (torch.from_numpy(reader.column(GRASP_KEY).reshape(-1) > 0.5) if GRASP_KEY in reader.features
+                 else None)
+        return cls(torch.cat(frames), state, env, reader.column("episode_index").reshape(-1).astype(np.int64),
+                   grasp, config, dataset_fingerprint(reader), str(Path(root).resolve()))
+
+
+def validation_report(net: ObjectStateEstimator, data: EstimatorData, rows: np.ndarray) -> dict[str, Any]:
+    """Object-xy RMS error (cm) and mean rotation error (degrees) over ``rows``: overall, for the object in
+    the gripper (``held``: the nearest object while ``telemetry.grasp`` is set) and for the rest by their
+    xy distance from the gripper (what a grasp needs is the nearest bin)."""
+    net.eval()
+    with torch.no_grad():
+        pred = torch.cat([net(data.images[rows[i:i + 512]], data.state[rows[i:i + 512]])
+                          for i in range(0, len(rows), 512)])
+    net.train()
+    n = len(rows)
+    pred, truth = pred.reshape(n, -1, POSE_WIDTH), data.environment_state[rows].reshape(n, -1, POSE_WIDTH)
+    error = (pred - truth)[..., :2].norm(dim=-1) * 100
+    relative = rot6d_to_matrix(pred[..., 3:]).transpose(-1, -2) @ rot6d_to_matrix(truth[..., 3:])
+    cos = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
+    degrees = torch.rad2deg(torch.arccos(cos))
+    ee = net.end_effector(data.state[rows])[0]
+    distance = (truth[..., :3] - ee[:, None])[..., :2].norm(dim=-1) * 100
+    held = torch.zeros_like(distance, dtype=torch.bool)
+    if data.grasp is not None:
+        nearest = distance.argmin(1)
+        held[torch.arange(n), nearest] = data.grasp[rows]
+
+    def summary(mask: torch.Tensor) -> dict[str, Any]:
+        return {"samples": int(mask.sum()), "object_xy_rms_cm": round(float(error[mask].pow(2).mean().sqrt()), 3),
+                "rotation_mean_deg": round(float(degrees[mask].mean()), 2)}
+
+    everything = torch.ones_like(held)
+    report = {**{k: v for k, v in summary(everything).items() if k != "samples"}, "by_gripper_distance_cm": {}}
+    if held.any():
+        report["by_gripper_distance_cm"]["held"] = summary(held)
+    for low, high in zip(DISTANCE_BINS_CM[:-1], DISTANCE_BINS_CM[1:]):
+        inside = ~held & (distance >= low) & (distance < high)
+        if inside.any():
+            report["by_gripper_distance_cm"][f"{low:g}-{high:g}"] = summary(inside)
+    return report
+
+
+def train_estimator(data: str | Path, out: str | Path, config: EstimatorConfig | None = None,
+                    train: EstimatorTrainConfig | None = None,
+                    log: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    """Train an estimator on ``data`` and save it to ``out``; returns the checkpoint record."""
+    train = train or EstimatorTrainConfig()
+    torch.manual_seed(train.seed)
+    rng = np.random.default_rng(train.seed)
+    d = EstimatorData.load(data, config or EstimatorConfig())
+    episodes = int(d.episode.max()) + 1
+    train_eps, val_eps = split_episodes(episodes, train.val_fraction, train.seed)
+    train_rows = np.flatnonzero(np.isin(d.episode, train_eps))
+    val_rows = np.flatnonzero(np.isin(d.episode, val_eps))
+    val_rows = val_rows[:: max(1, len(val_rows) // 3000)]
+    net = ObjectStateEstimator(d.config)
+    target = net.to_gripper(d.environment_state, d.state)
+    fit = torch.from_numpy(train_rows)
+    net.state_shift.copy_(d.state[fit].mean(0))
+    net.state_scale.copy_(d.state[fit].std(0) + 1e-3)
+    net.target_shift.copy_(target[fit].mean(0))
+    net.target_scale.copy_(target[fit].std(0) + 1e-4)
+    target = (target - net.target_shift) / net.target_scale
+    opt = torch.optim.AdamW(net.parameters(), lr=train.lr, weight_decay=train.weight_decay)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=train.lr, total_steps=train.steps, pct_start=0.05)
+    best: tuple[float, dict[str, torch.Tensor], dict[str, Any], int] | None = None
+    start = time.perf_counter()
+    for step in range(1, train.steps + 1):
+        rows = torch.from_numpy(rng.choice(train_rows, train.batch_size))
+        images = d.images[rows]
+        if train.shift_pixels:
+            images = random_shift(images.float(), train.shift_pixels).to(torch.uint8)
+        loss = F.smooth_l1_loss(net.normalised(images, d.state[rows]), target[rows], beta=0.05)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        schedule.step()
+        if step % train.val_every == 0 or step == train.steps:
+            report = validation_report(net, d, val_rows)
+            entry = {"step": step, "seconds": round(time.perf_counter() - start, 1), "loss": round(loss.item(), 5),
+                     **report}
+            if log is not None:
+                log(entry)
+            if best is None or report["object_xy_rms_cm"] < best[0]:
+                best = (report["object_xy_rms_cm"], {k: v.clone() for k, v in net.state_dict().items()}, report, step)
+    assert best is not None
+    mean_xy = d.environment_state[train_rows].reshape(len(train_rows), -1, POSE_WIDTH)[..., :2].mean(0)
+    mean_error = (d.environment_state[val_rows].reshape(len(val_rows), -1, POSE_WIDTH)[..., :2] - mean_xy).norm(dim=-1)
+    record = {"kind": KIND, "estimator": d.config.to_dict(), "train": train.to_dict(),
+              "dataset": {"root": d.root, "fingerprint": d.fingerprint, "episodes": episodes,
+                          "frames": int(len(d.episode)), "train_episodes": train_eps, "val_episodes": val_eps,
+                          "cameras": [d.config.camera]},
+              "validation": {**best[2], "step": best[3]}, "state": {"step": train.steps},
+              "mean_predictor_xy_rms_cm": round(float(mean_error.pow(2).mean().sqrt()) * 100, 3),
+              "seconds": round(time.perf_counter() - start, 1)}
+    ckpt.save(out, {"estimator": best[1]}, record)
+    return record
+
+
+def load_estimator(path: str | Path) -> ObjectStateEstimator:
+    """An estimator checkpoint's module (eval mode); anything else at ``path`` is refused by name."""
+    c = ckpt.Checkpoint.open(path, KIND)
+    try:
+        config = EstimatorConfig.from_dict(c.record["estimator"])
+    except (KeyError, TypeError) as exc:
+        raise CheckpointError(f"{c.path}/{ckpt.RECORD} has no estimator settings ({exc}); retrain it with "
+                              "`cortex pretrain-estimator`") from None
+    net = ObjectStateEstimator(config)
+    missing, unexpected = net.load_state_dict(c.tensors("estimator"), strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"{c.path}/estimator.safetensors does not fit its own settings: missing "
+                              f"{sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]}")
+    return net.eval()

@@ -1,0 +1,121 @@
+"""The object-state estimator: its frame maths, its training on real demonstrations, and a state-mode
+policy deployed through it (the packet's privileged poses replaced by the estimate)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from cortex_sdk import registry  # noqa: E402
+from cortex_sdk.control.rotations import matrix_to_rot6d  # noqa: E402
+from cortex_sdk.data.collect import CollectConfig, collect  # noqa: E402
+from cortex_sdk.data.features import camera_names, state_names  # noqa: E402
+from cortex_sdk.errors import CheckpointMismatchError, ConfigError, DatasetError, ModelError  # noqa: E402
+from cortex_sdk.models.estimator import EstimatorConfig, ObjectStateEstimator  # noqa: E402
+from cortex_sdk.runtime import LocalPolicy  # noqa: E402
+from cortex_sdk.runtime.policy import observation_packet  # noqa: E402
+from cortex_sdk.sim.env import SimConfig, Simulation  # noqa: E402
+from cortex_sdk.training.estimator import (EstimatorTrainConfig, end_effector_columns, load_estimator,  # noqa: E402
+                                           train_estimator)
+
+DEMO = Path(__file__).resolve().parent.parent / "scripts" / "demo_checkpoint" / "pick_place_single_ur_state"
+
+
+def _random_rotations(n: int, rng: np.random.Generator) -> torch.Tensor:
+    q, _ = torch.linalg.qr(torch.from_numpy(rng.normal(size=(n, 3, 3))))
+    return q * torch.sign(torch.linalg.det(q))[:, None, None]  # proper rotations
+
+
+def test_gripper_frame_round_trip_is_exact():
+    rng = np.random.default_rng(0)
+    net = ObjectStateEstimator(EstimatorConfig(state_dim=12, objects=2))
+    n = 16
+    state = torch.zeros(n, 12, dtype=torch.float64)
+    state[:, :3] = torch.from_numpy(rng.normal(size=(n, 3)))
+    state[:, 3:9] = matrix_to_rot6d(_random_rotations(n, rng))
+    poses = torch.cat([torch.from_numpy(rng.normal(size=(n, 2, 3))),
+                       matrix_to_rot6d(_random_rotations(2 * n, rng)).reshape(n, 2, 6)], -1).flatten(1)
+    gripper = net.to_gripper(poses, state)
+    assert torch.allclose(net.to_world(gripper, state), poses, atol=1e-9)
+    # An object at the end effector is at the gripper frame's origin, with the relative rotation R_ee^T R.
+    at_ee = poses.clone().reshape(n, 2, 9)
+    at_ee[:, 0, :3] = state[:, :3]
+    assert torch.allclose(net.to_gripper(at_ee.flatten(1), state).reshape(n, 2, 9)[:, 0, :3],
+                          torch.zeros(n, 3, dtype=poses.dtype), atol=1e-9)
+
+
+def test_end_effector_columns_are_found_by_name_or_refused():
+    names = ["a.pos", "arm.ee.x", "arm.ee.y", "arm.ee.z", *[f"arm.ee.r{i}" for i in (11, 21, 31, 12, 22, 32)]]
+    assert end_effector_columns(names) == ((1, 2, 3), (4, 5, 6, 7, 8, 9))
+    with pytest.raises(DatasetError, match="end-effector pose columns"):
+        end_effector_columns(["a.pos", "b.pos"])
+
+
+@pytest.fixture(scope="module")
+def estimator_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("estimator")
+    data = root / "data"
+    collect(CollectConfig(task="pick_place", embodiment="single_ur", episodes=4, out=str(data), failure_rate=0.0,
+                          seed=0, workers=2, time_limit_s=10.0, camera_size=32), progress=False)
+    record = train_estimator(data, root / "estimator", EstimatorConfig(image_size=32),
+                             EstimatorTrainConfig(steps=400, val_every=100, val_fraction=0.25))
+    return data, root / "estimator", record
+
+
+def test_the_estimator_learns_where_the_item_is_and_round_trips(estimator_run):
+    data, path, record = estimator_run
+    v = record["validation"]
+    # On an episode it never saw, better than predicting the training episodes' mean item position.
+    assert v["object_xy_rms_cm"] < 0.8 * record["mean_predictor_xy_rms_cm"], record
+    assert set(v["by_gripper_distance_cm"]) <= {"held", "0-5", "5-15", "15-inf"}
+    assert v["by_gripper_distance_cm"]["held"]["object_xy_rms_cm"] < v["object_xy_rms_cm"]  # it sees what it holds
+    net = load_estimator(path)
+    again = load_estimator(path)
+    images = torch.randint(0, 256, (3, 3, 32, 32), dtype=torch.uint8)
+    state = torch.randn(3, net.config.state_dim)
+    assert torch.equal(net(images, state), again(images, state))
+    assert net.config.objects == 1 and net.config.state_dim == len(state_names(registry.load_embodiment("single_ur")))
+    with pytest.raises(CheckpointMismatchError, match="'estimator'"):
+        load_estimator(DEMO)  # a finetune checkpoint is not an estimator
+
+
+def test_a_state_policy_plans_from_the_estimate_without_privileged_poses(estimator_run):
+    _, path, _ = estimator_run
+    task, embodiment = registry.load_task("pick_place"), registry.load_embodiment("single_ur")
+    policy = LocalPolicy.from_checkpoint(DEMO, task, estimator=path, action_temperature=0.0)
+    sim = Simulation(embodiment, task, SimConfig(render=True, camera_width=32, camera_height=32,
+                                                 observation_mode="state"))
+    try:
+        obs = sim.reset(seed=7)
+        packet = observation_packet(obs, embodiment.name, camera_names(embodiment))
+        truth = packet.pop("environment_state")  # what a robot would not have
+        policy.generator.manual_seed(0)
+        result = policy.plan(packet)
+        assert result.chunk.shape[1] == 20 and np.all(np.isfinite(result.chunk))
+        assert policy.last_estimate.shape == truth.shape
+        # The estimate is the packet's object state now: the privileged truth, if sent, is ignored.
+        policy.generator.manual_seed(0)  # the same imagined futures
+        again = policy.plan({**packet, "environment_state": truth + 10.0})
+        assert np.allclose(again.chunk, result.chunk, atol=1e-5)
+        with pytest.raises(ModelError, match="arm_wrist_camera"):
+            policy.plan({**packet, "images": {k: v for k, v in packet["images"].items() if k != "arm_wrist_camera"}})
+    finally:
+        sim.close()
+
+
+def test_an_estimator_needs_a_state_checkpoint_and_a_local_method(estimator_run):
+    _, path, _ = estimator_run
+    embodiment = registry.load_embodiment("single_ur")
+    vision = LocalPolicy.untrained("tiny", camera_names(embodiment), embodiment.name, 1, len(state_names(embodiment)))
+    with pytest.raises(ModelError, match="reads no object state"):
+        LocalPolicy(vision.model, estimator=load_estimator(path))
+    from cortex_sdk.evaluation.protocol import EvalConfig
+
+    with pytest.raises(ConfigError, match="--estimator"):
+        EvalConfig(task="pick_place", embodiment="single_ur", out="x", method="expert", estimator=str(path))
