@@ -13,16 +13,17 @@ import torch
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from cortex_sdk import registry  # noqa: E402
-from cortex_sdk.control.rotations import matrix_to_rot6d  # noqa: E402
+from cortex_sdk.control.rotations import matrix_to_rot6d, rot6d_to_matrix  # noqa: E402
 from cortex_sdk.data.collect import CollectConfig, collect  # noqa: E402
 from cortex_sdk.data.features import camera_names, state_names  # noqa: E402
 from cortex_sdk.errors import CheckpointMismatchError, ConfigError, DatasetError, ModelError  # noqa: E402
-from cortex_sdk.models.estimator import EstimatorConfig, ObjectStateEstimator  # noqa: E402
+from cortex_sdk.models.estimator import (EstimatorConfig, ObjectStateEstimator, fold_yaw, half_turned,  # noqa: E402
+                                         symmetric_pose_loss)
 from cortex_sdk.runtime import LocalPolicy  # noqa: E402
 from cortex_sdk.runtime.policy import observation_packet  # noqa: E402
 from cortex_sdk.sim.env import SimConfig, Simulation  # noqa: E402
 from cortex_sdk.training.estimator import (EstimatorTrainConfig, end_effector_columns, load_estimator,  # noqa: E402
-                                           train_estimator)
+                                           regression_loss, train_estimator)
 
 DEMO = Path(__file__).resolve().parent.parent / "scripts" / "demo_checkpoint" / "pick_place_single_ur_state"
 
@@ -48,6 +49,28 @@ def test_gripper_frame_round_trip_is_exact():
     at_ee[:, 0, :3] = state[:, :3]
     assert torch.allclose(net.to_gripper(at_ee.flatten(1), state).reshape(n, 2, 9)[:, 0, :3],
                           torch.zeros(n, 3, dtype=poses.dtype), atol=1e-9)
+
+
+def test_a_half_turned_twin_is_the_same_pose_and_the_estimate_is_folded_into_the_scenes_yaw_range():
+    yaws = torch.tensor([-3.0, -1.6, -0.3, 0.0, 1.5, 1.6, 3.1], dtype=torch.float64)
+    rotation = torch.zeros(len(yaws), 3, 3, dtype=torch.float64)
+    rotation[:, 0, 0], rotation[:, 0, 1], rotation[:, 1, 0], rotation[:, 1, 1] = yaws.cos(), -yaws.sin(), yaws.sin(), yaws.cos()
+    rotation[:, 2, 2] = 1.0
+    poses = torch.cat([torch.randn(len(yaws), 3, dtype=torch.float64), matrix_to_rot6d(rotation)], -1)
+    twin = half_turned(poses)
+    assert torch.equal(twin[:, :3], poses[:, :3])
+    # R R_z(pi): the same z axis, x and y reversed.
+    turned = rot6d_to_matrix(twin[:, 3:])
+    assert torch.allclose(turned[..., 2], rotation[..., 2]) and torch.allclose(turned[..., :2], -rotation[..., :2])
+    folded = fold_yaw(poses)
+    folded_yaw = torch.atan2(folded[:, 4], folded[:, 3])
+    assert bool(((folded_yaw >= -torch.pi / 2) & (folded_yaw < torch.pi / 2)).all())
+    assert torch.allclose(torch.remainder(folded_yaw - yaws + torch.pi / 2, torch.pi), torch.full_like(yaws, torch.pi / 2))
+    # The loss is indifferent to which twin the net predicts, and counts positions in full.
+    assert symmetric_pose_loss(twin, poses, twin, regression_loss) == 0.0
+    assert symmetric_pose_loss(poses, poses, twin, regression_loss) == 0.0
+    assert symmetric_pose_loss(poses + torch.tensor([1.0] + [0.0] * 8, dtype=torch.float64), poses, twin,
+                               regression_loss) > 0.0
 
 
 def test_end_effector_columns_are_found_by_name_or_refused():

@@ -134,9 +134,10 @@ def _pretrain_estimator(args: argparse.Namespace) -> int:
         print_json(record)
     else:
         v = record["validation"]
-        print(f"estimator: {args.out} (validation object xy {v['object_xy_rms_cm']} cm at step {v['step']}; "
-              + ", ".join(f"{k} cm from the gripper: {b['object_xy_rms_cm']}" for k, b in v["by_gripper_distance_cm"].items())
-              + ")")
+        parts = [f"{'held' if k == 'held' else k + ' cm from the gripper'}: {b['object_xy_rms_cm']} cm, "
+                 f"{b['rotation_mean_deg']} deg" for k, b in v["by_gripper_distance_cm"].items()]
+        print(f"estimator: {args.out} (validation object xy {v['object_xy_rms_cm']} cm, rotation "
+              f"{v['rotation_mean_deg']} deg at step {v['step']}; {'; '.join(parts)})")
     return 0
 
 

@@ -28,6 +28,7 @@ so a checkpoint carries them.
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import torch
 import torch.nn as nn
@@ -63,6 +64,12 @@ class EstimatorConfig(Config):
     """Columns of ``observation.state`` holding the first arm's end-effector position (set from the dataset)."""
     ee_rotation: tuple[int, int, int, int, int, int] = (3, 4, 5, 6, 7, 8)
     """Columns of its 6D rotation (set from the dataset)."""
+    half_turn_symmetric: bool = True
+    """The objects look the same after a half turn about their own z axis (the SDK's boxes and cylinders;
+    :func:`~cortex_sdk.sim.expert.object_yaw` folds yaw the same way). The camera cannot tell the two
+    apart, so the rotation loss takes the nearer of them (:func:`symmetric_pose_loss`), and the estimate is
+    folded to a world yaw in [-pi/2, pi/2), where the scenes draw their objects' yaw. Without it, an item
+    at a yaw near +-90 degrees gets the average of the two, a rotation near neither."""
 
     def __post_init__(self) -> None:
         require(self.image_size >= 16, f"estimator.image_size = {self.image_size} must be >= 16")
@@ -70,6 +77,35 @@ class EstimatorConfig(Config):
             require(getattr(self, name) >= 1, f"estimator.{name} = {getattr(self, name)} must be >= 1")
         require(len(self.ee_position) == 3 and len(self.ee_rotation) == 6,
                 "estimator.ee_position needs 3 columns and estimator.ee_rotation 6")
+
+
+def half_turned(poses: Tensor, where: Tensor | None = None) -> Tensor:
+    """Poses ``(N, 9 n)`` with each rotation half turned about its own z axis (positions unchanged), for the
+    objects where ``where`` ``(N, n)`` is true (default all). ``R R_z(pi)`` negates R's first two columns,
+    so the 6D vector is negated, in whichever frame it is expressed."""
+    out = poses.reshape(poses.shape[0], -1, POSE_WIDTH)
+    turn = torch.ones(out.shape[:2], dtype=torch.bool, device=poses.device) if where is None else where
+    rotation = torch.where(turn[..., None], -out[..., 3:], out[..., 3:])
+    return torch.cat([out[..., :3], rotation], -1).flatten(1)
+
+
+def symmetric_pose_loss(pred: Tensor, target: Tensor, alternative: Tensor, loss: Any) -> Tensor:
+    """Per object, ``loss`` on the position plus the smaller of ``loss`` on the rotation against ``target``
+    and against ``alternative`` (its half-turned twin); inputs ``(N, 9 n)``, ``loss`` elementwise."""
+    n = pred.shape[0]
+    pred, target, alternative = (x.reshape(n, -1, POSE_WIDTH) for x in (pred, target, alternative))
+    position = loss(pred[..., :3], target[..., :3]).mean(-1)
+    rotation = torch.minimum(loss(pred[..., 3:], target[..., 3:]).mean(-1),
+                             loss(pred[..., 3:], alternative[..., 3:]).mean(-1))
+    return (position * 3 + rotation * 6).mean() / POSE_WIDTH
+
+
+def fold_yaw(environment_state: Tensor) -> Tensor:
+    """World-frame poses ``(N, 9 n)`` with each rotation replaced by its half-turned twin where that brings
+    its yaw (``atan2(R_21, R_11)``) into [-pi/2, pi/2)."""
+    poses = environment_state.reshape(environment_state.shape[0], -1, POSE_WIDTH)
+    yaw = torch.atan2(poses[..., 4], poses[..., 3])  # R_21, R_11 of the 6D columns [R11 R21 R31 R12 R22 R32]
+    return half_turned(environment_state, (yaw < -torch.pi / 2) | (yaw >= torch.pi / 2))
 
 
 def resize_frames(images: Tensor, size: int) -> Tensor:
@@ -134,4 +170,5 @@ class ObjectStateEstimator(nn.Module):
             raise ModelError(f"estimator state has shape {tuple(state.shape)}; expected "
                              f"({images.shape[0]}, {self.config.state_dim}): deploy on the embodiment it was trained for")
         state = state.float()
-        return self.to_world(self.normalised(images, state) * self.target_scale + self.target_shift, state)
+        world = self.to_world(self.normalised(images, state) * self.target_scale + self.target_shift, state)
+        return fold_yaw(world) if self.config.half_turn_symmetric else world

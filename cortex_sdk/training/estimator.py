@@ -6,8 +6,8 @@ The dataset must record the estimator's camera and ``observation.environment_sta
 ``cortex collect --obs state`` and ``cortex train --obs state`` write). Every frame is a sample:
 estimation is not imitation, so failure episodes teach it too. Episodes split into training and
 validation as the other stages split them (``split_episodes``); the checkpoint keeps the weights
-with the lowest validation error and records it split into the held object and the others by how far
-the gripper is from them (what a grasp needs is the nearest bin).
+with the lowest validation error near the gripper (:func:`selection_error`) and records the error
+split into the held object and the others by how far the gripper is from them.
 """
 
 from __future__ import annotations
@@ -28,12 +28,18 @@ from cortex_sdk.data import format as fmt
 from cortex_sdk.data.loaders import split_episodes
 from cortex_sdk.data.reader import open_dataset
 from cortex_sdk.errors import CheckpointError, DatasetError
-from cortex_sdk.models.estimator import POSE_WIDTH, EstimatorConfig, ObjectStateEstimator, resize_frames
+from cortex_sdk.models.estimator import (POSE_WIDTH, EstimatorConfig, ObjectStateEstimator, half_turned, resize_frames,
+                                         symmetric_pose_loss)
 from cortex_sdk.training import checkpoint as ckpt
 from cortex_sdk.training.data import dataset_fingerprint
 from cortex_sdk.training.objectives import random_shift
 
 KIND = "estimator"
+
+
+def regression_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The regression loss, elementwise: smooth L1 with a small knee (normalised units)."""
+    return F.smooth_l1_loss(pred, target, beta=0.05, reduction="none")
 DISTANCE_BINS_CM = (0.0, 5.0, 15.0, float("inf"))
 """Gripper-object xy distance bins of the validation report (objects not held): at the grasp, near, far."""
 GRASP_KEY = "telemetry.grasp"
@@ -114,6 +120,12 @@ class EstimatorData:
                    grasp, config, dataset_fingerprint(reader), str(Path(root).resolve()))
 
 
+def rotation_error_deg(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Geodesic angle (degrees) between 6D rotations ``a`` and ``b``: ``arccos((tr(R_a^T R_b) - 1) / 2)``."""
+    relative = rot6d_to_matrix(a).transpose(-1, -2) @ rot6d_to_matrix(b)
+    return torch.rad2deg(torch.arccos(((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)))
+
+
 def validation_report(net: ObjectStateEstimator, data: EstimatorData, rows: np.ndarray) -> dict[str, Any]:
     """Object-xy RMS error (cm) and mean rotation error (degrees) over ``rows``: overall, for the object in
     the gripper (``held``: the nearest object while ``telemetry.grasp`` is set) and for the rest by their
@@ -126,9 +138,9 @@ def validation_report(net: ObjectStateEstimator, data: EstimatorData, rows: np.n
     n = len(rows)
     pred, truth = pred.reshape(n, -1, POSE_WIDTH), data.environment_state[rows].reshape(n, -1, POSE_WIDTH)
     error = (pred - truth)[..., :2].norm(dim=-1) * 100
-    relative = rot6d_to_matrix(pred[..., 3:]).transpose(-1, -2) @ rot6d_to_matrix(truth[..., 3:])
-    cos = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)
-    degrees = torch.rad2deg(torch.arccos(cos))
+    degrees = rotation_error_deg(pred[..., 3:], truth[..., 3:])
+    if net.config.half_turn_symmetric:  # the half-turned twin is the same pose
+        degrees = torch.minimum(degrees, rotation_error_deg(pred[..., 3:], -truth[..., 3:]))
     ee = net.end_effector(data.state[rows])[0]
     distance = (truth[..., :3] - ee[:, None])[..., :2].norm(dim=-1) * 100
     held = torch.zeros_like(distance, dtype=torch.bool)
@@ -151,6 +163,14 @@ def validation_report(net: ObjectStateEstimator, data: EstimatorData, rows: np.n
     return report
 
 
+def selection_error(report: dict[str, Any]) -> float:
+    """What the kept weights minimise: the xy error of objects not held within 5 cm of the gripper (where a
+    grasp is decided), else the overall error. The overall error is dominated by the few failure episodes
+    that throw the item out of view (on runs/r13's data 2.7 cm overall, 0.34 cm on its clean episodes)."""
+    near = report["by_gripper_distance_cm"].get("0-5")
+    return float(near["object_xy_rms_cm"] if near else report["object_xy_rms_cm"])
+
+
 def train_estimator(data: str | Path, out: str | Path, config: EstimatorConfig | None = None,
                     train: EstimatorTrainConfig | None = None,
                     log: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
@@ -171,6 +191,7 @@ def train_estimator(data: str | Path, out: str | Path, config: EstimatorConfig |
     net.state_scale.copy_(d.state[fit].std(0) + 1e-3)
     net.target_shift.copy_(target[fit].mean(0))
     net.target_scale.copy_(target[fit].std(0) + 1e-4)
+    twin = (half_turned(target) - net.target_shift) / net.target_scale  # the same pose, half turned
     target = (target - net.target_shift) / net.target_scale
     opt = torch.optim.AdamW(net.parameters(), lr=train.lr, weight_decay=train.weight_decay)
     schedule = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=train.lr, total_steps=train.steps, pct_start=0.05)
@@ -181,7 +202,11 @@ def train_estimator(data: str | Path, out: str | Path, config: EstimatorConfig |
         images = d.images[rows]
         if train.shift_pixels:
             images = random_shift(images.float(), train.shift_pixels).to(torch.uint8)
-        loss = F.smooth_l1_loss(net.normalised(images, d.state[rows]), target[rows], beta=0.05)
+        pred = net.normalised(images, d.state[rows])
+        if d.config.half_turn_symmetric:
+            loss = symmetric_pose_loss(pred, target[rows], twin[rows], regression_loss)
+        else:
+            loss = regression_loss(pred, target[rows]).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -192,8 +217,9 @@ def train_estimator(data: str | Path, out: str | Path, config: EstimatorConfig |
                      **report}
             if log is not None:
                 log(entry)
-            if best is None or report["object_xy_rms_cm"] < best[0]:
-                best = (report["object_xy_rms_cm"], {k: v.clone() for k, v in net.state_dict().items()}, report, step)
+            score = selection_error(report)
+            if best is None or score < best[0]:
+                best = (score, {k: v.clone() for k, v in net.state_dict().items()}, report, step)
     assert best is not None
     mean_xy = d.environment_state[train_rows].reshape(len(train_rows), -1, POSE_WIDTH)[..., :2].mean(0)
     mean_error = (d.environment_state[val_rows].reshape(len(val_rows), -1, POSE_WIDTH)[..., :2] - mean_xy).norm(dim=-1)
