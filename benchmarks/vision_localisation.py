@@ -3,8 +3,8 @@
     python benchmarks/vision_localisation.py --data DATASET [--cameras arm_wrist_camera] [--size 48]
         [--minutes 6] [--out benchmarks/results/vision_localisation.json]
 
-The vision policies fail because their features do not locate the item (docs/results/pick_place.md).
-This probe isolates that question from the rest of the pipeline: the SDK's :class:`KeypointTrunk`
+The encoder-based vision policies failed because their features did not locate the item
+(docs/results/pick_place.md). This probe isolates that question from the rest of the pipeline: the SDK's :class:`KeypointTrunk`
 (one per camera, features concatenated, robot state appended) trained only to regress the item's
 position (``observation.environment_state``, the simulation's privileged pose) with random-shift
 augmentation, for a fixed wall-clock budget; the held-out error is measured on the dataset's last
