@@ -93,9 +93,9 @@ def estimator_run(tmp_path_factory):
 
 def test_the_estimator_learns_where_the_item_is_and_round_trips(estimator_run):
     data, path, record = estimator_run
-    v = record["validation"]
+    v = record["results"]["validation"]
     # On an episode it never saw, better than predicting the training episodes' mean item position.
-    assert v["object_xy_rms_cm"] < 0.8 * record["mean_predictor_xy_rms_cm"], record
+    assert v["object_xy_rms_cm"] < 0.8 * record["results"]["mean_predictor_xy_rms_cm"], record
     assert set(v["by_gripper_distance_cm"]) <= {"held", "0-5", "5-15", "15-inf"}
     assert v["by_gripper_distance_cm"]["held"]["object_xy_rms_cm"] < v["object_xy_rms_cm"]  # it sees what it holds
     net = load_estimator(path)
@@ -103,6 +103,7 @@ def test_the_estimator_learns_where_the_item_is_and_round_trips(estimator_run):
     images = torch.randint(0, 256, (3, 3, 32, 32), dtype=torch.uint8)
     state = torch.randn(3, net.config.state_dim)
     assert torch.equal(net(images, state), again(images, state))
+    assert net.config.camera == "arm_wrist_camera"  # the dataset's wrist camera, chosen by itself
     assert net.config.objects == 1 and net.config.state_dim == len(state_names(registry.load_embodiment("single_ur")))
     with pytest.raises(CheckpointMismatchError, match="'estimator'"):
         load_estimator(DEMO)  # a finetune checkpoint is not an estimator

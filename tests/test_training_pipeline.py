@@ -259,6 +259,26 @@ def test_recipe_runs_every_part_and_a_rerun_skips_them(runs, tmp_path):
     assert again["seconds"] == summary["seconds"]  # nothing re-ran
 
 
+def test_recipe_in_the_state_mode_also_trains_the_object_state_estimator(runs, tmp_path):
+    import shutil
+
+    from cortex_sdk.training.estimator import load_estimator
+    from cortex_sdk.training.recipe import RecipeConfig, run_recipe
+
+    run = tmp_path / "recipe_state"
+    shutil.copytree(runs["data"], run / "data")
+    config = RecipeConfig(task="pick_place", embodiment="single_ur", out=str(run), preset="tiny", observation="state",
+                          encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8,
+                          reactive=False, estimator_steps=20, progress=False)
+    summary = run_recipe(config)
+    assert set(summary["seconds"]) == {"encoder", "pro", "cortex", "estimator"}
+    assert Checkpoint.open(run / "cortex").record["model"]["observation_mode"] == "state"
+    estimator = load_estimator(run / "estimator")  # what `cortex eval --estimator RUN/estimator` reads
+    assert estimator.config.camera in Checkpoint.open(run / "estimator").record["dataset"]["cameras"]
+    assert summary["results"]["estimator_val"]["object_xy_rms_cm"] > 0
+    assert run_recipe(config)["seconds"] == summary["seconds"]  # a rerun skips the finished estimator too
+
+
 def test_recipe_widens_the_state_to_a_two_arm_dataset(tmp_path):
     """dual_ur records a 44-entry robot state; the tiny preset's state_dim is 32."""
     from cortex_sdk.data.collect import CollectConfig, collect

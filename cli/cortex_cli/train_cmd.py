@@ -133,7 +133,7 @@ def _pretrain_estimator(args: argparse.Namespace) -> int:
     if args.json:
         print_json(record)
     else:
-        v = record["validation"]
+        v = record["results"]["validation"]
         parts = [f"{'held' if k == 'held' else k + ' cm from the gripper'}: {b['object_xy_rms_cm']} cm, "
                  f"{b['rotation_mean_deg']} deg" for k, b in v["by_gripper_distance_cm"].items()]
         print(f"estimator: {args.out} (validation object xy {v['object_xy_rms_cm']} cm, rotation "

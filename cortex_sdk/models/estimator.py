@@ -47,8 +47,9 @@ POSE_WIDTH = 9
 class EstimatorConfig(Config):
     """Shape of an :class:`ObjectStateEstimator` (saved in its checkpoint)."""
 
-    camera: str = "arm_wrist_camera"
-    """The camera it reads (a wrist camera: it sees the gripper-frame offsets it regresses)."""
+    camera: str = ""
+    """The camera it reads; empty: the dataset's first camera named ``*wrist*`` (a wrist camera sees the
+    gripper-frame offsets it regresses), else its first camera (set when training starts)."""
     image_size: int = 48
     """Pixels it reads; frames of another size are area-resampled (48 px trains at about 1600 samples/s
     on these 2 CPU cores, 96 px at about a quarter of that)."""

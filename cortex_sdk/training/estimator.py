@@ -7,12 +7,14 @@ The dataset must record the estimator's camera and ``observation.environment_sta
 estimation is not imitation, so failure episodes teach it too. Episodes split into training and
 validation as the other stages split them (``split_episodes``); the checkpoint keeps the weights
 with the lowest validation error near the gripper (:func:`selection_error`) and records the error
-split into the held object and the others by how far the gripper is from them.
+(``record.json: results.validation``) split into the held object and the others by how far the
+gripper is from them. It does not resume: a cut run trains again (minutes).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -97,10 +99,13 @@ class EstimatorData:
     @classmethod
     def load(cls, root: str | Path, config: EstimatorConfig) -> "EstimatorData":
         reader = open_dataset(root)
-        key = f"observation.images.{config.camera}"
+        cameras = [k.removeprefix("observation.images.") for k in reader.camera_keys]
+        if not cameras:
+            raise DatasetError(f"dataset {root} records no camera; collect it with cameras (cortex collect does)")
+        camera = config.camera or next((c for c in cameras if "wrist" in c), cameras[0])
+        key = f"observation.images.{camera}"
         if key not in reader.features:
-            raise DatasetError(f"dataset {root} records no camera {config.camera!r} (it has "
-                               f"{sorted(k.removeprefix('observation.images.') for k in reader.camera_keys)}); "
+            raise DatasetError(f"dataset {root} records no camera {camera!r} (it has {sorted(cameras)}); "
                                "pass --camera with one of them")
         if fmt.ENV_STATE_KEY not in reader.features:
             raise DatasetError(f"dataset {root} records no {fmt.ENV_STATE_KEY}; collect it with `--obs state`")
@@ -112,7 +117,7 @@ class EstimatorData:
         frames = [resize_frames(torch.from_numpy(reader.episode_frames(key, e)).permute(0, 3, 1, 2), config.image_size)
                   for e in range(reader.num_episodes)]
         state = torch.from_numpy(reader.column(fmt.STATE_KEY)).float()
-        config = dataclasses.replace(config, state_dim=state.shape[1], objects=env.shape[1] // POSE_WIDTH,
+        config = dataclasses.replace(config, camera=camera, state_dim=state.shape[1], objects=env.shape[1] // POSE_WIDTH,
                                      ee_position=position, ee_rotation=rotation)
         grasp = (torch.from_numpy(reader.column(GRASP_KEY).reshape(-1) > 0.5) if GRASP_KEY in reader.features
                  else None)
@@ -194,7 +199,9 @@ def train_estimator(data: str | Path, out: str | Path, config: EstimatorConfig |
     twin = (half_turned(target) - net.target_shift) / net.target_scale  # the same pose, half turned
     target = (target - net.target_shift) / net.target_scale
     opt = torch.optim.AdamW(net.parameters(), lr=train.lr, weight_decay=train.weight_decay)
-    schedule = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=train.lr, total_steps=train.steps, pct_start=0.05)
+    warmup = max(1, train.steps // 20)  # 5 % linear warm-up, then a cosine decay to zero
+    schedule = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: min((i + 1) / warmup, 0.5 * (1 + math.cos(
+        math.pi * min(1.0, max(0, i + 1 - warmup) / max(1, train.steps - warmup))))))
     best: tuple[float, dict[str, torch.Tensor], dict[str, Any], int] | None = None
     start = time.perf_counter()
     for step in range(1, train.steps + 1):
@@ -227,8 +234,9 @@ def train_estimator(data: str | Path, out: str | Path, config: EstimatorConfig |
               "dataset": {"root": d.root, "fingerprint": d.fingerprint, "episodes": episodes,
                           "frames": int(len(d.episode)), "train_episodes": train_eps, "val_episodes": val_eps,
                           "cameras": [d.config.camera]},
-              "validation": {**best[2], "step": best[3]}, "state": {"step": train.steps},
-              "mean_predictor_xy_rms_cm": round(float(mean_error.pow(2).mean().sqrt()) * 100, 3),
+              "results": {"validation": {**best[2], "step": best[3]},
+                          "mean_predictor_xy_rms_cm": round(float(mean_error.pow(2).mean().sqrt()) * 100, 3)},
+              "state": {"step": train.steps},
               "seconds": round(time.perf_counter() - start, 1)}
     ckpt.save(out, {"estimator": best[1]}, record)
     return record

@@ -7,6 +7,8 @@
     RUN/pro         pretrain-pro checkpoint (PRO frozen from here on)
     RUN/cortex      finetune checkpoint, stage 1 then stage 2 (the plan-and-act model)
     RUN/reactive    the reactive ablation: same data, encoder, head and budget, no world model / PRO
+    RUN/estimator   ``--obs state`` only: the object-state estimator (cortex pretrain-estimator), with which
+                    both heads deploy from the camera (``cortex eval --estimator RUN/estimator``)
     RUN/cortex_best, RUN/reactive_best
                     with ``select_trials``: the snapshot (or final weights) of each head that succeeded
                     most on validation seeds (:mod:`cortex_sdk.training.selection`)
@@ -77,6 +79,10 @@ class RecipeConfig(Config):
     lr: float = 3e-4
     reactive: bool = True
     """Also train the reactive baseline (same budget) for the ablation."""
+    estimator_steps: int = 6000
+    """State mode only: steps of the object-state estimator trained on the same data (0 skips it). With it
+    the state heads plan from the camera (pick_place/single_ur: 196 s of training; reactive 0.94, Cortex
+    0.88 of 50 evaluation seeds, docs/results/pick_place.md)."""
     select_trials: int = 0
     """Checkpoint selection: validation trials per candidate (0 skips it). Each head then keeps
     :attr:`select_snapshots` snapshots and the one that succeeds most in the simulation, EMA or raw
@@ -96,6 +102,7 @@ class RecipeConfig(Config):
         for name in ("episodes", "encoder_steps", "pro_steps", "finetune_steps", "batch_size", "finetune_batch_size",
                      "workers", "select_snapshots"):
             require(getattr(self, name) >= 1, f"recipe.{name} = {getattr(self, name)} must be >= 1")
+        require(self.estimator_steps >= 0, f"recipe.estimator_steps = {self.estimator_steps} must be >= 0 (0: none)")
         require(self.select_trials >= 0, f"recipe.select_trials = {self.select_trials} must be >= 0 (0: no selection)")
         require(self.select_temperature >= 0, f"recipe.select_temperature = {self.select_temperature} must be >= 0")
         require(self.observation in ("vision", "state"),
@@ -177,6 +184,13 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
             objective=FinetuneConfig(stage=config.finetune_stage, reactive=True),
             resume=resume), config.finetune_steps)
         summary["results"]["reactive_val"] = reactive.get("final_val")
+    if config.observation == "state" and config.estimator_steps:
+        from cortex_sdk.training.estimator import EstimatorTrainConfig, train_estimator
+
+        estimator = part("estimator", lambda out, _: train_estimator(
+            data, out, train=EstimatorTrainConfig(steps=config.estimator_steps, seed=config.seed))["results"],
+            config.estimator_steps)
+        summary["results"]["estimator_val"] = estimator.get("validation")
     if config.select_trials:
         selection = summary.setdefault("selection", {})
         for head in ("cortex", "reactive") if config.reactive else ("cortex",):
