@@ -14,8 +14,11 @@
    PRO pretrained there for that head: chosen on validation seeds 50000-50049, where it succeeded
    50/50 (38 without intervention) against the previous demo checkpoint's 45/50 (18)
    (docs/results/pick_place.md).
-   Why the state mode: it is the pipeline's upper bound, and the vision policies of this recipe do
-   not yet do the task reliably (docs/results/pick_place.md).
+   It acts from the wrist camera: ``scripts/demo_checkpoint/pick_place_single_ur_estimator`` (shipped, 540 KB)
+   estimates the item's pose from the camera and the robot state, and the head plans from that estimate,
+   never from the simulation's poses (``cortex deploy --estimator``; made by ``cortex pretrain-estimator
+   --data runs/r13/data --steps 6000``, ``runs/est3`` in docs/results/pick_place.md; the recipe above
+   trains one as ``RUN/estimator``). ``--privileged`` deploys on the simulation's poses instead.
 2. ``cortex deploy`` on pick_place / single_ur for three held-out seeds (100000-100002, seeds no
    demonstration was recorded with): the first paced in real time (30 Hz on the wall clock) with a
    video, the others as fast as the simulation runs (deadlines still counted in robot time, see
@@ -36,6 +39,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 CHECKPOINT = ROOT / "scripts" / "demo_checkpoint" / "pick_place_single_ur_state"
+ESTIMATOR = ROOT / "scripts" / "demo_checkpoint" / "pick_place_single_ur_estimator"
 OUT = ROOT / "outputs" / "demo"
 TASK, EMBODIMENT = "pick_place", "single_ur"
 RECIPE = dict(task=TASK, embodiment=EMBODIMENT, preset="tiny", observation="state", episodes=200, failure_rate=0.1,
@@ -51,10 +55,10 @@ def _retrain() -> Path:
     out = ROOT / "runs" / "demo"
     print(f"$ cortex train ... --out {out}  (the demo recipe; about 40 minutes on 2 cores)", flush=True)
     run_recipe(RecipeConfig(out=str(out), progress=False, **RECIPE))
-    return out / "cortex"
+    return out
 
 
-def _deploy(checkpoint: Path, seed: int, *extra: str) -> dict:
+def _deploy(checkpoint: Path, estimator: Path | None, seed: int, *extra: str) -> dict:
     from cortex_cli.main import main
     from cortex_sdk.runtime.log import summarize
 
@@ -63,7 +67,7 @@ def _deploy(checkpoint: Path, seed: int, *extra: str) -> dict:
     argv = ["deploy", "--embodiment", EMBODIMENT, "--task", TASK, "--seed", str(seed), "--log", str(log),
             *([] if "--remote" in extra else ["--temperature", "0"]), *extra]
     if "--remote" not in extra:
-        argv += ["--checkpoint", str(checkpoint)]
+        argv += ["--checkpoint", str(checkpoint)] + ([] if estimator is None else ["--estimator", str(estimator)])
     print(f"\n$ cortex {' '.join(argv)}", flush=True)
     code = main(argv)
     if code != 0:
@@ -83,20 +87,27 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--retrain", action="store_true", help="retrain the checkpoint with the demo recipe first")
     parser.add_argument("--seeds", type=int, default=3, choices=(1, 2, 3))
+    parser.add_argument("--privileged", action="store_true",
+                        help="plan on the simulation's object poses instead of the estimate from the wrist camera")
     args = parser.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
     start = time.perf_counter()
     OUT.mkdir(parents=True, exist_ok=True)
-    checkpoint = _retrain() if args.retrain else CHECKPOINT
-    if not (checkpoint / "record.json").is_file():
-        raise SystemExit(f"no checkpoint at {checkpoint}; run `python scripts/demo.py --retrain`")
+    run = _retrain() if args.retrain else None
+    checkpoint = CHECKPOINT if run is None else run / "cortex"
+    estimator = None if args.privileged else (ESTIMATOR if run is None else run / "estimator")
+    for path in (checkpoint, estimator):
+        if path is not None and not (path / "record.json").is_file():
+            raise SystemExit(f"no checkpoint at {path}; run `python scripts/demo.py --retrain`")
     record = json.loads((checkpoint / "record.json").read_text())
     print(f"checkpoint: {checkpoint.relative_to(ROOT) if checkpoint.is_relative_to(ROOT) else checkpoint} "
           f"({record['kind']}, preset {record['model']['preset']}, step {record['state']['step']}, "
           f"task {record.get('task')})")
     seeds = SEEDS[: args.seeds]
-    runs = [_deploy(checkpoint, seeds[0], "--real-time", "--video", str(OUT / f"deploy_seed{seeds[0]}.mp4"))]
-    runs += [_deploy(checkpoint, seed) for seed in seeds[1:]]
+    print("observations: " + ("the simulation's object poses (--privileged)" if estimator is None else
+                              f"the wrist camera through the object-state estimator {estimator.name}"))
+    runs = [_deploy(checkpoint, estimator, seeds[0], "--real-time", "--video", str(OUT / f"deploy_seed{seeds[0]}.mp4"))]
+    runs += [_deploy(checkpoint, estimator, seed) for seed in seeds[1:]]
 
     import torch
 
@@ -105,17 +116,20 @@ def main() -> int:
     from cortex_sdk.runtime.serve import PolicyServer
 
     torch.set_num_threads(1)
-    policy = LocalPolicy.from_checkpoint(checkpoint, registry.load_task(TASK), seed=0, action_temperature=0.0)
+    policy = LocalPolicy.from_checkpoint(checkpoint, registry.load_task(TASK), seed=0, action_temperature=0.0,
+                                         estimator=estimator)
     with PolicyServer(policy, "127.0.0.1", 0) as server:
-        print(f"\n(policy server on {server.url}, as `cortex serve --checkpoint {checkpoint.name}` runs it)")
-        runs.append(_deploy(checkpoint, seeds[0], "--remote", server.url, "--seconds", "5"))
+        served = f"--checkpoint {checkpoint.name}" + ("" if estimator is None else f" --estimator {estimator.name}")
+        print(f"\n(policy server on {server.url}, as `cortex serve {served}` runs it)")
+        runs.append(_deploy(checkpoint, None, seeds[0], "--remote", server.url, "--seconds", "5"))
 
     successes = sum(bool(r.get("success")) for r in runs[: len(seeds)])
     lines = [
         "# Cortex demo: plan-and-act deployment in simulation", "",
         f"Checkpoint `{checkpoint.name}` ({record['model']['preset']} preset, {record['state']['step']} finetune "
-        f"steps, {record['model'].get('observation_mode', 'vision')} observations) on {TASK} / {EMBODIMENT}, "
-        f"k = {runs[0]['k']}. Video of seed {seeds[0]}: `deploy_seed{seeds[0]}.mp4`.", "",
+        f"steps, {record['model'].get('observation_mode', 'vision')} observations"
+        + ("" if estimator is None else f", the object poses estimated from the wrist camera by `{estimator.name}`")
+        + f") on {TASK} / {EMBODIMENT}, k = {runs[0]['k']}. Video of seed {seeds[0]}: `deploy_seed{seeds[0]}.mp4`.", "",
         "| seed | pacing | success | credit | completion time (s) | interventions | decisions | "
         "decision latency p50 / max (ms) | obs -> first action p50 (ms) | deadline misses |",
         "|---|---|---|---|---|---|---|---|---|---|",
@@ -125,7 +139,8 @@ def main() -> int:
         "ticks (docs/deploy.md).",
     ]
     (OUT / "report.md").write_text("\n".join(lines) + "\n")
-    (OUT / "report.json").write_text(json.dumps({"checkpoint": str(checkpoint), "runs": runs,
+    (OUT / "report.json").write_text(json.dumps({"checkpoint": str(checkpoint),
+                                                  "estimator": None if estimator is None else str(estimator), "runs": runs,
                                                   "wall_s": round(time.perf_counter() - start, 1)}, indent=2) + "\n")
     print("\n" + "\n".join(lines))
     print(f"\nreport: {OUT / 'report.md'}\nvideo:  {OUT / f'deploy_seed{seeds[0]}.mp4'}\n"
