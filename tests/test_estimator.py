@@ -20,7 +20,7 @@ from cortex_sdk.errors import CheckpointMismatchError, ConfigError, DatasetError
 from cortex_sdk.models.estimator import (EstimatorConfig, ObjectStateEstimator, fold_yaw, half_turned,  # noqa: E402
                                          symmetric_pose_loss)
 from cortex_sdk.runtime import LocalPolicy  # noqa: E402
-from cortex_sdk.runtime.policy import observation_packet  # noqa: E402
+from cortex_sdk.runtime.policy import PlanResult, observation_packet  # noqa: E402
 from cortex_sdk.sim.env import SimConfig, Simulation  # noqa: E402
 from cortex_sdk.training.estimator import (EstimatorTrainConfig, end_effector_columns, load_estimator,  # noqa: E402
                                            regression_loss, train_estimator)
@@ -123,6 +123,8 @@ def test_a_state_policy_plans_from_the_estimate_without_privileged_poses(estimat
         result = policy.plan(packet)
         assert result.chunk.shape[1] == 20 and np.all(np.isfinite(result.chunk))
         assert policy.last_estimate.shape == truth.shape
+        assert np.allclose(result.estimate, policy.last_estimate)  # what the decision log records
+        assert PlanResult.from_dict(result.to_dict()).estimate == result.estimate  # and what serve sends
         # The estimate is the packet's object state now: the privileged truth, if sent, is ignored.
         policy.generator.manual_seed(0)  # the same imagined futures
         again = policy.plan({**packet, "environment_state": truth + 10.0})

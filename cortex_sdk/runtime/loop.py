@@ -268,6 +268,8 @@ class Deployment:
             record.update(chosen=result.chosen, scores=result.scores, candidates=result.candidates,
                           advantage=result.advantage, indicator=result.indicator, subtask=result.subtask,
                           timings_ms=result.timings_ms, horizon=int(np.asarray(result.chunk).shape[0]))
+            if result.estimate is not None:  # the object poses an estimator gave the policy
+                record["estimate"] = [round(x, 5) for x in result.estimate]
         if p.discarded:
             record["outcome"] = "discarded"
             self.log.write(record)

@@ -14,7 +14,8 @@ as plain NumPy (locally) or JSON (over ``cortex serve``)::
 A ``state``-mode checkpoint deploys from images when an object-state estimator is attached
 (``estimator=``, :mod:`cortex_sdk.models.estimator`): the estimate from the estimator's camera and the
 robot state replaces the packet's ``environment_state`` (which may then be absent, as on a robot) before
-anything is normalised; the last estimate is kept in :attr:`LocalPolicy.last_estimate`.
+anything is normalised; the estimate is kept in :attr:`LocalPolicy.last_estimate` and returned as
+:attr:`PlanResult.estimate` (the decision log's ``estimate``).
 
 :meth:`LocalPolicy.plan` normalises state and force with the checkpoint's
 dataset statistics (``x_n = (x - shift) / scale``, exactly as training read
@@ -68,6 +69,9 @@ class PlanResult:
     subtask: int
     timings_ms: dict[str, float]
     """Planner stages plus ``inference`` (packet -> chunk, the server-side time over ``cortex serve``)."""
+    estimate: list[float] | None = None
+    """The object poses the policy planned from, when an object-state estimator gave them (None: the
+    packet's own ``environment_state``, or none read)."""
 
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
@@ -77,10 +81,11 @@ class PlanResult:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "PlanResult":
         fields = {f.name for f in dataclasses.fields(cls)}
-        missing = sorted(fields - set(data))
+        required = {f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING}
+        missing = sorted(required - set(data))
         if missing:
             raise ModelError(f"plan reply lacks {missing}; the server speaks another protocol version")
-        values = {k: data[k] for k in fields}
+        values = {k: data[k] for k in fields if k in data}
         values["chunk"] = np.asarray(data["chunk"], dtype=np.float64)
         return cls(**values)
 
@@ -268,8 +273,9 @@ class LocalPolicy:
             candidates = [{"score": s, "progress": p, "risk": r, "termination": d} for s, p, r, d in zip(
                 scores, decision.progress[0].tolist(), decision.risk[0].tolist(), decision.termination[0].tolist())]
             chosen, adv, ind = int(decision.chosen[0]), float(decision.advantage[0]), float(decision.indicator[0])
+        estimate = None if self.estimator is None else [float(x) for x in self.last_estimate]
         return PlanResult(chunk=chunk, chosen=chosen, scores=scores, candidates=candidates, advantage=adv,
-                          indicator=ind, subtask=int(decision.subtask[0]), timings_ms=timings)
+                          indicator=ind, subtask=int(decision.subtask[0]), timings_ms=timings, estimate=estimate)
 
     def health(self) -> dict[str, Any]:
         return {"ok": True, "device": str(self.planner.device), **self.description}
