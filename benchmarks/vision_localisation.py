@@ -32,12 +32,11 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from cortex_sdk.control.rotations import rot6d_to_matrix
 from cortex_sdk.data.reader import open_dataset
 from cortex_sdk.models.encoder import KeypointTrunk
-from cortex_sdk.control.rotations import rot6d_to_matrix
-
-SIX_D = ("r11", "r21", "r31", "r12", "r22", "r32")  # the state's 6D columns: R's first two columns
-DISTANCE_BINS_CM = (0.0, 5.0, 15.0, float("inf"))  # gripper-item xy distance: at the grasp, near, far
+from cortex_sdk.models.estimator import resize_frames, to_gripper_position, to_world_position
+from cortex_sdk.training.estimator import end_effector_columns, gripper_distance_bins
 
 
 def load(data: Path, cameras: list[str], size: int) -> dict[str, torch.Tensor]:
@@ -45,15 +44,12 @@ def load(data: Path, cameras: list[str], size: int) -> dict[str, torch.Tensor]:
     out = {}
     for cam in cameras:
         frames = np.concatenate([reader.episode_frames(f"observation.images.{cam}", e) for e in range(reader.num_episodes)])
-        images = torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous()
-        if size != images.shape[-1]:
-            images = nn.functional.interpolate(images.float(), size=size, mode="area").round().to(torch.uint8)
-        out[cam] = images
+        out[cam] = resize_frames(torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous(), size)
     out["item"] = torch.from_numpy(reader.column("observation.environment_state")[:, :3]).float()
     out["state"] = torch.from_numpy(reader.column("observation.state")).float()
-    names = reader.info["features"]["observation.state"]["names"]
-    out["ee_position"] = out["state"][:, [names.index(f"arm.ee.{a}") for a in "xyz"]]
-    out["ee_rotation"] = rot6d_to_matrix(out["state"][:, [names.index(f"arm.ee.{r}") for r in SIX_D]])
+    position, rotation = end_effector_columns(list(reader.info["features"]["observation.state"]["names"]))
+    out["ee_position"] = out["state"][:, list(position)]
+    out["ee_rotation"] = rot6d_to_matrix(out["state"][:, list(rotation)])
     out["episode"] = torch.from_numpy(reader.column("episode_index").reshape(-1))
     out["held"] = torch.from_numpy(reader.column("telemetry.grasp").reshape(-1) > 0.5)
     return out
@@ -101,7 +97,7 @@ def main() -> None:
     item, state, episode = d["item"], d["state"], d["episode"].numpy()
     ee_position, ee_rotation = d["ee_position"], d["ee_rotation"]
     if args.frame == "gripper":
-        regressed = torch.einsum("nji,nj->ni", ee_rotation, item - ee_position)  # R^T (p - p_ee)
+        regressed = to_gripper_position(item[:, None], ee_position, ee_rotation)[:, 0]
     else:
         regressed = item
     mean, std = regressed.mean(0), regressed.std(0)
@@ -110,7 +106,7 @@ def main() -> None:
     def to_world(pred: torch.Tensor, rows: np.ndarray) -> torch.Tensor:
         pred = pred * std + mean
         if args.frame == "gripper":
-            return ee_position[rows] + torch.einsum("nij,nj->ni", ee_rotation[rows], pred)
+            return to_world_position(pred[:, None], ee_position[rows], ee_rotation[rows])[:, 0]
         return pred
     state = (state - state.mean(0)) / (state.std(0) + 1e-3)
     cut = int(np.ceil(0.85 * (episode.max() + 1)))
@@ -150,11 +146,9 @@ def main() -> None:
             print(json.dumps(curve[-1]), flush=True)
     seconds = time.perf_counter() - start
     errors = held_out_errors()
-    split = {"held": held}  # frames the gripper holds the item, then the rest by gripper-item distance
-    for low, high in zip(DISTANCE_BINS_CM[:-1], DISTANCE_BINS_CM[1:]):
-        split[f"free {low:g}-{high:g}"] = ~held & (gripper_distance_cm >= low) & (gripper_distance_cm < high)
-    by_distance = {name: {"frames": int(rows.sum()), "item_xy_rms_cm": round(float(errors[rows].pow(2).mean().sqrt()), 3)}
-                   for name, rows in split.items() if rows.any()}
+    by_distance = {name if name == "held" else f"free {name}":  # the bins of the estimator's validation report
+                   {"frames": int(rows.sum()), "item_xy_rms_cm": round(float(errors[rows].pow(2).mean().sqrt()), 3)}
+                   for name, rows in gripper_distance_bins(gripper_distance_cm, held).items()}
     baseline = float(((item[val, :2] - item[train, :2].mean(0)) * 100).pow(2).sum(1).mean().sqrt())
     out = {"data": str(args.data), "config": {k: str(v) for k, v in vars(args).items()},
            "train_episodes": int(cut), "val_episodes": int(episode.max() + 1 - cut),

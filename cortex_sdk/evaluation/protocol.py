@@ -443,10 +443,13 @@ def check_method(config: EvalConfig) -> None:
     if info.embodiments and embodiment.name not in info.embodiments:
         raise ConfigError(f"{config.checkpoint} was trained on {', '.join(info.embodiments)}, not {embodiment.name!r}; "
                           "evaluate it on the embodiment it was trained for")
-    if config.estimator is not None:  # its camera, widths and the checkpoint's mode, before any trial runs
-        from cortex_sdk.runtime import LocalPolicy
+    if config.estimator is not None:  # the estimator against the model loaded above, before any trial runs
+        from cortex_sdk.data.format import ENV_STATE_KEY
+        from cortex_sdk.runtime.policy import check_estimator
+        from cortex_sdk.training.estimator import load_estimator
+        from cortex_sdk.training.loading import load_input_normalization
 
-        LocalPolicy.from_checkpoint(config.checkpoint, task, weights=config.weights, estimator=config.estimator)
+        check_estimator(model.config, load_input_normalization(ckpt, (ENV_STATE_KEY,)), load_estimator(config.estimator))
 
 
 def check_planner(config: EvalConfig, ks: list[int | None]) -> None:

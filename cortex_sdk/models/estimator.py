@@ -109,6 +109,16 @@ def fold_yaw(environment_state: Tensor) -> Tensor:
     return half_turned(environment_state, (yaw < -torch.pi / 2) | (yaw >= torch.pi / 2))
 
 
+def to_gripper_position(points: Tensor, p_ee: Tensor, r_ee: Tensor) -> Tensor:
+    """World points ``(N, n, 3)`` -> the gripper frame of ``p_ee (N, 3)``, ``R_ee (N, 3, 3)``: ``R_ee^T (p - p_ee)``."""
+    return torch.einsum("nji,noj->noi", r_ee, points - p_ee[:, None])
+
+
+def to_world_position(points: Tensor, p_ee: Tensor, r_ee: Tensor) -> Tensor:
+    """Gripper-frame points ``(N, n, 3)`` -> world points: ``p_ee + R_ee p^g``."""
+    return p_ee[:, None] + torch.einsum("nij,noj->noi", r_ee, points)
+
+
 def resize_frames(images: Tensor, size: int) -> Tensor:
     """``(N, 3, S, S)`` uint8 -> ``(N, 3, size, size)`` uint8, area-resampled (what training saw)."""
     if images.shape[-1] == size:
@@ -144,7 +154,7 @@ class ObjectStateEstimator(nn.Module):
         """World-frame poses ``(N, 9 n)`` -> gripper-frame poses (the regression target)."""
         p_ee, r_ee = self.end_effector(state)
         poses = environment_state.reshape(len(state), -1, POSE_WIDTH)
-        position = torch.einsum("nji,noj->noi", r_ee, poses[..., :3] - p_ee[:, None])
+        position = to_gripper_position(poses[..., :3], p_ee, r_ee)
         rotation = r_ee.transpose(1, 2)[:, None] @ rot6d_to_matrix(poses[..., 3:])
         return torch.cat([position, matrix_to_rot6d(rotation)], -1).flatten(1)
 
@@ -152,7 +162,7 @@ class ObjectStateEstimator(nn.Module):
         """Gripper-frame poses -> world-frame poses, rotations re-orthonormalised."""
         p_ee, r_ee = self.end_effector(state)
         poses = gripper_state.reshape(len(state), -1, POSE_WIDTH)
-        position = p_ee[:, None] + torch.einsum("nij,noj->noi", r_ee, poses[..., :3])
+        position = to_world_position(poses[..., :3], p_ee, r_ee)
         rotation = r_ee[:, None] @ rot6d_to_matrix(poses[..., 3:])
         return torch.cat([position, matrix_to_rot6d(rotation)], -1).flatten(1)
 

@@ -48,7 +48,8 @@ from cortex_sdk.contract import ACTION_DIM, ARM_ACTION_DIM, MAX_ARMS, Task
 from cortex_sdk.control.actions import IDENTITY_ROT6D
 from cortex_sdk.data.format import ENV_STATE_KEY, FORCE_KEY, STATE_KEY
 from cortex_sdk.errors import ModelError
-from cortex_sdk.models.estimator import ObjectStateEstimator
+from cortex_sdk.models.config import ModelConfig
+from cortex_sdk.models.estimator import POSE_WIDTH, ObjectStateEstimator
 from cortex_sdk.models.model import CortexModel
 from cortex_sdk.planning import Planner, PlannerConfig
 from cortex_sdk.training.data import ActionNormalizer, observation_batch
@@ -88,6 +89,20 @@ class PlanResult:
         values = {k: data[k] for k in fields if k in data}
         values["chunk"] = np.asarray(data["chunk"], dtype=np.float64)
         return cls(**values)
+
+
+def check_estimator(config: ModelConfig, inputs: dict[str, tuple[np.ndarray, np.ndarray]],
+                    estimator: ObjectStateEstimator) -> None:
+    """Raise unless ``estimator`` can feed a model of ``config`` whose input statistics are ``inputs``: the
+    model reads object state, and the estimate is as wide as the ``environment_state`` it was trained on."""
+    width = POSE_WIDTH * estimator.config.objects
+    if not config.object_state_dim:
+        raise ModelError("an object-state estimator was given, but this checkpoint reads no object state "
+                         "(a vision checkpoint); drop --estimator, or pair it with a `--obs state` checkpoint")
+    trained = inputs.get(ENV_STATE_KEY)
+    if trained is not None and trained[0].shape[-1] != width:
+        raise ModelError(f"the estimator predicts {width} environment-state values but the checkpoint was "
+                         f"trained on {trained[0].shape[-1]}; train the estimator on the same task's data")
 
 
 def untrained_action_normalizer() -> ActionNormalizer:
@@ -131,7 +146,7 @@ class LocalPolicy:
                             **(description or {})}
         self.estimator = None if estimator is None else estimator.eval()
         if estimator is not None:
-            self._check_estimator(estimator)
+            check_estimator(model.config, self.inputs, estimator)
             self.description["estimator_camera"] = estimator.config.camera
         self.last_estimate: np.ndarray | None = None
         """The estimator's last ``environment_state`` (None without an estimator)."""
@@ -170,16 +185,6 @@ class LocalPolicy:
                    {"checkpoint": str(path), "task": ckpt.record.get("task"), "weights": weights, "step": ckpt.step,
                     "cameras_trained": ckpt.record.get("dataset", {}).get("cameras"),
                     "estimator": None if estimator is None else str(estimator)}, estimator=net)
-
-    def _check_estimator(self, estimator: ObjectStateEstimator) -> None:
-        width = 9 * estimator.config.objects
-        if not self.model.config.object_state_dim:
-            raise ModelError("an object-state estimator was given, but this checkpoint reads no object state "
-                             "(a vision checkpoint); drop --estimator, or pair it with a `--obs state` checkpoint")
-        trained = self.inputs.get(ENV_STATE_KEY)
-        if trained is not None and trained[0].shape[-1] != width:
-            raise ModelError(f"the estimator predicts {width} environment-state values but the checkpoint was "
-                             f"trained on {trained[0].shape[-1]}; train the estimator on the same task's data")
 
     def estimate(self, packet: dict[str, Any]) -> np.ndarray:
         """The estimator's ``environment_state`` for one packet (raw, world frame)."""

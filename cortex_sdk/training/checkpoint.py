@@ -184,6 +184,10 @@ class CheckpointRecord:
                    encoder_digest=record.get("encoder_digest"), dataset=dataset)
 
 
+MADE_BY = {"encoder": "pretrain-encoder", "pro": "pretrain-pro", "finetune": "finetune", "estimator": "pretrain-estimator"}
+"""The ``cortex`` verb that writes each checkpoint kind (what a mismatch error tells the user to run)."""
+
+
 @dataclasses.dataclass
 class Checkpoint:
     """A checkpoint directory opened for reading (its record parsed, its files verified on access)."""
@@ -223,7 +227,7 @@ class Checkpoint:
         if kinds is not None and record.get("kind") not in kinds:
             raise CheckpointMismatchError(
                 f"checkpoint {root} is a {record.get('kind')!r} checkpoint; this slot takes {' or '.join(map(repr, kinds))} "
-                f"(made by `cortex {'pretrain-encoder' if kinds[0] == 'encoder' else 'pretrain-pro' if kinds[0] == 'pro' else 'finetune'}`)"
+                f"(made by `cortex {MADE_BY.get(kinds[0], 'finetune')}`)"
             )
         return ckpt
 

@@ -131,6 +131,15 @@ def rotation_error_deg(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.rad2deg(torch.arccos(((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)))
 
 
+def gripper_distance_bins(distance_cm: torch.Tensor, held: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The report's split, as masks over ``distance_cm`` (gripper-object xy): ``held``, then the objects not
+    held by :data:`DISTANCE_BINS_CM` (``"0-5"``, ``"5-15"``, ``"15-inf"``); empty bins left out."""
+    bins = {"held": held}
+    for low, high in zip(DISTANCE_BINS_CM[:-1], DISTANCE_BINS_CM[1:]):
+        bins[f"{low:g}-{high:g}"] = ~held & (distance_cm >= low) & (distance_cm < high)
+    return {name: mask for name, mask in bins.items() if mask.any()}
+
+
 def validation_report(net: ObjectStateEstimator, data: EstimatorData, rows: np.ndarray) -> dict[str, Any]:
     """Object-xy RMS error (cm) and mean rotation error (degrees) over ``rows``: overall, for the object in
     the gripper (``held``: the nearest object while ``telemetry.grasp`` is set) and for the rest by their
@@ -158,13 +167,8 @@ def validation_report(net: ObjectStateEstimator, data: EstimatorData, rows: np.n
                 "rotation_mean_deg": round(float(degrees[mask].mean()), 2)}
 
     everything = torch.ones_like(held)
-    report = {**{k: v for k, v in summary(everything).items() if k != "samples"}, "by_gripper_distance_cm": {}}
-    if held.any():
-        report["by_gripper_distance_cm"]["held"] = summary(held)
-    for low, high in zip(DISTANCE_BINS_CM[:-1], DISTANCE_BINS_CM[1:]):
-        inside = ~held & (distance >= low) & (distance < high)
-        if inside.any():
-            report["by_gripper_distance_cm"][f"{low:g}-{high:g}"] = summary(inside)
+    report = {k: v for k, v in summary(everything).items() if k != "samples"}
+    report["by_gripper_distance_cm"] = {name: summary(mask) for name, mask in gripper_distance_bins(distance, held).items()}
     return report
 
 
