@@ -16,7 +16,9 @@ from cortex_sdk import registry  # noqa: E402
 from cortex_sdk.control.rotations import matrix_to_rot6d, rot6d_to_matrix  # noqa: E402
 from cortex_sdk.data.collect import CollectConfig, collect  # noqa: E402
 from cortex_sdk.data.features import camera_names, state_names  # noqa: E402
-from cortex_sdk.errors import CheckpointMismatchError, ConfigError, DatasetError, ModelError  # noqa: E402
+from cortex_sdk.data.format import ENV_STATE_KEY  # noqa: E402
+from cortex_sdk.data.reader import open_dataset  # noqa: E402
+from cortex_sdk.errors import CheckpointMismatchError, ConfigError, CortexError, DatasetError, ModelError  # noqa: E402
 from cortex_sdk.models.estimator import (EstimatorConfig, ObjectStateEstimator, fold_yaw, half_turned,  # noqa: E402
                                          symmetric_pose_loss)
 from cortex_sdk.runtime import LocalPolicy  # noqa: E402
@@ -145,3 +147,41 @@ def test_an_estimator_needs_a_state_checkpoint_and_a_local_method(estimator_run)
 
     with pytest.raises(ConfigError, match="--estimator"):
         EvalConfig(task="pick_place", embodiment="single_ur", out="x", method="expert", estimator=str(path))
+
+
+def test_a_policys_rollouts_record_the_simulations_poses_and_train_the_estimator_beside_the_demonstrations(
+        estimator_run, tmp_path):
+    data, path, _ = estimator_run
+    rollouts = tmp_path / "rollouts"
+    config = CollectConfig(task="pick_place", embodiment="single_ur", episodes=1, out=str(rollouts), seed=60000,
+                           time_limit_s=3.0, camera_size=32, policy=str(DEMO), estimator=str(path))
+    result = collect(config, progress=False)
+    assert not result.errors and result.frames >= 6
+    reader = open_dataset(rollouts)
+    assert reader.num_episodes == 1 and len(reader.column(ENV_STATE_KEY)) == result.frames
+    # What the dataset records as the object's pose is the simulation's, not the estimate the policy acted on.
+    task, embodiment = registry.load_task("pick_place"), registry.load_embodiment("single_ur")
+    sim = Simulation(embodiment, task, SimConfig(render=False, observation_mode="state"))
+    try:
+        assert np.allclose(reader.column(ENV_STATE_KEY)[0], sim.reset(60000).environment_vector(), atol=1e-6)
+    finally:
+        sim.close()
+    # Demonstrations and rollouts train one estimator, their episodes numbered on.
+    record = train_estimator([data, rollouts], tmp_path / "est", EstimatorConfig(image_size=32),
+                             EstimatorTrainConfig(steps=20, val_every=10, val_fraction=0.25))
+    assert record["dataset"]["episodes"] == 5 and len(record["dataset"]["roots"]) == 2
+
+
+def test_policy_rollouts_refuse_expert_options_and_a_bad_checkpoint_before_writing(estimator_run, tmp_path):
+    _, path, _ = estimator_run
+    base = dict(task="pick_place", embodiment="single_ur", episodes=1, camera_size=32)
+    with pytest.raises(ConfigError, match="failure modes are the scripted expert's"):
+        CollectConfig(**base, out=str(tmp_path / "a"), policy=str(DEMO), failure_rate=0.5)
+    with pytest.raises(ConfigError, match="--policy"):
+        CollectConfig(**base, out=str(tmp_path / "b"), estimator=str(path))
+    with pytest.raises(CortexError, match="estimator"):  # an estimator is not a policy
+        collect(CollectConfig(**base, out=str(tmp_path / "c"), policy=str(path)), progress=False)
+    with pytest.raises(ConfigError, match="not 'dual_ur'"):
+        collect(CollectConfig(task="pick_place", embodiment="dual_ur", episodes=1, camera_size=32,
+                              out=str(tmp_path / "d"), policy=str(DEMO)), progress=False)
+    assert not any((tmp_path / name).exists() for name in "abcd")

@@ -11,7 +11,8 @@ from cortex_cli.output import print_json
 def register(sub: argparse._SubParsersAction) -> None:
     parser = sub.add_parser(
         "collect", help="record scripted-expert episodes (with injected failures) as a LeRobot v3.0 dataset",
-        description="Run the task's scripted expert in simulation and record every 30 Hz tick. "
+        description="Run the task's scripted expert (or, with --policy, a learned policy) in simulation and record "
+                    "every 30 Hz tick. "
                     "Episode i resets with seed SEED + i; recording into an existing dataset appends.",
     )
     parser.add_argument("--task", required=True, help="task plugin name, e.g. pick_place")
@@ -26,6 +27,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--camera-size", type=types.positive_int, default=96, help="square camera resolution (default 96)")
     parser.add_argument("--action-noise", type=types.nonneg_float, default=0.0, metavar="M",
                         help="DART noise: execute half the expert's chunks shifted by N(0, M^2) m, record the expert's")
+    parser.add_argument("--policy", type=str, default=None, metavar="CHECKPOINT",
+                        help="record this finetune checkpoint's rollouts instead of the expert's (RUN/cortex or "
+                             "RUN/reactive); the object poses recorded stay the simulation's")
+    parser.add_argument("--estimator", type=str, default=None, metavar="CHECKPOINT",
+                        help="with --policy: plan from this estimator's object poses (cortex pretrain-estimator)")
+    parser.add_argument("--k", type=types.positive_int, default=None,
+                        help="with --policy: candidate futures per decision (default: the task's)")
+    parser.add_argument("--temperature", type=types.nonneg_float, default=0.0,
+                        help="with --policy: action-noise temperature (default 0, as cortex eval)")
     parser.add_argument("--out", type=types.out_dir, required=True, help="dataset directory (created, or appended to)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     parser.add_argument("--json", action="store_true", help="print the run summary as JSON")
@@ -40,6 +50,7 @@ def _collect(args: argparse.Namespace) -> int:
         task=args.task, embodiment=args.embodiment, episodes=args.episodes, out=str(args.out),
         failure_rate=args.failure_rate, workers=args.workers, seed=args.seed, time_limit_s=args.time_limit,
         camera_size=args.camera_size, action_noise=args.action_noise, randomize=args.randomize,
+        policy=args.policy, estimator=args.estimator, k=args.k, temperature=args.temperature,
     )
     result = collect(config, progress=not args.no_progress)
     if args.json:
@@ -48,6 +59,8 @@ def _collect(args: argparse.Namespace) -> int:
         rate = result.success_rate
         print(f"collected {len(result.episodes)} of {config.episodes} episodes of {config.task} on "
               f"{config.embodiment} into {config.out}" + ("  (interrupted)" if result.interrupted else ""))
+        if config.policy is not None:
+            print(f"acted by  {config.policy}" + (f" through {config.estimator}" if config.estimator else ""))
         print(f"frames    {result.frames}   ({result.frames / max(result.wall_s, 1e-9):.1f} frames/s with "
               f"{min(config.workers, config.episodes)} workers, {result.frames_per_s_per_worker():.1f} per worker)")
         print(f"success   {'-' if rate is None else f'{rate:.1%}'} of {len(result.episodes)} episodes")

@@ -101,7 +101,9 @@ def register_estimator(sub: argparse._SubParsersAction) -> None:
     est = sub.add_parser("pretrain-estimator",
                          help="train an object-state estimator (camera + robot state -> object poses) on a "
                               "--obs state dataset, so a state-mode policy deploys from images")
-    est.add_argument("--data", required=True, help="dataset recording the camera and observation.environment_state")
+    est.add_argument("--data", required=True, action="append",
+                     help="dataset recording the camera and observation.environment_state; repeat it to train on "
+                          "several (e.g. demonstrations and a policy's rollouts from `cortex collect --policy`)")
     est.add_argument("--out", type=types.out_dir, required=True, help="checkpoint directory to write")
     est.add_argument("--camera", default=None, help="camera to read (default: EstimatorConfig.camera, the wrist camera)")
     est.add_argument("--size", type=types.positive_int, default=None, help="pixels it reads (default 48)")

@@ -2,6 +2,10 @@ r"""Scripted-expert collection: seeded episodes with injected failures, recorded
 
 ``cortex collect --task T --embodiment E --episodes N`` runs the task's
 scripted expert in the MuJoCo simulation and records every 30 Hz tick.
+With ``--policy CHECKPOINT [--estimator EST]`` a learned policy acts instead
+and the dataset records its own rollouts, with the simulation's object poses:
+the states a deployed policy visits, which expert demonstrations never show
+(what ``cortex pretrain-estimator`` needs to see, DAgger-style).
 
 :mod:`cortex_sdk.data.episode` plans and records each episode,
 :mod:`cortex_sdk.data.features` names what a frame holds; this module runs
@@ -69,6 +73,18 @@ class CollectConfig(Config):
     translation (per arm, N(0, action_noise^2) per axis, the same for the whole chunk) while the dataset
     records the expert's own chunk: the demonstrations then show how the expert recovers from small
     deviations, the states a cloned policy drifts into and clean demonstrations never visit."""
+    policy: str | None = None
+    """A finetune checkpoint (``RUN/cortex`` or ``RUN/reactive``) that acts instead of the scripted expert: the
+    dataset records the policy's own rollouts (DAgger-style data, e.g. for ``cortex pretrain-estimator``,
+    whose labels, the object poses, the simulation knows wherever the policy goes). It acts every
+    ``SimConfig.replan_ticks`` ticks without planning latency or crossfade, like the expert it replaces."""
+    estimator: str | None = None
+    """With ``policy``: an estimator checkpoint through which a state-mode policy sees the scene (as
+    ``cortex eval --estimator``); the recorded ``observation.environment_state`` stays the simulation's."""
+    k: int | None = None
+    """With ``policy``: candidate futures per decision (default: the task's; ignored by a reactive checkpoint)."""
+    temperature: float = 0.0
+    """With ``policy``: the action-noise temperature (0, the evaluation default: the flow's mean path)."""
     randomize: str = "none"
     """Robustness variation per episode (:mod:`cortex_sdk.sim.randomize`): ``none``, ``light`` or ``full``; what
     each episode drew is its ``cortex/randomization`` in ``meta/episodes``."""
@@ -90,6 +106,15 @@ class CollectConfig(Config):
         from cortex_sdk.sim.randomize import check_level
 
         check_level(self.randomize, "collect.randomize")
+        if self.policy is None:
+            require(self.estimator is None and self.k is None,
+                    "collect.estimator and collect.k apply to a policy's rollouts; give collect.policy (--policy)")
+        else:
+            require(self.failure_rate == 0.0, f"collect.failure_rate = {self.failure_rate}: failure modes are the "
+                    "scripted expert's; a policy's rollouts fail on their own (use --failure-rate 0)")
+            require(self.k is None or (isinstance(self.k, int) and self.k >= 1), f"collect.k = {self.k!r} must be >= 1")
+            require(math.isfinite(self.temperature) and self.temperature >= 0,
+                    f"collect.temperature = {self.temperature} must be a finite number >= 0")
 
 
 @dataclasses.dataclass
@@ -190,6 +215,16 @@ def _worker_main(worker: int, config_data: dict[str, Any], jobs: Any, results: A
         results.put(("fatal", worker, _describe(exc)))
         return
     try:
+        controller_factory = None if config.policy is None else _policy_controller_factory(config, embodiment, task)
+    except KeyboardInterrupt:
+        results.put(("exit", worker))
+        sim.close()
+        return
+    except BaseException as exc:  # noqa: BLE001 - reported to the parent, which decides
+        results.put(("fatal", worker, _describe(exc)))
+        sim.close()
+        return
+    try:
         while True:
             item = jobs.get()
             if item is None:
@@ -197,7 +232,8 @@ def _worker_main(worker: int, config_data: dict[str, Any], jobs: Any, results: A
             plan = EpisodePlan(**item)
             results.put(("start", worker, plan.index))
             try:
-                summary = record_episode(sim, writer, plan, config.time_limit_s, config.action_noise)
+                summary = record_episode(sim, writer, plan, config.time_limit_s, config.action_noise,
+                                         controller_factory)
             except KeyboardInterrupt:
                 raise
             except Exception as exc:  # noqa: BLE001 - one bad episode must not stop the others
@@ -212,6 +248,24 @@ def _worker_main(worker: int, config_data: dict[str, Any], jobs: Any, results: A
     finally:
         sim.close()
     results.put(("exit", worker))
+
+
+def _policy_controller_factory(config: CollectConfig, embodiment: Embodiment, task: Task) -> Callable[[Any], Any]:
+    """``sim -> controller`` of ``config.policy``: the checkpoint's planner, re-seeded with each episode's seed."""
+    import torch
+
+    from cortex_sdk.runtime.policy import LocalPolicy, policy_controller
+
+    torch.set_num_threads(1)  # one worker per core, as cortex eval's
+    policy = LocalPolicy.from_checkpoint(config.policy, task, k=config.k, action_temperature=config.temperature,
+                                         estimator=config.estimator)
+    cameras = camera_names(embodiment)
+
+    def factory(sim: Any) -> Any:
+        policy.generator.manual_seed(int(sim.seed))  # decisions depend on the episode's seed, not the worker
+        return policy_controller(policy, embodiment.name, cameras)
+
+    return factory
 
 
 def _describe(exc: BaseException) -> str:
@@ -262,6 +316,10 @@ def collect(config: CollectConfig, progress: bool = True,
 
     wall = time.perf_counter()
     embodiment, task = _build(config)
+    if config.policy is not None:  # a bad checkpoint fails here, before the dataset exists
+        from cortex_sdk.runtime.policy import check_policy_checkpoint
+
+        check_policy_checkpoint(config.policy, embodiment.name, estimator=config.estimator)
     plans = plan_episodes(config, task.failure_modes)
     spec = collection_spec(embodiment, task, config.camera_size, scene_object_names(embodiment, task))
     # Creating the dataset here checks an existing one for the same features before any work starts.

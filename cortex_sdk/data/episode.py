@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -128,11 +128,14 @@ def _perturbed(chunk: np.ndarray, n_arms: int, rng: np.random.Generator, sigma: 
 
 
 def record_episode(sim: Any, writer: Any, plan: EpisodePlan, time_limit_s: float | None = None,
-                   action_noise: float = 0.0) -> EpisodeSummary:
+                   action_noise: float = 0.0,
+                   controller_factory: Callable[[Any], Callable[[Any], np.ndarray]] | None = None) -> EpisodeSummary:
     """Run the task's expert for one planned episode in ``sim`` and record it with ``writer``.
 
-    The episode is committed (crash-safe) when this returns; on an exception
-    it is cancelled and nothing of it is kept.
+    ``controller_factory(sim)``, called after the reset, replaces the expert with another controller
+    ``obs -> chunk`` (a learned policy: :func:`cortex_sdk.runtime.policy.policy_controller`); the frames
+    then record what that controller commanded. The episode is committed (crash-safe) when this
+    returns; on an exception it is cancelled and nothing of it is kept.
     """
     wall = time.perf_counter()
     task = sim.task
@@ -140,7 +143,8 @@ def record_episode(sim: Any, writer: Any, plan: EpisodePlan, time_limit_s: float
     obs = sim.reset(plan.seed)
     if set(obs.images) != set(sim.cameras):
         raise SimulationError("the simulation renders no camera frames; build it with SimConfig(render=True)")
-    controller = task.expert(sim, sim.rng, plan.failure)
+    controller = (task.expert(sim, sim.rng, plan.failure) if controller_factory is None
+                  else controller_factory(sim))
     writer.start_episode(task=sim.instruction, embodiment=sim.embodiment.name)
     events: dict[str, int] = {}
     frames = 0

@@ -420,16 +420,11 @@ def check_method(config: EvalConfig) -> None:
     task.check_failure(config.failure)
     if config.checkpoint is None:
         return
-    from cortex_sdk.training.loading import load_action_normalizer, load_model
+    from cortex_sdk.runtime.policy import check_policy_checkpoint
 
-    # Loaded once here (digests, finite weights, the record's settings) so that a bad checkpoint fails
-    # before `out` exists, not in every worker after it was made.
-    model, ckpt = load_model(config.checkpoint, config.weights)
-    load_action_normalizer(ckpt)
+    # Loaded once here so that a bad checkpoint fails before `out` exists, not in every worker after it was made.
+    model, ckpt = check_policy_checkpoint(config.checkpoint, embodiment.name, config.weights, config.estimator)
     info = ckpt.info
-    if info.kind != "finetune":
-        raise ConfigError(f"{config.checkpoint} is a {info.kind!r} checkpoint; evaluation needs a finetune "
-                          "checkpoint (RUN/cortex or RUN/reactive of `cortex train`)")
     if info.reactive and config.method in PLANNING_METHODS:
         raise ConfigError(f"{config.checkpoint} is a reactive checkpoint: it has no candidate futures to choose among; "
                           "evaluate it with --baseline reactive")
@@ -440,16 +435,6 @@ def check_method(config: EvalConfig) -> None:
         raise ConfigError(f"--goal-guidance {config.goal_guidance} needs a Cortex head finetuned with goal_dropout > 0; "
                           f"{config.checkpoint} never saw the null rollout token: drop --goal-guidance, or "
                           "finetune with --objective goal_dropout=0.5")
-    if info.embodiments and embodiment.name not in info.embodiments:
-        raise ConfigError(f"{config.checkpoint} was trained on {', '.join(info.embodiments)}, not {embodiment.name!r}; "
-                          "evaluate it on the embodiment it was trained for")
-    if config.estimator is not None:  # the estimator against the model loaded above, before any trial runs
-        from cortex_sdk.data.format import ENV_STATE_KEY
-        from cortex_sdk.runtime.policy import check_estimator
-        from cortex_sdk.training.estimator import load_estimator
-        from cortex_sdk.training.loading import load_input_normalization
-
-        check_estimator(model.config, load_input_normalization(ckpt, (ENV_STATE_KEY,)), load_estimator(config.estimator))
 
 
 def check_planner(config: EvalConfig, ks: list[int | None]) -> None:

@@ -47,7 +47,7 @@ import torch
 from cortex_sdk.contract import ACTION_DIM, ARM_ACTION_DIM, MAX_ARMS, Task
 from cortex_sdk.control.actions import IDENTITY_ROT6D
 from cortex_sdk.data.format import ENV_STATE_KEY, FORCE_KEY, STATE_KEY
-from cortex_sdk.errors import ModelError
+from cortex_sdk.errors import ConfigError, ModelError
 from cortex_sdk.models.config import ModelConfig
 from cortex_sdk.models.estimator import POSE_WIDTH, ObjectStateEstimator
 from cortex_sdk.models.model import CortexModel
@@ -103,6 +103,29 @@ def check_estimator(config: ModelConfig, inputs: dict[str, tuple[np.ndarray, np.
     if trained is not None and trained[0].shape[-1] != width:
         raise ModelError(f"the estimator predicts {width} environment-state values but the checkpoint was "
                          f"trained on {trained[0].shape[-1]}; train the estimator on the same task's data")
+
+
+def check_policy_checkpoint(path: str | Path, embodiment: str, weights: str = "ema",
+                            estimator: str | Path | None = None) -> tuple[Any, Any]:
+    """Load the finetune checkpoint at ``path`` once (digests, finite weights, the record's settings) and raise
+    :class:`~cortex_sdk.errors.ConfigError` unless it acts for ``embodiment`` and, with ``estimator``, can
+    plan from that estimator's poses; returns ``(model, checkpoint)``. Callers run it before they write
+    anything, so a bad checkpoint fails once, up front, not in every worker."""
+    from cortex_sdk.training.estimator import load_estimator
+    from cortex_sdk.training.loading import load_action_normalizer, load_input_normalization, load_model
+
+    model, ckpt = load_model(path, weights)
+    load_action_normalizer(ckpt)
+    info = ckpt.info
+    if info.kind != "finetune":
+        raise ConfigError(f"{path} is a {info.kind!r} checkpoint; a policy is a finetune checkpoint "
+                          "(RUN/cortex or RUN/reactive of `cortex train`)")
+    if info.embodiments and embodiment not in info.embodiments:
+        raise ConfigError(f"{path} was trained on {', '.join(info.embodiments)}, not {embodiment!r}; "
+                          "run it on the embodiment it was trained for")
+    if estimator is not None:
+        check_estimator(model.config, load_input_normalization(ckpt, (ENV_STATE_KEY,)), load_estimator(estimator))
+    return model, ckpt
 
 
 def untrained_action_normalizer() -> ActionNormalizer:
@@ -333,6 +356,20 @@ def check_packet(packet: Any, dtype: Any = np.float32) -> None:
                              f"{getattr(image, 'shape', type(image).__name__)} {getattr(image, 'dtype', '')}")
         if min(image.shape[:2]) < 16:
             raise ModelError(f"camera {name!r}: image {image.shape[:2]} is smaller than 16 px; render larger")
+
+
+def policy_controller(policy: Any, embodiment: str, cameras: tuple[str, ...] | None = None) -> Any:
+    """A controller ``obs -> chunk`` of ``policy`` (anything with ``plan(packet)``), for code that drives the
+    simulation chunk by chunk (``cortex collect --policy``, :func:`~cortex_sdk.sim.trial.run_trial`).
+
+    Each call plans from the observation's packet and returns the chunk; unlike the deploy loop it has no
+    planning latency and no crossfade (the caller executes the chunk's first rows, then asks again).
+    """
+
+    def controller(obs: Any) -> np.ndarray:
+        return policy.plan(observation_packet(obs, embodiment, cameras)).chunk
+
+    return controller
 
 
 def observation_packet(obs: Any, embodiment: str, cameras: tuple[str, ...] | None = None) -> dict[str, Any]:

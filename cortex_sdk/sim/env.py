@@ -158,6 +158,8 @@ class Simulation:
         self.object_names = tuple(self.model.body(b).name for b in self.index.object_bodies)
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
         self.rng = np.random.default_rng(0)
+        self.seed: int | None = None
+        """The seed of the last :meth:`reset` (None before the first)."""
         self.instruction = task.prompts[0]
         self.deadlock = DeadlockDetector(task.thresholds.deadlock_s, self.intervention_config)
         self.interventions: list[Intervention] = []
@@ -194,6 +196,7 @@ class Simulation:
         The robustness variation (``SimConfig.randomize``) is drawn first, from its own stream of
         ``seed``; the task's layout and prompt come from ``self.rng`` as at level ``none``.
         """
+        self.seed = int(seed)
         self.variation = self.randomizer.apply(self.data, seed)
         self.rng = np.random.default_rng(seed)
         mujoco.mj_resetData(self.model, self.data)

@@ -1,9 +1,11 @@
 """Training an :class:`~cortex_sdk.models.estimator.ObjectStateEstimator` on a state-mode dataset.
 
-    cortex pretrain-estimator --data RUN/data --out RUN/estimator [--steps 6000]
+    cortex pretrain-estimator --data RUN/data [--data ROLLOUTS] --out RUN/estimator [--steps 6000]
 
 The dataset must record the estimator's camera and ``observation.environment_state`` (what
-``cortex collect --obs state`` and ``cortex train --obs state`` write). Every frame is a sample:
+``cortex collect --obs state`` and ``cortex train --obs state`` write); several datasets train as one, e.g.
+the expert's demonstrations and a policy's own rollouts (``cortex collect --policy``), which show the
+estimator the states that policy visits. Every frame is a sample:
 estimation is not imitation, so failure episodes teach it too. Episodes split into training and
 validation as the other stages split them (``split_episodes``); the checkpoint keeps the weights
 with the lowest validation error near the gripper (:func:`selection_error`) and records the error
@@ -16,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -94,10 +96,34 @@ class EstimatorData:
     """Per frame, whether the gripper holds an object (``telemetry.grasp``; None when not recorded)."""
     config: EstimatorConfig
     fingerprint: str
-    root: str
+    roots: tuple[str, ...]
+    """The datasets' directories, resolved, in order."""
 
     @classmethod
-    def load(cls, root: str | Path, config: EstimatorConfig) -> "EstimatorData":
+    def load(cls, root: str | Path | Sequence[str | Path], config: EstimatorConfig) -> "EstimatorData":
+        """One dataset, or several recorded alike (e.g. expert demonstrations and a policy's rollouts,
+        ``cortex collect --policy``), concatenated with their episodes numbered on."""
+        roots = [root] if isinstance(root, (str, Path)) else list(root)
+        if not roots:
+            raise DatasetError("no dataset given; pass --data with a --obs state dataset")
+        parts = [cls._load_one(r, config) for r in roots]
+        first = parts[0]
+        for other in parts[1:]:
+            if (other.config.camera, other.config.state_dim, other.config.objects, other.config.ee_position) != (
+                    first.config.camera, first.config.state_dim, first.config.objects, first.config.ee_position):
+                raise DatasetError(f"dataset {other.roots[0]} does not record what {first.roots[0]} records (camera, state "
+                                   "and objects differ); train on datasets of the same task and embodiment")
+        if len(parts) == 1:
+            return first
+        offsets = np.cumsum([0] + [int(p.episode.max()) + 1 for p in parts[:-1]])
+        grasp = None if any(p.grasp is None for p in parts) else torch.cat([p.grasp for p in parts])
+        return cls(torch.cat([p.images for p in parts]), torch.cat([p.state for p in parts]),
+                   torch.cat([p.environment_state for p in parts]),
+                   np.concatenate([p.episode + o for p, o in zip(parts, offsets)]), grasp, first.config,
+                   "+".join(p.fingerprint for p in parts), tuple(r for p in parts for r in p.roots))
+
+    @classmethod
+    def _load_one(cls, root: str | Path, config: EstimatorConfig) -> "EstimatorData":
         reader = open_dataset(root)
         cameras = [k.removeprefix("observation.images.") for k in reader.camera_keys]
         if not cameras:
@@ -122,7 +148,7 @@ class EstimatorData:
         grasp = (torch.from_numpy(reader.column(GRASP_KEY).reshape(-1) > 0.5) if GRASP_KEY in reader.features
                  else None)
         return cls(torch.cat(frames), state, env, reader.column("episode_index").reshape(-1).astype(np.int64),
-                   grasp, config, dataset_fingerprint(reader), str(Path(root).resolve()))
+                   grasp, config, dataset_fingerprint(reader), (str(Path(root).resolve()),))
 
 
 def rotation_error_deg(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -180,10 +206,11 @@ def selection_error(report: dict[str, Any]) -> float:
     return float(near["object_xy_rms_cm"] if near else report["object_xy_rms_cm"])
 
 
-def train_estimator(data: str | Path, out: str | Path, config: EstimatorConfig | None = None,
+def train_estimator(data: str | Path | Sequence[str | Path], out: str | Path, config: EstimatorConfig | None = None,
                     train: EstimatorTrainConfig | None = None,
                     log: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
-    """Train an estimator on ``data`` and save it to ``out``; returns the checkpoint record."""
+    """Train an estimator on ``data`` (one dataset or several, :meth:`EstimatorData.load`) and save it to
+    ``out``; returns the checkpoint record."""
     train = train or EstimatorTrainConfig()
     torch.manual_seed(train.seed)
     rng = np.random.default_rng(train.seed)
@@ -235,7 +262,7 @@ def train_estimator(data: str | Path, out: str | Path, config: EstimatorConfig |
     mean_xy = d.environment_state[train_rows].reshape(len(train_rows), -1, POSE_WIDTH)[..., :2].mean(0)
     mean_error = (d.environment_state[val_rows].reshape(len(val_rows), -1, POSE_WIDTH)[..., :2] - mean_xy).norm(dim=-1)
     record = {"kind": KIND, "estimator": d.config.to_dict(), "train": train.to_dict(),
-              "dataset": {"root": d.root, "fingerprint": d.fingerprint, "episodes": episodes,
+              "dataset": {"root": d.roots[0], "roots": list(d.roots), "fingerprint": d.fingerprint, "episodes": episodes,
                           "frames": int(len(d.episode)), "train_episodes": train_eps, "val_episodes": val_eps,
                           "cameras": [d.config.camera]},
               "results": {"validation": {**best[2], "step": best[3]},
