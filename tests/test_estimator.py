@@ -170,6 +170,15 @@ def test_a_policys_rollouts_record_the_simulations_poses_and_train_the_estimator
     record = train_estimator([data, rollouts], tmp_path / "est", EstimatorConfig(image_size=32),
                              EstimatorTrainConfig(steps=20, val_every=10, val_fraction=0.25))
     assert record["dataset"]["episodes"] == 5 and len(record["dataset"]["roots"]) == 2
+    # Evaluation seeds must keep clear of the estimator's rollout seeds too, not only the head's.
+    from cortex_sdk.evaluation.protocol import EvalConfig, check_seeds_disjoint, estimator_training_seeds
+
+    assert [(r["start"], r["stop"]) for r in estimator_training_seeds(tmp_path / "est")] == [(0, 4), (60000, 60001)]
+    evaluation = dict(task="pick_place", embodiment="single_ur", out=str(tmp_path / "eval"), checkpoint=str(DEMO),
+                      estimator=str(tmp_path / "est"), trials=2)
+    with pytest.raises(ConfigError, match=r"\[60000, 60001\)"):
+        check_seeds_disjoint(EvalConfig(**evaluation, seed_start=59999))
+    check_seeds_disjoint(EvalConfig(**evaluation, seed_start=100000))
 
 
 def test_policy_rollouts_refuse_expert_options_and_a_bad_checkpoint_before_writing(estimator_run, tmp_path):

@@ -35,7 +35,8 @@ the collector resets episode ``i`` with ``collect.seed + i``, so a dataset of
 seeds in its health reply (``"train_seeds": {"start": a, "stop": b}``, stop
 exclusive; ``cortex serve`` sends its checkpoint's); a server that does not
 is evaluated, and the results record that the check could not be made
-(``training_seeds.checked = false``).
+(``training_seeds.checked = false``). With ``--estimator`` the estimator's training episodes
+(one range per dataset it trained on, :func:`estimator_training_seeds`) must be disjoint too.
 
 Human interventions are detected and remedied inside the simulation
 (collision, deadlock, unrecoverable state; :mod:`cortex_sdk.sim.interventions`)
@@ -181,8 +182,12 @@ def training_seeds(checkpoint: str | Path) -> dict[str, Any]:
     from cortex_sdk.training.checkpoint import Checkpoint
 
     dataset = Checkpoint.open(checkpoint).info.dataset
-    episodes = dataset.episodes
-    root = Path(dataset.root) if dataset.root else None
+    return dataset_seeds(dataset.root, dataset.episodes)
+
+
+def dataset_seeds(root: str | Path | None, episodes: int) -> dict[str, Any]:
+    """The reset seeds of the ``episodes`` episodes of the dataset at ``root`` (:func:`training_seeds`)."""
+    root = Path(root) if root else None
     if root is not None and (root / "meta" / "info.json").is_file():
         from cortex_sdk.data.reader import DatasetReader
 
@@ -196,6 +201,19 @@ def training_seeds(checkpoint: str | Path) -> dict[str, Any]:
         return {"start": start, "stop": start + episodes, "source": str(recipe)}
     return {"start": 0, "stop": episodes,
             "source": "cortex collect's default first seed (0); no recipe.json beside the dataset"}
+
+
+def estimator_training_seeds(estimator: str | Path) -> list[dict[str, Any]]:
+    """The reset seeds of an estimator's training episodes, one range per dataset it trained on
+    (demonstrations and a policy's rollouts are usually far apart), as :func:`training_seeds` reads them."""
+    from cortex_sdk.training.checkpoint import Checkpoint
+
+    dataset = Checkpoint.open(estimator, "estimator").record.get("dataset", {})
+    roots = dataset.get("roots") or [dataset.get("root")]
+    if len(roots) == 1:
+        return [dataset_seeds(roots[0], int(dataset.get("episodes", 0)))]
+    # Several datasets record no per-dataset episode count; each must name its seeds itself.
+    return [dataset_seeds(root, 0) for root in roots]
 
 
 def remote_training_seeds(health: dict[str, Any], url: str) -> dict[str, Any]:
@@ -228,11 +246,19 @@ def check_seeds_disjoint(config: EvalConfig, train: dict[str, Any] | None = None
     if not train.get("checked", True):
         return train
     lo, hi = config.seed_start, config.seed_start + config.trials
-    if lo < train["stop"] and train["start"] < hi:
-        raise ConfigError(
-            f"evaluation seeds [{lo}, {hi}) overlap the training episodes' seeds [{train['start']}, {train['stop']}) "
-            f"of {config.checkpoint or config.remote} (from {train['source']}); pick --seed-start >= "
-            f"{train['stop']}, e.g. the default {DEFAULT_SEED_START}")
+    ranges = [(train, config.checkpoint or config.remote)]
+    if config.estimator is not None:
+        ranges += [(r, config.estimator) for r in estimator_training_seeds(config.estimator)]
+    def clear(start: int) -> bool:
+        return not any(start < r["stop"] and r["start"] < start + config.trials for r, _ in ranges)
+
+    for seeds, owner in ranges:
+        if lo < seeds["stop"] and seeds["start"] < hi:
+            fix = DEFAULT_SEED_START if clear(DEFAULT_SEED_START) else max(r["stop"] for r, _ in ranges)
+            raise ConfigError(
+                f"evaluation seeds [{lo}, {hi}) overlap the training episodes' seeds [{seeds['start']}, "
+                f"{seeds['stop']}) of {owner} (from {seeds['source']}); pick --seed-start >= {seeds['stop']} "
+                f"clear of every training range, e.g. {fix}")
     return train
 
 
@@ -488,7 +514,10 @@ def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
             "checkpoint": config.checkpoint, "weights": None if config.checkpoint is None else config.weights,
             "estimator": config.estimator,
             "seeds": [config.seed_start, config.seed_start + config.trials],
-            "training_seeds": train, "code": code,
+            "training_seeds": train,
+            "estimator_training_seeds": (None if config.estimator is None
+                                         else estimator_training_seeds(config.estimator)),
+            "code": code,
             "remote": None if health is None else {"url": config.remote, "health": health},
             "workers": workers, "wall_s": round(time.perf_counter() - wall, 2),
             "config": config.to_dict()}
