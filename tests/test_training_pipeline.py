@@ -269,9 +269,16 @@ def test_recipe_in_the_state_mode_also_trains_the_object_state_estimator(runs, t
     shutil.copytree(runs["data"], run / "data")
     config = RecipeConfig(task="pick_place", embodiment="single_ur", out=str(run), preset="tiny", observation="state",
                           encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8,
-                          reactive=False, estimator_steps=20, progress=False)
+                          reactive=False, estimator_steps=20, rollout_episodes=1, time_limit_s=2.0, progress=False)
     summary = run_recipe(config)
-    assert set(summary["seconds"]) == {"encoder", "pro", "cortex", "estimator"}
+    assert set(summary["seconds"]) == {"encoder", "pro", "cortex", "estimator_demos", "rollouts", "estimator"}
+    # The final estimator trained on the demonstrations and on the head's own rollout, recorded on its seed.
+    from cortex_sdk.data.reader import open_dataset
+    from cortex_sdk.training.recipe import ROLLOUT_SEED_START
+
+    roots = Checkpoint.open(run / "estimator").record["dataset"]["roots"]
+    assert roots == [str((run / "data").resolve()), str((run / "rollouts").resolve())]
+    assert [e["cortex/seed"] for e in open_dataset(run / "rollouts").episodes] == [ROLLOUT_SEED_START]
     assert Checkpoint.open(run / "cortex").record["model"]["observation_mode"] == "state"
     estimator = load_estimator(run / "estimator")  # what `cortex eval --estimator RUN/estimator` reads
     assert estimator.config.camera in Checkpoint.open(run / "estimator").record["dataset"]["cameras"]

@@ -8,7 +8,11 @@
     RUN/cortex      finetune checkpoint, stage 1 then stage 2 (the plan-and-act model)
     RUN/reactive    the reactive ablation: same data, encoder, head and budget, no world model / PRO
     RUN/estimator   ``--obs state`` only: the object-state estimator (cortex pretrain-estimator), with which
-                    both heads deploy from the camera (``cortex eval --estimator RUN/estimator``)
+                    both heads deploy from the camera (``cortex eval --estimator RUN/estimator``). With
+                    ``rollout_episodes``, trained on RUN/data and RUN/rollouts:
+    RUN/estimator_demos, RUN/rollouts
+                    the estimator trained on the demonstrations only, and RUN/cortex's own rollouts through
+                    it (cortex collect --policy), on seeds from :data:`ROLLOUT_SEED_START`
     RUN/cortex_best, RUN/reactive_best
                     with ``select_trials``: the snapshot (or final weights) of each head that succeeded
                     most on validation seeds (:mod:`cortex_sdk.training.selection`)
@@ -83,6 +87,12 @@ class RecipeConfig(Config):
     """State mode only: steps of the object-state estimator trained on the same data (0 skips it). With it
     the state heads plan from the camera (pick_place/single_ur: 196 s of training; reactive 0.94, Cortex
     0.88 of 50 evaluation seeds, docs/results/pick_place.md)."""
+    rollout_episodes: int = 60
+    """State mode with the estimator: episodes of RUN/cortex's own rollouts through the estimator trained on
+    the demonstrations (``RUN/estimator_demos``), after which ``RUN/estimator`` trains on the demonstrations
+    and the rollouts together (0: ``RUN/estimator`` sees the demonstrations only). On pick_place/single_ur
+    120 rollouts took the Cortex head from 0.88 to 0.98 from the camera, its estimate near the item from
+    0.66 to 0.26 cm closed loop (docs/results/pick_place.md)."""
     select_trials: int = 0
     """Checkpoint selection: validation trials per candidate (0 skips it). Each head then keeps
     :attr:`select_snapshots` snapshots and the one that succeeds most in the simulation, EMA or raw
@@ -103,6 +113,11 @@ class RecipeConfig(Config):
                      "workers", "select_snapshots"):
             require(getattr(self, name) >= 1, f"recipe.{name} = {getattr(self, name)} must be >= 1")
         require(self.estimator_steps >= 0, f"recipe.estimator_steps = {self.estimator_steps} must be >= 0 (0: none)")
+        require(self.rollout_episodes >= 0,
+                f"recipe.rollout_episodes = {self.rollout_episodes} must be >= 0 (0: no rollouts)")
+        require(self.seed + self.episodes <= ROLLOUT_SEED_START or self.rollout_episodes == 0,
+                f"recipe.seed + episodes = {self.seed + self.episodes} reaches the rollout seeds "
+                f"({ROLLOUT_SEED_START} on); lower recipe.seed or set rollout_episodes=0")
         require(self.select_trials >= 0, f"recipe.select_trials = {self.select_trials} must be >= 0 (0: no selection)")
         require(self.select_temperature >= 0, f"recipe.select_temperature = {self.select_temperature} must be >= 0")
         require(self.observation in ("vision", "state"),
@@ -117,6 +132,11 @@ def _train(config: RecipeConfig, steps: int, batch_size: int | None = None, keep
     return TrainConfig(steps=steps, batch_size=batch_size or config.batch_size, lr=config.lr, seed=config.seed,
                        save_every=max(50, steps // 10), val_every=max(50, steps // 10), progress=config.progress,
                        warmup_steps=min(100, steps // 10), keep_every=-(-steps // (keep + 1)) if keep else 0)
+
+
+ROLLOUT_SEED_START = 400_000
+"""First reset seed of the recipe's policy rollouts: clear of the demonstrations' seeds (from ``seed``), of
+validation (:data:`~cortex_sdk.training.selection.VALIDATION_SEED_START`) and of evaluation (100000 on)."""
 
 
 def peak_rss_mb() -> float:
@@ -187,9 +207,21 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
     if config.observation == "state" and config.estimator_steps:
         from cortex_sdk.training.estimator import EstimatorTrainConfig, train_estimator
 
-        estimator = part("estimator", lambda out, _: train_estimator(
-            data, out, train=EstimatorTrainConfig(steps=config.estimator_steps, seed=config.seed))["results"],
-            config.estimator_steps)
+        train = EstimatorTrainConfig(steps=config.estimator_steps, seed=config.seed)
+        sources = [data]
+        if config.rollout_episodes:
+            part("estimator_demos", lambda out, _: train_estimator(data, out, train=train)["results"],
+                 config.estimator_steps)
+            rollouts = run / "rollouts"
+            if not (rollouts / "meta" / "info.json").is_file():
+                part("rollouts", lambda out, _: collect(CollectConfig(
+                    task=config.task, embodiment=config.embodiment, episodes=config.rollout_episodes, out=str(out),
+                    workers=config.workers, seed=ROLLOUT_SEED_START + config.seed, time_limit_s=config.time_limit_s,
+                    camera_size=config.camera_size, policy=str(run / "cortex"),
+                    estimator=str(run / "estimator_demos")), progress=config.progress).to_dict())
+            sources.append(rollouts)
+        estimator = part("estimator", lambda out, _: train_estimator(sources, out, train=train)["results"],
+                         config.estimator_steps)
         summary["results"]["estimator_val"] = estimator.get("validation")
     if config.select_trials:
         selection = summary.setdefault("selection", {})
