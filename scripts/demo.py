@@ -17,7 +17,8 @@
    It acts from the wrist camera: ``scripts/demo_checkpoint/pick_place_single_ur_estimator`` (shipped, 540 KB)
    estimates the item's pose from the camera and the robot state, and the head plans from that estimate,
    never from the simulation's poses (``cortex deploy --estimator``; made by ``cortex pretrain-estimator
-   --data runs/r13/data --steps 6000``, ``runs/est3`` in docs/results/pick_place.md; the recipe above
+   --data runs/r13/data --data runs/roll1 --steps 6000``, where runs/roll1 holds 120 of this head's own
+   rollouts (``cortex collect --policy``): ``runs/est4`` in docs/results/pick_place.md; the recipe above
    trains one as ``RUN/estimator``). ``--privileged`` deploys on the simulation's poses instead.
 2. ``cortex deploy`` on pick_place / single_ur for three held-out seeds (100000-100002, seeds no
    demonstration was recorded with): the first paced in real time (30 Hz on the wall clock) with a
