@@ -199,6 +199,10 @@ def _recipe(args: argparse.Namespace) -> int:
             best = chosen["chosen"]
             print(f"  {head}_best: step {best['step']} ({best['weights']}), {best['successes']}/{best['trials']} "
                   f"validation seeds")
+        if (args.out / "estimator" / "record.json").is_file():  # a state head reads the simulation's poses unless told
+            print(f"  from the camera: cortex eval --task {args.task} --embodiment {args.embodiment} "
+                  f"--checkpoint {args.out / 'cortex'} --estimator {args.out / 'estimator'}  "
+                  "(without --estimator a state checkpoint plans from the simulation's object poses)")
     return 0
 
 
