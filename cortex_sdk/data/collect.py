@@ -208,21 +208,12 @@ def _worker_main(worker: int, config_data: dict[str, Any], jobs: Any, results: A
         if writer.spec.features() != expected or set(sim.cameras) != set(camera_names(embodiment)):
             raise DatasetError(f"{config.out} holds features that differ from this collection's; "
                                "record into a new directory")
-    except KeyboardInterrupt:
-        results.put(("exit", worker))
-        return
-    except BaseException as exc:  # noqa: BLE001 - reported to the parent, which decides
-        results.put(("fatal", worker, _describe(exc)))
-        return
-    try:
         controller_factory = None if config.policy is None else _policy_controller_factory(config, embodiment, task)
     except KeyboardInterrupt:
         results.put(("exit", worker))
-        sim.close()
         return
     except BaseException as exc:  # noqa: BLE001 - reported to the parent, which decides
         results.put(("fatal", worker, _describe(exc)))
-        sim.close()
         return
     try:
         while True:
