@@ -194,3 +194,13 @@ def test_policy_rollouts_refuse_expert_options_and_a_bad_checkpoint_before_writi
         collect(CollectConfig(task="pick_place", embodiment="dual_ur", episodes=1, camera_size=32,
                               out=str(tmp_path / "d"), policy=str(DEMO)), progress=False)
     assert not any((tmp_path / name).exists() for name in "abcd")
+
+
+def test_eval_knows_when_a_state_checkpoint_would_plan_from_the_simulations_poses(estimator_run, tmp_path):
+    from cortex_sdk.evaluation.protocol import EvalConfig, check_method
+
+    _, path, _ = estimator_run
+    base = dict(task="pick_place", embodiment="single_ur", out=str(tmp_path / "eval"), checkpoint=str(DEMO), trials=1)
+    assert check_method(EvalConfig(**base)) is True  # privileged: results.json says so, stderr warns
+    assert check_method(EvalConfig(**base, estimator=str(path))) is False
+    assert not (tmp_path / "eval").exists()

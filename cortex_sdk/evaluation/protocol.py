@@ -438,14 +438,17 @@ def resolve_ks(config: EvalConfig) -> list[int | None]:
     return [int(registry.load_task(config.task).thresholds.k)]
 
 
-def check_method(config: EvalConfig) -> None:
-    """The plugins exist and fit, and a checkpoint is of the kind the method says (planning vs reactive)."""
+def check_method(config: EvalConfig) -> bool:
+    """The plugins exist and fit, and a checkpoint is of the kind the method says (planning vs reactive).
+
+    Returns whether the policy will plan from the simulation's object poses (a ``--obs state`` checkpoint
+    without ``--estimator``): privileged information no robot has, which the results then record."""
     from cortex_sdk import registry
 
     task, embodiment = registry.check_pairing(config.task, config.embodiment)
     task.check_failure(config.failure)
     if config.checkpoint is None:
-        return
+        return False
     from cortex_sdk.runtime.policy import check_policy_checkpoint
 
     # Loaded once here so that a bad checkpoint fails before `out` exists, not in every worker after it was made.
@@ -461,6 +464,7 @@ def check_method(config: EvalConfig) -> None:
         raise ConfigError(f"--goal-guidance {config.goal_guidance} needs a Cortex head finetuned with goal_dropout > 0; "
                           f"{config.checkpoint} never saw the null rollout token: drop --goal-guidance, or "
                           "finetune with --objective goal_dropout=0.5")
+    return bool(model.config.object_state_dim) and config.estimator is None
 
 
 def check_planner(config: EvalConfig, ks: list[int | None]) -> None:
@@ -476,7 +480,10 @@ def check_planner(config: EvalConfig, ks: list[int | None]) -> None:
 def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
     """Run every (k, seed) trial, write ``OUT/results.json``, ``OUT/table.md`` and the plots; return the results."""
     code = code_version()  # at the start: the code this process imported, not what the tree holds by the end
-    check_method(config)
+    privileged = check_method(config)
+    if privileged and progress:
+        print(f"note: {config.checkpoint} reads object state and no --estimator was given, so it plans from the "
+              "simulation's object poses; pass --estimator EST to act from the camera", file=sys.stderr, flush=True)
     health = remote_health(config) if config.method == "remote" else None
     train = check_seeds_disjoint(config, None if health is None else remote_training_seeds(health, config.remote))
     if train is not None and not train.get("checked", True) and progress:
@@ -512,7 +519,7 @@ def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
     records.sort(key=lambda r: (order[r["k"]], r["seed"]))
     meta = {"task": config.task, "embodiment": config.embodiment, "method": config.method,
             "checkpoint": config.checkpoint, "weights": None if config.checkpoint is None else config.weights,
-            "estimator": config.estimator,
+            "estimator": config.estimator, "privileged_object_state": privileged,
             "seeds": [config.seed_start, config.seed_start + config.trials],
             "training_seeds": train,
             "estimator_training_seeds": (None if config.estimator is None
