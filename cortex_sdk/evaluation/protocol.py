@@ -481,15 +481,15 @@ def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
     """Run every (k, seed) trial, write ``OUT/results.json``, ``OUT/table.md`` and the plots; return the results."""
     code = code_version()  # at the start: the code this process imported, not what the tree holds by the end
     privileged = check_method(config)
-    if privileged and progress:
-        print(f"note: {config.checkpoint} reads object state and no --estimator was given, so it plans from the "
-              "simulation's object poses; pass --estimator EST to act from the camera", file=sys.stderr, flush=True)
     health = remote_health(config) if config.method == "remote" else None
     train = check_seeds_disjoint(config, None if health is None else remote_training_seeds(health, config.remote))
     if train is not None and not train.get("checked", True) and progress:
         print(f"warning: {train['why']}", file=sys.stderr, flush=True)
     ks = resolve_ks(config)
     check_planner(config, ks)
+    if privileged and progress:  # said once every setting has been accepted, beside nothing else on stderr
+        print(f"note: {config.checkpoint} reads object state and no --estimator was given, so it plans from the "
+              "simulation's object poses; pass --estimator EST to act from the camera", file=sys.stderr, flush=True)
     out = Path(config.out)  # created only once every setting has been accepted
     out.mkdir(parents=True, exist_ok=True)
     specs = [(config.to_dict(), k, seed) for k in ks for seed in config.seeds]
