@@ -233,11 +233,13 @@ def remote_training_seeds(health: dict[str, Any], url: str) -> dict[str, Any]:
             "source": f"{url} health reply" + (f" ({source})" if source else "")}
 
 
-def check_seeds_disjoint(config: EvalConfig, train: dict[str, Any] | None = None) -> dict[str, Any] | None:
-    """Raise :class:`ConfigError` when an evaluation seed was a training seed of the policy.
+def check_seeds_disjoint(config: EvalConfig, train: dict[str, Any] | None = None,
+                         estimator_seeds: list[dict[str, Any]] | None = None) -> dict[str, Any] | None:
+    """Raise :class:`ConfigError` when an evaluation seed was a training seed of the policy or its estimator.
 
     ``train``: the policy's training seeds (:func:`remote_training_seeds`); default: the checkpoint's
-    (:func:`training_seeds`). Returns them (None for the expert, which was not trained).
+    (:func:`training_seeds`). ``estimator_seeds``: the estimator's (default: :func:`estimator_training_seeds`
+    of ``config.estimator``). Returns the policy's (None for the expert, which was not trained).
     """
     if train is None:
         if config.checkpoint is None:
@@ -248,13 +250,17 @@ def check_seeds_disjoint(config: EvalConfig, train: dict[str, Any] | None = None
     lo, hi = config.seed_start, config.seed_start + config.trials
     ranges = [(train, config.checkpoint or config.remote)]
     if config.estimator is not None:
-        ranges += [(r, config.estimator) for r in estimator_training_seeds(config.estimator)]
-    def clear(start: int) -> bool:
-        return not any(start < r["stop"] and r["start"] < start + config.trials for r, _ in ranges)
+        if estimator_seeds is None:
+            estimator_seeds = estimator_training_seeds(config.estimator)
+        ranges += [(r, config.estimator) for r in estimator_seeds]
+
+    def overlaps(start: int, seeds: dict[str, Any]) -> bool:
+        return start < seeds["stop"] and seeds["start"] < start + config.trials
 
     for seeds, owner in ranges:
-        if lo < seeds["stop"] and seeds["start"] < hi:
-            fix = DEFAULT_SEED_START if clear(DEFAULT_SEED_START) else max(r["stop"] for r, _ in ranges)
+        if overlaps(lo, seeds):
+            clear = not any(overlaps(DEFAULT_SEED_START, r) for r, _ in ranges)
+            fix = DEFAULT_SEED_START if clear else max(r["stop"] for r, _ in ranges)
             raise ConfigError(
                 f"evaluation seeds [{lo}, {hi}) overlap the training episodes' seeds [{seeds['start']}, "
                 f"{seeds['stop']}) of {owner} (from {seeds['source']}); pick --seed-start >= {seeds['stop']} "
@@ -482,7 +488,9 @@ def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
     code = code_version()  # at the start: the code this process imported, not what the tree holds by the end
     privileged = check_method(config)
     health = remote_health(config) if config.method == "remote" else None
-    train = check_seeds_disjoint(config, None if health is None else remote_training_seeds(health, config.remote))
+    estimator_seeds = None if config.estimator is None else estimator_training_seeds(config.estimator)
+    train = check_seeds_disjoint(config, None if health is None else remote_training_seeds(health, config.remote),
+                                 estimator_seeds)
     if train is not None and not train.get("checked", True) and progress:
         print(f"warning: {train['why']}", file=sys.stderr, flush=True)
     ks = resolve_ks(config)
@@ -522,8 +530,7 @@ def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
             "estimator": config.estimator, "privileged_object_state": privileged,
             "seeds": [config.seed_start, config.seed_start + config.trials],
             "training_seeds": train,
-            "estimator_training_seeds": (None if config.estimator is None
-                                         else estimator_training_seeds(config.estimator)),
+            "estimator_training_seeds": estimator_seeds,
             "code": code,
             "remote": None if health is None else {"url": config.remote, "health": health},
             "workers": workers, "wall_s": round(time.perf_counter() - wall, 2),

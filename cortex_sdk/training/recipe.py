@@ -207,10 +207,10 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
     if config.observation == "state" and config.estimator_steps:
         from cortex_sdk.training.estimator import EstimatorTrainConfig, train_estimator
 
-        train = EstimatorTrainConfig(steps=config.estimator_steps, seed=config.seed)
+        estimator_train = EstimatorTrainConfig(steps=config.estimator_steps, seed=config.seed)
         sources = [data]
         if config.rollout_episodes:
-            part("estimator_demos", lambda out, _: train_estimator(data, out, train=train)["results"],
+            part("estimator_demos", lambda out, _: train_estimator(data, out, train=estimator_train)["results"],
                  config.estimator_steps)
             rollouts = run / "rollouts"
             if not (rollouts / "meta" / "info.json").is_file():
@@ -220,7 +220,7 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
                     camera_size=config.camera_size, policy=str(run / "cortex"),
                     estimator=str(run / "estimator_demos")), progress=config.progress).to_dict())
             sources.append(rollouts)
-        estimator = part("estimator", lambda out, _: train_estimator(sources, out, train=train)["results"],
+        estimator = part("estimator", lambda out, _: train_estimator(sources, out, train=estimator_train)["results"],
                          config.estimator_steps)
         summary["results"]["estimator_val"] = estimator.get("validation")
     if config.select_trials:
