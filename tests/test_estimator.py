@@ -204,3 +204,51 @@ def test_eval_knows_when_a_state_checkpoint_would_plan_from_the_simulations_pose
     assert check_method(EvalConfig(**base)) is True  # privileged: results.json says so, stderr warns
     assert check_method(EvalConfig(**base, estimator=str(path))) is False
     assert not (tmp_path / "eval").exists()
+
+
+def test_an_attached_estimator_travels_with_the_checkpoint_and_is_used_unless_privileged_state_is_asked(
+        estimator_run, tmp_path):
+    import json
+    import shutil
+
+    from cortex_cli.main import main
+    from cortex_sdk.evaluation.protocol import EvalConfig, check_method, with_estimator
+    from cortex_sdk.runtime.policy import resolve_estimator
+    from cortex_sdk.training.estimator import attach_estimator, attached_estimator
+
+    _, path, _ = estimator_run
+    policy_dir = tmp_path / "cortex"
+    shutil.copytree(DEMO, policy_dir, ignore=shutil.ignore_patterns("estimator", "curves.png"))
+    assert attached_estimator(policy_dir) is None
+    assert main(["attach-estimator", "--checkpoint", str(policy_dir), "--estimator", str(path)]) == 0
+    attached = policy_dir / "estimator"
+    assert attached_estimator(policy_dir) == attached and sorted(p.name for p in policy_dir.glob(".estimator*")) == []
+    moved = tmp_path / "moved"
+    shutil.move(policy_dir, moved)  # it travels with the checkpoint: no path back to the original estimator
+    task = registry.load_task("pick_place")
+    deployed = LocalPolicy.from_checkpoint(moved, task, action_temperature=0.0)
+    assert deployed.description["estimator"] == str(moved / "estimator") and not deployed.plans_from_privileged_state
+    images = torch.randint(0, 256, (2, 3, 32, 32), dtype=torch.uint8)
+    state = torch.randn(2, deployed.estimator.config.state_dim)
+    assert torch.equal(deployed.estimator(images, state), load_estimator(path)(images, state))  # the same weights
+    assert LocalPolicy.from_checkpoint(moved, task, privileged_state=True).plans_from_privileged_state
+    with pytest.raises(ConfigError, match="contradict"):
+        resolve_estimator(moved, path, privileged_state=True)
+    # Evaluation resolves it up front, so that the seed checks and results.json name what every trial used.
+    base = dict(task="pick_place", embodiment="single_ur", out=str(tmp_path / "eval"), checkpoint=str(moved), trials=1)
+    resolved = with_estimator(EvalConfig(**base))
+    assert resolved.estimator == str(moved / "estimator") and check_method(resolved) is False
+    assert check_method(with_estimator(EvalConfig(**base, privileged_state=True))) is True
+    with pytest.raises(ConfigError, match="contradict"):
+        EvalConfig(**base, estimator=str(path), privileged_state=True)
+    assert main(["eval", "--task", "pick_place", "--embodiment", "single_ur", "--checkpoint", str(moved),
+                 "--trials", "1", "--seed-start", "100000", "--time-limit", "1", "--camera-size", "32",
+                 "--no-videos", "--quiet", "--temperature", "0", "--out", str(tmp_path / "eval")]) == 0
+    results = json.loads((tmp_path / "eval" / "results.json").read_text())
+    assert results["estimator"] == str(moved / "estimator") and results["privileged_object_state"] is False
+    # Attaching again replaces the copy whole; an estimator is not a policy to attach to, and nothing is written.
+    attach_estimator(moved, path)
+    assert attached_estimator(moved) == moved / "estimator"
+    with pytest.raises(CortexError):
+        attach_estimator(path, path)
+    assert not (path / "estimator").exists()

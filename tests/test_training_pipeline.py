@@ -244,9 +244,9 @@ def test_recipe_runs_every_part_and_a_rerun_skips_them(runs, tmp_path):
 
     run = tmp_path / "recipe"
     shutil.copytree(runs["data"], run / "data")  # the recipe collects only when RUN/data is empty
-    config = RecipeConfig(task="pick_place", embodiment="single_ur", out=str(run), preset="tiny", encoder_steps=6,
-                          pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8, goal_dropout=0.25,
-                          progress=False)
+    config = RecipeConfig(task="pick_place", embodiment="single_ur", out=str(run), preset="tiny", observation="vision",
+                          encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8,
+                          goal_dropout=0.25, model=(), progress=False)
     summary = run_recipe(config)
     assert set(summary["seconds"]) == {"encoder", "pro", "cortex", "reactive"}
     peaks = [summary["peak_rss_mb"][p] for p in ("encoder", "pro", "cortex", "reactive")]
@@ -269,9 +269,10 @@ def test_recipe_in_the_state_mode_also_trains_the_object_state_estimator(runs, t
     shutil.copytree(runs["data"], run / "data")
     config = RecipeConfig(task="pick_place", embodiment="single_ur", out=str(run), preset="tiny", observation="state",
                           encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8,
-                          reactive=False, estimator_steps=20, rollout_episodes=1, time_limit_s=2.0, progress=False)
+                          reactive=False, estimator_steps=20, rollout_episodes=1, time_limit_s=2.0, model=(),
+                          progress=False)
     summary = run_recipe(config)
-    assert set(summary["seconds"]) == {"encoder", "pro", "cortex", "estimator_demos", "rollouts", "estimator"}
+    assert set(summary["seconds"]) == {"encoder", "pro", "cortex", "rollouts", "estimator"}
     # The final estimator trained on the demonstrations and on the head's own rollout, recorded on its seed.
     from cortex_sdk.data.reader import open_dataset
     from cortex_sdk.training.recipe import ROLLOUT_SEED_START
@@ -280,8 +281,12 @@ def test_recipe_in_the_state_mode_also_trains_the_object_state_estimator(runs, t
     assert roots == [str((run / "data").resolve()), str((run / "rollouts").resolve())]
     assert [e["cortex/seed"] for e in open_dataset(run / "rollouts").episodes] == [ROLLOUT_SEED_START]
     assert Checkpoint.open(run / "cortex").record["model"]["observation_mode"] == "state"
-    estimator = load_estimator(run / "estimator")  # what `cortex eval --estimator RUN/estimator` reads
+    estimator = load_estimator(run / "estimator")
     assert estimator.config.camera in Checkpoint.open(run / "estimator").record["dataset"]["cameras"]
+    # Attached to the head, so that it plans from the camera wherever it is copied.
+    assert summary["attached_estimator"] == ["cortex"]
+    assert Checkpoint.open(run / "cortex" / "estimator").record["dataset"] == Checkpoint.open(
+        run / "estimator").record["dataset"]
     assert summary["results"]["estimator_val"]["object_xy_rms_cm"] > 0
     assert run_recipe(config)["seconds"] == summary["seconds"]  # a rerun skips the finished estimator too
 

@@ -15,6 +15,7 @@ import ipaddress
 import math
 import socket
 from pathlib import Path
+from typing import Any
 
 MAX_SEED = 2**32 - 1
 """NumPy's legacy seeding and MuJoCo scenes take 32-bit seeds; collection adds the episode number to it."""
@@ -166,10 +167,24 @@ def randomize_level(text: str) -> str:
 
 
 def add_estimator_flag(parser: argparse.ArgumentParser) -> None:
-    """``--estimator CKPT`` for the verbs that plan with a local checkpoint (eval, deploy, serve)."""
+    """``--estimator CKPT`` and ``--privileged-state`` for the verbs that plan with a local checkpoint
+    (eval, deploy, serve, collect --policy)."""
     parser.add_argument("--estimator", type=Path, default=None,
                         help="object-state estimator checkpoint (cortex pretrain-estimator): a --obs state "
-                             "checkpoint then reads the object poses estimated from the camera, not privileged ones")
+                             "checkpoint then reads the object poses estimated from the camera, not privileged "
+                             "ones (default: the one attached to the checkpoint, CHECKPOINT/estimator, if any)")
+    parser.add_argument("--privileged-state", action="store_true",
+                        help="plan from the simulation's object poses even where the checkpoint carries an "
+                             "estimator (simulation only: the pipeline's upper bound)")
+
+
+def privileged_note(policy: Any) -> str | None:
+    """The stderr note for a policy that plans from packets' privileged object poses (None: it does not)."""
+    if not policy.plans_from_privileged_state:
+        return None
+    return (f"note: {policy.description.get('checkpoint')} reads object state and has no estimator (none given or "
+            "attached, or --privileged-state), so it plans from the packets' environment_state: the simulation's "
+            "poses, which no robot sends; pass --estimator EST to act from the camera")
 
 
 def add_randomize_flag(parser: argparse.ArgumentParser) -> None:

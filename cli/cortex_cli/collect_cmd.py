@@ -30,8 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--policy", type=str, default=None, metavar="CHECKPOINT",
                         help="record this finetune checkpoint's rollouts instead of the expert's (RUN/cortex or "
                              "RUN/reactive); the object poses recorded stay the simulation's")
-    parser.add_argument("--estimator", type=str, default=None, metavar="CHECKPOINT",
-                        help="with --policy: plan from this estimator's object poses (cortex pretrain-estimator)")
+    types.add_estimator_flag(parser)
     parser.add_argument("--k", type=types.positive_int, default=None,
                         help="with --policy: candidate futures per decision (default: the task's)")
     parser.add_argument("--temperature", type=types.nonneg_float, default=0.0,
@@ -45,12 +44,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _collect(args: argparse.Namespace) -> int:
     from cortex_sdk.data.collect import CollectConfig, collect
+    from cortex_sdk.runtime.policy import resolve_estimator
 
+    # Resolved here (as collect() does) so that the summary names the estimator the policy planned with.
+    estimator = (args.estimator if args.policy is None  # CollectConfig refuses it without a policy
+                 else resolve_estimator(args.policy, args.estimator, args.privileged_state))
     config = CollectConfig(
         task=args.task, embodiment=args.embodiment, episodes=args.episodes, out=str(args.out),
         failure_rate=args.failure_rate, workers=args.workers, seed=args.seed, time_limit_s=args.time_limit,
         camera_size=args.camera_size, action_noise=args.action_noise, randomize=args.randomize,
-        policy=args.policy, estimator=args.estimator, k=args.k, temperature=args.temperature,
+        policy=args.policy, estimator=None if estimator is None else str(estimator),
+        privileged_state=args.privileged_state, k=args.k, temperature=args.temperature,
     )
     result = collect(config, progress=not args.no_progress)
     if args.json:

@@ -121,9 +121,10 @@ def _policy(args: argparse.Namespace, embodiment: Any, task: Any) -> Any:
     if args.goal_guidance is not None and (args.remote or args.checkpoint is None):
         raise ConfigError("--goal-guidance weighs a local Cortex checkpoint's chosen future; pass --checkpoint C "
                           "(a head finetuned with --objective goal_dropout=...), not --remote or a fresh model")
-    if args.estimator is not None and (args.remote or args.checkpoint is None):
-        raise ConfigError("--estimator feeds a local --obs state checkpoint's object poses; pass --checkpoint C "
-                          "(a served policy takes --estimator on its `cortex serve`)")
+    if (args.estimator is not None or args.privileged_state) and (args.remote or args.checkpoint is None):
+        flag = "--estimator" if args.estimator is not None else "--privileged-state"
+        raise ConfigError(f"{flag} feeds a local --obs state checkpoint's object poses; pass --checkpoint C "
+                          f"(a served policy takes {flag} on its `cortex serve`)")
     if args.remote:
         from cortex_sdk.runtime.serve import RemotePolicy
 
@@ -134,9 +135,15 @@ def _policy(args: argparse.Namespace, embodiment: Any, task: Any) -> Any:
     if args.checkpoint is not None:
         policy = LocalPolicy.from_checkpoint(args.checkpoint, task, seed=args.seed, k=args.k, wm_steps=args.wm_steps,
                                              action_temperature=args.temperature, weights=args.weights,
-                                             goal_guidance=args.goal_guidance, estimator=args.estimator)
+                                             goal_guidance=args.goal_guidance, estimator=args.estimator,
+                                             privileged_state=args.privileged_state)
+        estimator = policy.description["estimator"]
         print(f"note: planning with the {weights_words(args.weights)} of {args.checkpoint} "
-              f"(step {policy.description['step']})", file=sys.stderr)
+              f"(step {policy.description['step']})"
+              + (f", object poses estimated from the camera by {estimator}" if estimator else ""), file=sys.stderr)
+        note = types.privileged_note(policy)
+        if note:
+            print(note, file=sys.stderr)
         return policy
     print(f"note: no --checkpoint: planning with a freshly initialised {args.preset!r} model, so the motions are "
           "random small steps (train one with `cortex train`)", file=sys.stderr)

@@ -165,7 +165,7 @@ def _handle(args: argparse.Namespace) -> int:
             time_limit_s=args.time_limit, camera_size=args.camera_size, videos=not args.no_videos,
             failure=args.failure, threads=args.threads, blend=args.blend, action_temperature=args.temperature,
             goal_guidance=args.goal_guidance, weights=args.weights, randomize=args.randomize,
-            estimator=None if args.estimator is None else str(args.estimator))
+            estimator=None if args.estimator is None else str(args.estimator), privileged_state=args.privileged_state)
         results = run_evaluation(config, progress=not args.quiet)
         if config.checkpoint is not None:
             print(f"note: evaluated the {weights_words(args.weights)} of {config.checkpoint}", file=sys.stderr)
@@ -187,6 +187,7 @@ def _check_remote_flags(args: argparse.Namespace) -> None:
     default = _eval_defaults()
     given = [flag for flag, value in (("--baseline", args.baseline), ("--checkpoint", args.checkpoint), ("--k", args.k),
                                       ("--estimator", args.estimator)) if value is not None]
+    given += ["--privileged-state"] if args.privileged_state else []
     given += [flag for flag, value, name in (("--temperature", args.temperature, "action_temperature"),
                                              ("--goal-guidance", args.goal_guidance, "goal_guidance"),
                                              ("--weights", args.weights, "weights"))

@@ -53,7 +53,8 @@ def _serve(args: argparse.Namespace) -> int:
     task_name = args.task or Checkpoint.open(args.checkpoint).record.get("task")
     task = registry.load_task(task_name) if task_name else None
     policy = LocalPolicy.from_checkpoint(args.checkpoint, task, seed=args.seed, k=args.k, wm_steps=args.wm_steps,
-                                         device=args.device, weights=args.weights, estimator=args.estimator)
+                                         device=args.device, weights=args.weights, estimator=args.estimator,
+                                         privileged_state=args.privileged_state)
     # The seeds of its training episodes, so that `cortex eval --remote` can keep its seeds disjoint from them.
     from cortex_sdk.evaluation.protocol import training_seeds
 
@@ -62,8 +63,13 @@ def _serve(args: argparse.Namespace) -> int:
     server = probe.start()
     access = ("loopback only" if server.loopback else
               "token required" if token else "NO TOKEN: anyone who reaches this port can plan (--insecure)")
-    print(f"serving {args.checkpoint} ({args.weights} weights, k = {policy.planner.config.k}, {policy.planner.device}) "
-          f"on {server.url}; {access}; Ctrl-C stops", file=sys.stderr, flush=True)
+    estimator = policy.description["estimator"]
+    print(f"serving {args.checkpoint} ({args.weights} weights, k = {policy.planner.config.k}, {policy.planner.device}"
+          + (f", object poses from the camera by {estimator}" if estimator else "")
+          + f") on {server.url}; {access}; Ctrl-C stops", file=sys.stderr, flush=True)
+    note = types.privileged_note(policy)
+    if note:
+        print(note, file=sys.stderr, flush=True)
     try:
         server.serve_forever()
     finally:

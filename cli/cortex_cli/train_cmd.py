@@ -1,5 +1,5 @@
-"""``cortex pretrain-encoder``, ``cortex pretrain-pro``, ``cortex finetune``, ``cortex pretrain-estimator``
-and ``cortex train`` (the recipe).
+"""``cortex pretrain-encoder``, ``cortex pretrain-pro``, ``cortex finetune``, ``cortex pretrain-estimator``,
+``cortex attach-estimator`` and ``cortex train`` (the recipe).
 
 Each trains into ``--out`` (a checkpoint directory) and can continue an
 interrupted run with ``--resume``. ``--nproc N`` re-runs the command under
@@ -115,6 +115,22 @@ def register_estimator(sub: argparse._SubParsersAction) -> None:
     est.add_argument("--no-progress", action="store_true", help="no per-validation lines")
     est.add_argument("--json", action="store_true", help="print the checkpoint record as JSON")
     est.set_defaults(handler=_pretrain_estimator)
+    att = sub.add_parser("attach-estimator",
+                         help="copy an object-state estimator into a --obs state policy checkpoint "
+                              "(CHECKPOINT/estimator), so eval, deploy, serve and collect plan from the camera "
+                              "without --estimator")
+    att.add_argument("--checkpoint", required=True, help="the policy (RUN/cortex or RUN/reactive)")
+    att.add_argument("--estimator", required=True, help="the estimator (`cortex pretrain-estimator --out`)")
+    att.set_defaults(handler=_attach_estimator)
+
+
+def _attach_estimator(args: argparse.Namespace) -> int:
+    from cortex_sdk.training.estimator import attach_estimator
+
+    path = attach_estimator(args.checkpoint, args.estimator)
+    print(f"attached {args.estimator} as {path}: {args.checkpoint} now plans from the camera by default "
+          "(--privileged-state for the simulation's poses)")
+    return 0
 
 
 def _pretrain_estimator(args: argparse.Namespace) -> int:
@@ -150,7 +166,8 @@ def register_recipe(sub: argparse._SubParsersAction) -> None:
     rec.add_argument("--out", type=types.out_dir, required=True, help="run directory (data, encoder, pro, cortex, reactive)")
     rec.add_argument("--preset", default=None, help="model preset: tiny, small or base (default: RecipeConfig.preset)")
     rec.add_argument("--obs", choices=("vision", "state"), default=None,
-                     help="observation mode: cameras (default) or robot state plus the simulation's object poses")
+                     help="what the heads read: state (default; robot state and object poses, which the recipe's "
+                          "estimator reads from the wrist camera at deployment) or vision (image latents end to end)")
     rec.add_argument("--episodes", type=types.positive_int, default=None)
     rec.add_argument("--workers", type=types.positive_int, default=None, help="collection processes")
     rec.add_argument("--encoder-steps", type=types.positive_int, default=None)
@@ -199,10 +216,10 @@ def _recipe(args: argparse.Namespace) -> int:
             best = chosen["chosen"]
             print(f"  {head}_best: step {best['step']} ({best['weights']}), {best['successes']}/{best['trials']} "
                   f"validation seeds")
-        if (args.out / "estimator" / "record.json").is_file():  # a state head reads the simulation's poses unless told
-            print(f"  from the camera: cortex eval --task {args.task} --embodiment {args.embodiment} "
-                  f"--checkpoint {args.out / 'cortex'} --estimator {args.out / 'estimator'}  "
-                  "(without --estimator a state checkpoint plans from the simulation's object poses)")
+        if summary.get("attached_estimator"):
+            print(f"  RUN/estimator is attached to {', '.join(summary['attached_estimator'])}: they plan from the "
+                  f"camera (cortex eval --task {args.task} --embodiment {args.embodiment} --checkpoint "
+                  f"{args.out / 'cortex'}); --privileged-state plans from the simulation's poses")
     return 0
 
 

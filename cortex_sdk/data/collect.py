@@ -80,7 +80,10 @@ class CollectConfig(Config):
     ``SimConfig.replan_ticks`` ticks without planning latency or crossfade, like the expert it replaces."""
     estimator: str | None = None
     """With ``policy``: an estimator checkpoint through which a state-mode policy sees the scene (as
-    ``cortex eval --estimator``); the recorded ``observation.environment_state`` stays the simulation's."""
+    ``cortex eval --estimator``; default: the one attached to the checkpoint, if any); the recorded
+    ``observation.environment_state`` stays the simulation's."""
+    privileged_state: bool = False
+    """With ``policy``: plan from the simulation's object poses even where the checkpoint carries an estimator."""
     k: int | None = None
     """With ``policy``: candidate futures per decision (default: the task's; ignored by a reactive checkpoint)."""
     temperature: float = 0.0
@@ -107,8 +110,9 @@ class CollectConfig(Config):
 
         check_level(self.randomize, "collect.randomize")
         if self.policy is None:
-            require(self.estimator is None and self.k is None,
-                    "collect.estimator and collect.k apply to a policy's rollouts; give collect.policy (--policy)")
+            require(self.estimator is None and self.k is None and not self.privileged_state,
+                    "collect.estimator, collect.privileged_state and collect.k apply to a policy's rollouts; give "
+                    "collect.policy (--policy)")
         else:
             require(self.failure_rate == 0.0, f"collect.failure_rate = {self.failure_rate}: failure modes are the "
                     "scripted expert's; a policy's rollouts fail on their own (use --failure-rate 0)")
@@ -249,7 +253,7 @@ def _policy_controller_factory(config: CollectConfig, embodiment: Embodiment, ta
 
     torch.set_num_threads(1)  # one worker per core, as cortex eval's
     policy = LocalPolicy.from_checkpoint(config.policy, task, k=config.k, action_temperature=config.temperature,
-                                         estimator=config.estimator)
+                                         estimator=config.estimator, privileged_state=config.privileged_state)
     cameras = camera_names(embodiment)
 
     def factory(sim: Any) -> Any:
@@ -308,8 +312,10 @@ def collect(config: CollectConfig, progress: bool = True,
     wall = time.perf_counter()
     embodiment, task = _build(config)
     if config.policy is not None:  # a bad checkpoint fails here, before the dataset exists
-        from cortex_sdk.runtime.policy import check_policy_checkpoint
+        from cortex_sdk.runtime.policy import check_policy_checkpoint, resolve_estimator
 
+        estimator = resolve_estimator(config.policy, config.estimator, config.privileged_state)
+        config = dataclasses.replace(config, estimator=None if estimator is None else str(estimator))
         check_policy_checkpoint(config.policy, embodiment.name, estimator=config.estimator)
     plans = plan_episodes(config, task.failure_modes)
     spec = collection_spec(embodiment, task, config.camera_size, scene_object_names(embodiment, task))

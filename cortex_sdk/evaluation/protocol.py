@@ -118,7 +118,11 @@ class EvalConfig(Config):
     """Robustness variation per trial (:mod:`cortex_sdk.sim.randomize`): ``none``, ``light`` or ``full``."""
     estimator: str | None = None
     """An object-state estimator checkpoint (``cortex pretrain-estimator``): a ``state``-mode policy then reads
-    the object poses it estimates from the camera, never the simulation's privileged ones."""
+    the object poses it estimates from the camera, never the simulation's privileged ones. By default the one
+    attached to the checkpoint (``RUN/cortex/estimator``), if any (:func:`~cortex_sdk.runtime.policy.resolve_estimator`)."""
+    privileged_state: bool = False
+    """Plan from the simulation's object poses even where the checkpoint carries an estimator (the pipeline's
+    upper bound; results record ``privileged_object_state``)."""
 
     def __post_init__(self) -> None:
         require(self.method in METHODS, f"eval.method = {self.method!r} must be one of {', '.join(METHODS)}")
@@ -160,6 +164,11 @@ class EvalConfig(Config):
             require(self.failure is None, "--failure injects a failure into the scripted expert only")
         require(self.estimator is None or self.method not in ("expert", "remote"),
                 f"--estimator feeds a local checkpoint's object state; it does not apply to method {self.method!r}")
+        require(not self.privileged_state or self.method not in ("expert", "remote"),
+                f"--privileged-state feeds a local checkpoint's object state; it does not apply to method {self.method!r}")
+        require(not (self.privileged_state and self.estimator is not None),
+                "--estimator and --privileged-state contradict each other: the first plans from the camera's "
+                "estimate, the second from the simulation's poses; drop one")
         if self.method == "reactive":
             require(self.ks is None, "the reactive baseline has no world model, so k does not apply (drop --k)")
 
@@ -358,7 +367,7 @@ def _policy_trial(config: EvalConfig, k: int | None, seed: int) -> TrialRecord:
     else:
         policy = _cached(f"policy:{k}", lambda: LocalPolicy.from_checkpoint(
             config.checkpoint, task, seed=seed, k=k, action_temperature=config.action_temperature,
-            weights=config.weights, estimator=config.estimator,
+            weights=config.weights, estimator=config.estimator, privileged_state=config.privileged_state,
             selection="random" if config.method == "cortex_random_select" else None,
             goal_guidance=None if config.method == "reactive" else config.goal_guidance))
         policy.generator.manual_seed(seed)  # each trial's decisions depend on its seed only, not the worker's history
@@ -448,7 +457,8 @@ def check_method(config: EvalConfig) -> bool:
     """The plugins exist and fit, and a checkpoint is of the kind the method says (planning vs reactive).
 
     Returns whether the policy will plan from the simulation's object poses (a ``--obs state`` checkpoint
-    without ``--estimator``): privileged information no robot has, which the results then record."""
+    with no estimator, given or attached; ``config.estimator`` is resolved already, :func:`with_estimator`):
+    privileged information no robot has, which the results then record."""
     from cortex_sdk import registry
 
     task, embodiment = registry.check_pairing(config.task, config.embodiment)
@@ -483,9 +493,22 @@ def check_planner(config: EvalConfig, ks: list[int | None]) -> None:
                       goal_guidance=config.goal_guidance)
 
 
+def with_estimator(config: EvalConfig) -> EvalConfig:
+    """``config`` with ``estimator`` resolved: the one given, else the one attached to the checkpoint, else None
+    (:func:`~cortex_sdk.runtime.policy.resolve_estimator`), so that the checks and the results name the
+    estimator every trial plans with."""
+    if config.checkpoint is None or config.method in ("expert", "remote"):
+        return config
+    from cortex_sdk.runtime.policy import resolve_estimator
+
+    estimator = resolve_estimator(config.checkpoint, config.estimator, config.privileged_state)
+    return dataclasses.replace(config, estimator=None if estimator is None else str(estimator))
+
+
 def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
     """Run every (k, seed) trial, write ``OUT/results.json``, ``OUT/table.md`` and the plots; return the results."""
     code = code_version()  # at the start: the code this process imported, not what the tree holds by the end
+    config = with_estimator(config)
     privileged = check_method(config)
     health = remote_health(config) if config.method == "remote" else None
     estimator_seeds = None if config.estimator is None else estimator_training_seeds(config.estimator)
@@ -496,8 +519,9 @@ def run_evaluation(config: EvalConfig, progress: bool = True) -> dict[str, Any]:
     ks = resolve_ks(config)
     check_planner(config, ks)
     if privileged and progress:  # said once every setting has been accepted, beside nothing else on stderr
-        print(f"note: {config.checkpoint} reads object state and no --estimator was given, so it plans from the "
-              "simulation's object poses; pass --estimator EST to act from the camera", file=sys.stderr, flush=True)
+        print(f"note: {config.checkpoint} reads object state and has no estimator (none given or attached, or "
+              "--privileged-state), so it plans from the simulation's object poses; pass --estimator EST to act "
+              "from the camera", file=sys.stderr, flush=True)
     out = Path(config.out)  # created only once every setting has been accepted
     out.mkdir(parents=True, exist_ok=True)
     specs = [(config.to_dict(), k, seed) for k in ks for seed in config.seeds]

@@ -11,8 +11,9 @@ as plain NumPy (locally) or JSON (over ``cortex serve``)::
     environment_state  (9 n_objects,) float | None   privileged object poses (simulation only;
                                           read by a ``state``-mode checkpoint, ignored otherwise)
 
-A ``state``-mode checkpoint deploys from images when an object-state estimator is attached
-(``estimator=``, :mod:`cortex_sdk.models.estimator`): the estimate from the estimator's camera and the
+A ``state``-mode checkpoint deploys from images when it has an object-state estimator
+(``estimator=``, or the one attached to the checkpoint: :func:`resolve_estimator`,
+:mod:`cortex_sdk.models.estimator`): the estimate from the estimator's camera and the
 robot state replaces the packet's ``environment_state`` (which may then be absent, as on a robot) before
 anything is normalised; the estimate is kept in :attr:`LocalPolicy.last_estimate` and returned as
 :attr:`PlanResult.estimate` (the decision log's ``estimate``).
@@ -105,10 +106,10 @@ def check_estimator(config: ModelConfig, inputs: dict[str, tuple[np.ndarray, np.
                          f"trained on {trained[0].shape[-1]}; train the estimator on the same task's data")
 
 
-def check_policy_checkpoint(path: str | Path, embodiment: str, weights: str = "ema",
+def check_policy_checkpoint(path: str | Path, embodiment: str | None = None, weights: str = "ema",
                             estimator: str | Path | None = None) -> tuple[Any, Any]:
     """Load the finetune checkpoint at ``path`` once (digests, finite weights, the record's settings) and raise
-    :class:`~cortex_sdk.errors.ConfigError` unless it acts for ``embodiment`` and, with ``estimator``, can
+    :class:`~cortex_sdk.errors.ConfigError` unless it acts for ``embodiment`` (any, when None) and, with ``estimator``, can
     plan from that estimator's poses; returns ``(model, checkpoint)``. Callers run it before they write
     anything, so a bad checkpoint fails once, up front, not in every worker."""
     from cortex_sdk.training.estimator import load_estimator
@@ -120,12 +121,28 @@ def check_policy_checkpoint(path: str | Path, embodiment: str, weights: str = "e
     if info.kind != "finetune":
         raise ConfigError(f"{path} is a {info.kind!r} checkpoint; a policy is a finetune checkpoint "
                           "(RUN/cortex or RUN/reactive of `cortex train`)")
-    if info.embodiments and embodiment not in info.embodiments:
+    if embodiment is not None and info.embodiments and embodiment not in info.embodiments:
         raise ConfigError(f"{path} was trained on {', '.join(info.embodiments)}, not {embodiment!r}; "
                           "run it on the embodiment it was trained for")
     if estimator is not None:
         check_estimator(model.config, load_input_normalization(ckpt, (ENV_STATE_KEY,)), load_estimator(estimator))
     return model, ckpt
+
+
+def resolve_estimator(checkpoint: str | Path, estimator: str | Path | None = None,
+                      privileged_state: bool = False) -> Path | None:
+    """The object-state estimator a policy checkpoint plans with: ``estimator`` when given, else the one attached
+    to the checkpoint (``RUN/cortex/estimator``, :func:`~cortex_sdk.training.estimator.attach_estimator`).
+    None means the simulation's object poses: asked for with ``privileged_state``, or no estimator is attached
+    (a vision checkpoint, or a state one trained without)."""
+    from cortex_sdk.training.estimator import attached_estimator
+
+    if estimator is not None and privileged_state:
+        raise ConfigError("--estimator and --privileged-state contradict each other: the first plans from the "
+                          "camera's estimate, the second from the simulation's poses; drop one")
+    if estimator is not None:
+        return Path(estimator)
+    return None if privileged_state else attached_estimator(checkpoint)
 
 
 def untrained_action_normalizer() -> ActionNormalizer:
@@ -177,14 +194,23 @@ class LocalPolicy:
         """Called as ``on_decision(decision)`` with each :class:`~cortex_sdk.planning.Decision` on the planner
         thread, before :meth:`plan` returns (the imagined-futures view keeps its candidates); None: nothing."""
 
+    @property
+    def plans_from_privileged_state(self) -> bool:
+        """Whether the model reads object poses and no estimator supplies them: it then plans from the
+        packets' ``environment_state``, which only a simulation sends."""
+        return bool(self.model.config.object_state_dim) and self.estimator is None
+
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_checkpoint(cls, path: str | Path, task: Task | None = None, seed: int = 0, weights: str = "ema",
-                        estimator: str | Path | None = None, **planner_overrides: Any) -> "LocalPolicy":
+                        estimator: str | Path | None = None, privileged_state: bool = False,
+                        **planner_overrides: Any) -> "LocalPolicy":
         """A finetune checkpoint's model, its normalisers, and planner settings from ``task``.
 
         ``estimator``: an estimator checkpoint (``cortex pretrain-estimator``) whose estimate replaces the
-        packets' privileged ``environment_state`` (a ``state``-mode checkpoint deployed from images).
+        packets' privileged ``environment_state`` (a ``state``-mode checkpoint deployed from images); by
+        default the one attached to the checkpoint, if any, unless ``privileged_state``
+        (:func:`resolve_estimator`).
 
         ``weights`` picks the EMA weights (``"ema"``, the default) or the raw ones (``"model"``); a
         checkpoint without the chosen file is refused, never silently swapped
@@ -200,6 +226,7 @@ class LocalPolicy:
         config = (PlannerConfig.from_thresholds(task.thresholds, task.subtasks, **overrides) if task is not None
                   else PlannerConfig(**overrides))
         net = None
+        estimator = resolve_estimator(path, estimator, privileged_state)
         if estimator is not None:
             from cortex_sdk.training.estimator import load_estimator
 

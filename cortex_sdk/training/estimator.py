@@ -287,3 +287,42 @@ def load_estimator(path: str | Path) -> ObjectStateEstimator:
         raise CheckpointError(f"{c.path}/estimator.safetensors does not fit its own settings: missing "
                               f"{sorted(missing)[:5]}, unexpected {sorted(unexpected)[:5]}")
     return net.eval()
+
+
+ATTACHED = "estimator"
+"""Folder inside a policy checkpoint that holds the estimator it deploys with (an estimator checkpoint of its
+own). A ``state``-mode policy with one plans from the camera wherever the checkpoint is copied
+(:func:`~cortex_sdk.runtime.policy.resolve_estimator`)."""
+
+
+def attached_estimator(policy: str | Path) -> Path | None:
+    """The estimator attached to the policy checkpoint at ``policy`` (None: none is)."""
+    path = Path(policy) / ATTACHED
+    return path if (path / ckpt.RECORD).is_file() else None
+
+
+def attach_estimator(policy: str | Path, estimator: str | Path) -> Path:
+    """Copy the estimator checkpoint ``estimator`` into ``policy/estimator`` and return that path.
+
+    Refused (:class:`~cortex_sdk.errors.ModelError`, nothing changed) unless the estimator loads and predicts
+    the object state the policy was trained on. An estimator already attached is replaced only once the new
+    copy is complete, so a crash leaves one of the two, never a mix."""
+    import os
+    import shutil
+
+    from cortex_sdk.runtime.policy import check_policy_checkpoint
+
+    check_policy_checkpoint(policy, estimator=estimator)
+    source = ckpt.Checkpoint.open(estimator, KIND)
+    target = Path(policy) / ATTACHED
+    staging, old = target.with_name(f".{ATTACHED}.incoming"), target.with_name(f".{ATTACHED}.old")
+    for leftover in (staging, old):
+        shutil.rmtree(leftover, ignore_errors=True)
+    staging.mkdir()
+    for name in (*source.record["files"], ckpt.RECORD):
+        shutil.copy2(source._file(name), staging / name)
+    if target.exists():
+        os.replace(target, old)
+    os.replace(staging, target)
+    shutil.rmtree(old, ignore_errors=True)
+    return target

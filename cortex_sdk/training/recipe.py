@@ -7,12 +7,13 @@
     RUN/pro         pretrain-pro checkpoint (PRO frozen from here on)
     RUN/cortex      finetune checkpoint, stage 1 then stage 2 (the plan-and-act model)
     RUN/reactive    the reactive ablation: same data, encoder, head and budget, no world model / PRO
-    RUN/estimator   ``--obs state`` only: the object-state estimator (cortex pretrain-estimator), with which
-                    both heads deploy from the camera (``cortex eval --estimator RUN/estimator``). With
-                    ``rollout_episodes``, trained on RUN/data and RUN/rollouts:
-    RUN/estimator_demos, RUN/rollouts
-                    the estimator trained on the demonstrations only, and RUN/cortex's own rollouts through
-                    it (cortex collect --policy), on seeds from :data:`ROLLOUT_SEED_START`
+    RUN/estimator   ``--obs state`` only: the object-state estimator (cortex pretrain-estimator), attached to
+                    every head (``RUN/cortex/estimator``, :func:`~cortex_sdk.training.estimator.attach_estimator`),
+                    so that they deploy from the camera by default. With ``rollout_episodes``, trained on
+                    RUN/data and RUN/rollouts:
+    RUN/rollouts    RUN/cortex's own rollouts (cortex collect --policy), planned on the simulation's object
+                    poses, on seeds from :data:`ROLLOUT_SEED_START`: the states the policy visits, which the
+                    demonstrations never show
     RUN/cortex_best, RUN/reactive_best
                     with ``select_trials``: the snapshot (or final weights) of each head that succeeded
                     most on validation seeds (:mod:`cortex_sdk.training.selection`)
@@ -45,11 +46,13 @@ class RecipeConfig(Config):
     task: str
     embodiment: str
     out: str
-    preset: str = "small"
-    observation: str = "vision"
-    """``vision`` (cameras) or ``state`` (robot state plus the simulation's object poses: the
-    pipeline's upper bound, `cortex train --obs state`)."""
-    episodes: int = 100
+    preset: str = "tiny"
+    observation: str = "state"
+    """``state`` (the default): the heads read the robot state and the object poses, which RUN/estimator
+    estimates from the wrist camera at deployment (the simulation's poses label the training data only);
+    ``vision``: the heads read the encoder's image latents end to end (pick_place/single_ur: at most
+    2 of 16, docs/training.md)."""
+    episodes: int = 200
     failure_rate: float = 0.1
     """Failures teach PRO and the world model; the reactive head clones the successful episodes only."""
     workers: int = 2
@@ -64,8 +67,8 @@ class RecipeConfig(Config):
     """Seconds per episode: caps failed episodes, which otherwise run to the task's limit (40 s for pick_place)."""
     encoder_steps: int = 1500
     pro_steps: int = 400
-    finetune_steps: int = 6000
-    """Head training on cached latents: 6000 x 256 samples are about 60 epochs of 100 episodes."""
+    finetune_steps: int = 10000
+    """Head training on cached latents: 10 000 x 256 samples are about 60 epochs of 200 episodes."""
     batch_size: int = 32
     """Batch of encoder and PRO pretraining."""
     finetune_batch_size: int = 256
@@ -88,11 +91,13 @@ class RecipeConfig(Config):
     the state heads plan from the camera (pick_place/single_ur: 196 s of training; reactive 0.94, Cortex
     0.88 of 50 evaluation seeds, docs/results/pick_place.md)."""
     rollout_episodes: int = 60
-    """State mode with the estimator: episodes of RUN/cortex's own rollouts through the estimator trained on
-    the demonstrations (``RUN/estimator_demos``), after which ``RUN/estimator`` trains on the demonstrations
-    and the rollouts together (0: ``RUN/estimator`` sees the demonstrations only). On pick_place/single_ur
-    120 rollouts took the Cortex head from 0.88 to 0.98 from the camera, its estimate near the item from
-    0.66 to 0.26 cm closed loop (docs/results/pick_place.md)."""
+    """State mode with the estimator: episodes of RUN/cortex's own rollouts, planned on the simulation's object
+    poses, after which ``RUN/estimator`` trains on the demonstrations and the rollouts together (0:
+    ``RUN/estimator`` sees the demonstrations only). On pick_place/single_ur, 120 rollouts took the Cortex head
+    from 0.88 to 0.98 from the camera, its estimate near the item from 0.66 to 0.26 cm closed loop; 60
+    rollouts on the simulation's poses gave the estimate 0.31 cm against 0.35 cm for 60 through an estimator
+    trained on the demonstrations first, a stage (about 400 s) the recipe therefore no longer runs
+    (docs/results/pick_place.md)."""
     select_trials: int = 0
     """Checkpoint selection: validation trials per candidate (0 skips it). Each head then keeps
     :attr:`select_snapshots` snapshots and the one that succeeds most in the simulation, EMA or raw
@@ -104,9 +109,10 @@ class RecipeConfig(Config):
     """Action temperature of the validation trials: as the evaluation that follows (the reports use 0)."""
     seed: int = 0
     progress: bool = True
-    model: tuple[str, ...] = ()
+    model: tuple[str, ...] = ("policy_dim=256", "policy_layers=3")
     """``ModelConfig`` overrides (``KEY=VALUE``) for the encoder, hence every part; ``state_dim`` and
-    ``force_dim`` are widened to the dataset's by themselves."""
+    ``force_dim`` are widened to the dataset's by themselves. Default: a 256-wide, 3-layer action head on
+    the ``tiny`` preset (the heads of docs/results/pick_place.md)."""
 
     def __post_init__(self) -> None:
         for name in ("episodes", "encoder_steps", "pro_steps", "finetune_steps", "batch_size", "finetune_batch_size",
@@ -210,15 +216,13 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
         estimator_train = EstimatorTrainConfig(steps=config.estimator_steps, seed=config.seed)
         sources = [data]
         if config.rollout_episodes:
-            part("estimator_demos", lambda out, _: train_estimator(data, out, train=estimator_train)["results"],
-                 config.estimator_steps)
             rollouts = run / "rollouts"
             if not (rollouts / "meta" / "info.json").is_file():
                 part("rollouts", lambda out, _: collect(CollectConfig(
                     task=config.task, embodiment=config.embodiment, episodes=config.rollout_episodes, out=str(out),
                     workers=config.workers, seed=ROLLOUT_SEED_START + config.seed, time_limit_s=config.time_limit_s,
-                    camera_size=config.camera_size, policy=str(run / "cortex"),
-                    estimator=str(run / "estimator_demos")), progress=config.progress).to_dict())
+                    camera_size=config.camera_size, policy=str(run / "cortex"), privileged_state=True),
+                    progress=config.progress).to_dict())
             sources.append(rollouts)
         estimator = part("estimator", lambda out, _: train_estimator(sources, out, train=estimator_train)["results"],
                          config.estimator_steps)
@@ -234,6 +238,13 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
                 action_temperature=config.select_temperature), progress=False))
             selection[head] = chosen
             summary_path.write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    if (run / "estimator" / "record.json").is_file():
+        from cortex_sdk.training.estimator import attach_estimator
+
+        heads = [h for h in ("cortex", "reactive", "cortex_best", "reactive_best") if (run / h / "record.json").is_file()]
+        for head in heads:  # each head then plans from the camera wherever it is copied
+            attach_estimator(run / head, run / "estimator")
+        summary["attached_estimator"] = heads
     summary["total_seconds"] = round(sum(seconds.values()), 1)
     summary_path.write_text(json.dumps(summary, indent=2, default=str) + "\n")
     return summary
