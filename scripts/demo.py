@@ -1,25 +1,18 @@
 """`make demo`: plan-and-act deployment in simulation with a trained checkpoint, a video and a short report.
 
-1. The checkpoint: ``scripts/demo_checkpoint/pick_place_single_ur_state`` (tiny preset, state
-   observation mode: robot state plus the simulation's object poses; shipped), made by the project's
-   own recipe (``--retrain`` reruns it, about 40 minutes on 2 cores)::
-
-       cortex train --task pick_place --embodiment single_ur --obs state --preset tiny --episodes 200 \
-           --encoder-steps 600 --pro-steps 400 --finetune-steps 10000 --no-reactive \
-           --set failure_rate=0.1 --set action_noise=0 --set finetune_batch_size=256 \
-           --set finetune_stage=1 --model policy_dim=256 --model policy_layers=3 --out runs/demo
-
-   The shipped weights are that recipe's Cortex head (``goal_dropout`` 0.5; a 256-wide, 3-layer
-   action head) trained on the data of the recipe run ``runs/d8`` (at ``d884be1``), with an encoder and
-   PRO pretrained there for that head: chosen on validation seeds 50000-50049, where it succeeded
-   50/50 (38 without intervention) against the previous demo checkpoint's 45/50 (18)
-   (docs/results/pick_place.md).
-   It acts from the wrist camera: ``scripts/demo_checkpoint/pick_place_single_ur_estimator`` (shipped, 540 KB)
-   estimates the item's pose from the camera and the robot state, and the head plans from that estimate,
-   never from the simulation's poses (``cortex deploy --estimator``; made by ``cortex pretrain-estimator
-   --data runs/r13/data --data runs/roll1 --steps 6000``, where runs/roll1 holds 120 of this head's own
-   rollouts (``cortex collect --policy``): ``runs/est4`` in docs/results/pick_place.md; the recipe above
-   trains one as ``RUN/estimator``). ``--privileged`` deploys on the simulation's poses instead.
+1. The checkpoint: ``scripts/demo_checkpoint/pick_place_single_ur_state`` (shipped): a Cortex head in the
+   settings of the default recipe (a 256-wide, 3-layer action head on the ``tiny`` preset with goal dropout
+   0.5, 10 000 steps on 200 demonstrations; it reads the robot state and the item's pose), trained on the
+   data of the recipe run ``runs/d8`` (at ``d884be1``), chosen on validation seeds 50000-50049 (50/50).
+   It acts from the wrist camera: the estimator attached to it (``pick_place_single_ur_state/estimator``,
+   540 KB, ``runs/est4``: trained on 200 demonstrations and 120 of this head's own rollouts) estimates the
+   item's pose from the camera and the robot state, and the head plans from that estimate, never from the
+   simulation's poses. Over evaluation seeds 100000-100049 the pair succeeded in 0.98 [0.90, 1.00]
+   (docs/results/pick_place.md). ``--privileged`` plans on the simulation's poses instead
+   (``cortex deploy --privileged-state``). ``--retrain`` runs the default recipe without the reactive
+   head (``cortex train --task pick_place --embodiment single_ur --no-reactive``, about 28 minutes on
+   2 cores) and deploys what it trained; two runs of that recipe gave heads that succeeded from the camera
+   in 18/20 and 15/20 validation seeds (docs/training.md).
 2. ``cortex deploy`` on pick_place / single_ur for three held-out seeds (100000-100002, seeds no
    demonstration was recorded with): the first paced in real time (30 Hz on the wall clock) with a
    video, the others as fast as the simulation runs (deadlines still counted in robot time, see
@@ -40,12 +33,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 CHECKPOINT = ROOT / "scripts" / "demo_checkpoint" / "pick_place_single_ur_state"
-ESTIMATOR = ROOT / "scripts" / "demo_checkpoint" / "pick_place_single_ur_estimator"
 OUT = ROOT / "outputs" / "demo"
 TASK, EMBODIMENT = "pick_place", "single_ur"
-RECIPE = dict(task=TASK, embodiment=EMBODIMENT, preset="tiny", observation="state", episodes=200, failure_rate=0.1,
-              action_noise=0.0, encoder_steps=600, pro_steps=400, finetune_steps=10000, finetune_batch_size=256,
-              finetune_stage="1", reactive=False, model=("policy_dim=256", "policy_layers=3"))
+RECIPE = dict(task=TASK, embodiment=EMBODIMENT, reactive=False)
+"""The default recipe (RecipeConfig's defaults) without the reactive baseline, which the demo does not run."""
 SEEDS = (100000, 100001, 100002)
 """Held-out seeds: no demonstration of the recipe (seeds 0-199) was recorded with them."""
 
@@ -54,12 +45,13 @@ def _retrain() -> Path:
     from cortex_sdk.training.recipe import RecipeConfig, run_recipe
 
     out = ROOT / "runs" / "demo"
-    print(f"$ cortex train ... --out {out}  (the demo recipe; about 40 minutes on 2 cores)", flush=True)
+    print(f"$ cortex train --task {TASK} --embodiment {EMBODIMENT} --no-reactive --out {out}  (the default recipe; "
+          "about 28 minutes on 2 cores)", flush=True)
     run_recipe(RecipeConfig(out=str(out), progress=False, **RECIPE))
     return out
 
 
-def _deploy(checkpoint: Path, estimator: Path | None, seed: int, *extra: str) -> dict:
+def _deploy(checkpoint: Path, privileged: bool, seed: int, *extra: str) -> dict:
     from cortex_cli.main import main
     from cortex_sdk.runtime.log import summarize
 
@@ -68,7 +60,7 @@ def _deploy(checkpoint: Path, estimator: Path | None, seed: int, *extra: str) ->
     argv = ["deploy", "--embodiment", EMBODIMENT, "--task", TASK, "--seed", str(seed), "--log", str(log),
             *([] if "--remote" in extra else ["--temperature", "0"]), *extra]
     if "--remote" not in extra:
-        argv += ["--checkpoint", str(checkpoint)] + ([] if estimator is None else ["--estimator", str(estimator)])
+        argv += ["--checkpoint", str(checkpoint)] + (["--privileged-state"] if privileged else [])
     print(f"\n$ cortex {' '.join(argv)}", flush=True)
     code = main(argv)
     if code != 0:
@@ -96,7 +88,7 @@ def main() -> int:
     OUT.mkdir(parents=True, exist_ok=True)
     run = _retrain() if args.retrain else None
     checkpoint = CHECKPOINT if run is None else run / "cortex"
-    estimator = None if args.privileged else (ESTIMATOR if run is None else run / "estimator")
+    estimator = None if args.privileged else checkpoint / "estimator"  # attached by the recipe
     for path in (checkpoint, estimator):
         if path is not None and not (path / "record.json").is_file():
             raise SystemExit(f"no checkpoint at {path}; run `python scripts/demo.py --retrain`")
@@ -106,9 +98,10 @@ def main() -> int:
           f"task {record.get('task')})")
     seeds = SEEDS[: args.seeds]
     print("observations: " + ("the simulation's object poses (--privileged)" if estimator is None else
-                              f"the wrist camera through the object-state estimator {estimator.name}"))
-    runs = [_deploy(checkpoint, estimator, seeds[0], "--real-time", "--video", str(OUT / f"deploy_seed{seeds[0]}.mp4"))]
-    runs += [_deploy(checkpoint, estimator, seed) for seed in seeds[1:]]
+                              "the wrist camera through the object-state estimator attached to the checkpoint"))
+    runs = [_deploy(checkpoint, args.privileged, seeds[0], "--real-time", "--video",
+                    str(OUT / f"deploy_seed{seeds[0]}.mp4"))]
+    runs += [_deploy(checkpoint, args.privileged, seed) for seed in seeds[1:]]
 
     import torch
 
@@ -118,18 +111,18 @@ def main() -> int:
 
     torch.set_num_threads(1)
     policy = LocalPolicy.from_checkpoint(checkpoint, registry.load_task(TASK), seed=0, action_temperature=0.0,
-                                         estimator=estimator)
+                                         privileged_state=args.privileged)
     with PolicyServer(policy, "127.0.0.1", 0) as server:
-        served = f"--checkpoint {checkpoint.name}" + ("" if estimator is None else f" --estimator {estimator.name}")
+        served = f"--checkpoint {checkpoint.name}" + (" --privileged-state" if args.privileged else "")
         print(f"\n(policy server on {server.url}, as `cortex serve {served}` runs it)")
-        runs.append(_deploy(checkpoint, None, seeds[0], "--remote", server.url, "--seconds", "5"))
+        runs.append(_deploy(checkpoint, False, seeds[0], "--remote", server.url, "--seconds", "5"))
 
     successes = sum(bool(r.get("success")) for r in runs[: len(seeds)])
     lines = [
         "# Cortex demo: plan-and-act deployment in simulation", "",
         f"Checkpoint `{checkpoint.name}` ({record['model']['preset']} preset, {record['state']['step']} finetune "
         f"steps, {record['model'].get('observation_mode', 'vision')} observations"
-        + ("" if estimator is None else f", the object poses estimated from the wrist camera by `{estimator.name}`")
+        + ("" if estimator is None else ", the object poses estimated from the wrist camera by its attached estimator")
         + f") on {TASK} / {EMBODIMENT}, k = {runs[0]['k']}. Video of seed {seeds[0]}: `deploy_seed{seeds[0]}.mp4`.", "",
         "| seed | pacing | success | credit | completion time (s) | interventions | decisions | "
         "decision latency p50 / max (ms) | obs -> first action p50 (ms) | deadline misses |",

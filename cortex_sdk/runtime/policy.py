@@ -244,7 +244,8 @@ class LocalPolicy:
         if image is None:
             raise ModelError(f"the object-state estimator reads camera {camera!r}, which the packet lacks "
                              f"(it has {sorted(packet['images'])}); send that camera's frames")
-        images = torch.from_numpy(np.ascontiguousarray(image, dtype=np.uint8)).permute(2, 0, 1)[None]
+        # A copy: a served packet's frame is a read-only view of the request buffer, which torch warns about.
+        images = torch.from_numpy(np.array(image, dtype=np.uint8)).permute(2, 0, 1)[None]
         state = torch.from_numpy(np.asarray(packet["state"], dtype=np.float32).reshape(1, -1))
         with torch.no_grad():
             return self.estimator(images, state)[0].numpy()
