@@ -90,14 +90,14 @@ class RecipeConfig(Config):
     """State mode only: steps of the object-state estimator trained on the same data (0 skips it). With it
     the state heads plan from the camera (pick_place/single_ur: 196 s of training; reactive 0.94, Cortex
     0.88 of 50 evaluation seeds, docs/results/pick_place.md)."""
-    rollout_episodes: int = 60
+    rollout_episodes: int = 120
     """State mode with the estimator: episodes of RUN/cortex's own rollouts, planned on the simulation's object
     poses, after which ``RUN/estimator`` trains on the demonstrations and the rollouts together (0:
-    ``RUN/estimator`` sees the demonstrations only). On pick_place/single_ur, 120 rollouts took the Cortex head
-    from 0.88 to 0.98 from the camera, its estimate near the item from 0.66 to 0.26 cm closed loop; 60
-    rollouts on the simulation's poses gave the estimate 0.31 cm against 0.35 cm for 60 through an estimator
-    trained on the demonstrations first, a stage (about 400 s) the recipe therefore no longer runs
-    (docs/results/pick_place.md)."""
+    ``RUN/estimator`` sees the demonstrations only). Measured on pick_place/single_ur (docs/results/pick_place.md):
+    120 rollouts took the Cortex head from 0.88 to 0.98 from the camera. With ``runs/r16``'s reactive head, 120
+    rollouts on the simulation's poses gave the estimate near the item 0.26 cm closed loop and 17/20 validation
+    trials, against 0.42 cm and 15/20 with 60 (and 0.45 cm, 14/20 with 60 through an estimator trained on the
+    demonstrations first, a stage the recipe no longer runs)."""
     select_trials: int = 0
     """Checkpoint selection: validation trials per candidate (0 skips it). Each head then keeps
     :attr:`select_snapshots` snapshots and the one that succeeds most in the simulation, EMA or raw
