@@ -49,7 +49,8 @@ def test_the_readme_script_runs(tmp_path, monkeypatch, capsys):
 
     def tiny_recipe(**kw):
         kw.update(preset="tiny", episodes=2, workers=1, time_limit_s=3.0, encoder_steps=4, pro_steps=4,
-                  finetune_steps=4, batch_size=8, finetune_batch_size=8, reactive=False, progress=False)
+                  finetune_steps=4, batch_size=8, finetune_batch_size=8, reactive=False, estimator_steps=20,
+                  rollout_episodes=1, model=(), progress=False)
         return recipe(**kw)
 
     monkeypatch.setattr(cortex_sdk, "RecipeConfig", tiny_recipe)
