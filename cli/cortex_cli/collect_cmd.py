@@ -44,16 +44,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _collect(args: argparse.Namespace) -> int:
     from cortex_sdk.data.collect import CollectConfig, collect
-    from cortex_sdk.runtime.policy import resolve_estimator
 
-    # Resolved here (as collect() does) so that the summary names the estimator the policy planned with.
-    estimator = (args.estimator if args.policy is None  # CollectConfig refuses it without a policy
-                 else resolve_estimator(args.policy, args.estimator, args.privileged_state))
     config = CollectConfig(
         task=args.task, embodiment=args.embodiment, episodes=args.episodes, out=str(args.out),
         failure_rate=args.failure_rate, workers=args.workers, seed=args.seed, time_limit_s=args.time_limit,
         camera_size=args.camera_size, action_noise=args.action_noise, randomize=args.randomize,
-        policy=args.policy, estimator=None if estimator is None else str(estimator),
+        policy=args.policy, estimator=None if args.estimator is None else str(args.estimator),
         privileged_state=args.privileged_state, k=args.k, temperature=args.temperature,
     )
     result = collect(config, progress=not args.no_progress)
@@ -63,8 +59,9 @@ def _collect(args: argparse.Namespace) -> int:
         rate = result.success_rate
         print(f"collected {len(result.episodes)} of {config.episodes} episodes of {config.task} on "
               f"{config.embodiment} into {config.out}" + ("  (interrupted)" if result.interrupted else ""))
-        if config.policy is not None:
-            print(f"acted by  {config.policy}" + (f" through {config.estimator}" if config.estimator else ""))
+        used = result.config  # with the estimator collect() resolved (given, or attached to the checkpoint)
+        if used.policy is not None:
+            print(f"acted by  {used.policy}" + (f" through {used.estimator}" if used.estimator else ""))
         print(f"frames    {result.frames}   ({result.frames / max(result.wall_s, 1e-9):.1f} frames/s with "
               f"{min(config.workers, config.episodes)} workers, {result.frames_per_s_per_worker():.1f} per worker)")
         print(f"success   {'-' if rate is None else f'{rate:.1%}'} of {len(result.episodes)} episodes")
