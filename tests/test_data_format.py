@@ -213,3 +213,19 @@ def test_two_writers_stage_into_one_dataset(tmp_path):
     assert [e["cortex/uid"].split("/")[0] for e in r.episodes] == ["worker-a", "worker-b", "worker-a"]
     a.finalize()
     assert open_dataset(root).num_frames == 22
+
+
+def test_seeded_episodes_publish_in_seed_order_whichever_worker_commits_first(tmp_path):
+    """Two collections of the same seeds are the same dataset: workers that finish in another order
+    must not reorder the episodes (and so the train/validation split and the batches of the recipe)."""
+    root = tmp_path / "ds"
+    a = DatasetWriter(root, small_spec(), writer_id="worker-a")
+    b = DatasetWriter(root, small_spec(), writer_id="worker-b")
+    record_episodes(root, [6], writer=b, finalize=False, first_episode=1, seeds=[11])
+    record_episodes(root, [9, 5], writer=a, finalize=False, seeds=[12, 10])
+    record_episodes(root, [4], writer=b, finalize=False, first_episode=3)  # unseeded (e.g. teleoperated): last
+    a.finalize()
+    r = open_dataset(root)
+    assert [e["cortex/seed"] for e in r.episodes[:3]] == [10, 11, 12]
+    assert [e["length"] for e in r.episodes] == [5, 6, 9, 4]
+    assert r.episodes[3]["cortex/seed"] is None

@@ -32,8 +32,9 @@ def camera_frame(episode: int, i: int, h: int = 32, w: int = 32) -> np.ndarray:
 
 
 def record_episodes(root: Path, lengths: list[int], spec: DatasetSpec | None = None, seed: int = 0,
-                    first_episode: int = 0, finalize: bool = True, writer: DatasetWriter | None = None) -> dict:
-    """Record episodes of the given lengths; returns the raw per-frame values by episode."""
+                    first_episode: int = 0, finalize: bool = True, writer: DatasetWriter | None = None,
+                    seeds: list[int] | None = None) -> dict:
+    """Record episodes of the given lengths (reset seeds ``seeds``, or none); returns the raw per-frame values by episode."""
     spec = spec or small_spec()
     writer = writer or DatasetWriter(root, spec)
     rng = np.random.default_rng(seed)
@@ -61,7 +62,8 @@ def record_episodes(root: Path, lengths: list[int], spec: DatasetSpec | None = N
             writer.add_frame(frame)
         interventions = [Intervention(InterventionCause.COLLISION, 0.5, "arm hit the bin", "re-home")] if e % 3 == 2 else []
         writer.end_episode(Outcome(success=e % 2 == 0, credit=1.0 if e % 2 == 0 else 0.25),
-                           interventions=interventions, failure_cause="drop" if e % 2 == 1 else None)
+                           interventions=interventions, failure_cause="drop" if e % 2 == 1 else None,
+                           seed=None if seeds is None else seeds[j])
         for key, arr in (("state", st), ("action", ac), ("force", fo), ("progress", prog), ("subtask", sub), ("failure", fail)):
             raw[key].append(arr)
         for name, frames in cams.items():

@@ -19,9 +19,10 @@ be forked) each build their own :class:`~cortex_sdk.sim.env.Simulation` and
 root and take episodes from a shared queue. Each finished episode is
 committed on disk by its worker, so a worker that dies loses only the
 episode it was recording, and Ctrl-C keeps every finished episode. When the
-workers are done (or gone) the parent publishes what is committed
-(:func:`~cortex_sdk.data.repair.repair`, which also drops the unfinished
-episodes of dead workers). Recording into an existing Cortex dataset with
+workers are done (or gone) the parent publishes what is committed, in
+seed order whichever worker finished first, so the same seeds give the same
+dataset (:func:`~cortex_sdk.data.repair.repair`, which also drops the
+unfinished episodes of dead workers). Recording into an existing Cortex dataset with
 the same features appends to it.
 """
 

@@ -191,7 +191,9 @@ def _committed(root: Path) -> list[tuple[Path, dict[str, Any]]]:
             if folder.name.endswith(".partial"):
                 continue
             found.append((folder, fmt.read_json(folder / "episode.json", "staged episode record")))
-    found.sort(key=lambda fr: (fr[1]["committed_ns"], fr[1]["uid"]))
+    # Seeded episodes in seed order, whatever worker finished first: two collections of the same seeds
+    # publish the same dataset (the same split and batches downstream). Unseeded ones follow in commit order.
+    found.sort(key=lambda fr: (fr[1].get("seed") is None, fr[1].get("seed") or 0, fr[1]["committed_ns"], fr[1]["uid"]))
     return found
 
 
