@@ -404,10 +404,11 @@ def load_optimizer_tensors(optimizer: torch.optim.Optimizer, tensors: dict[str, 
         raise CheckpointMismatchError(f"optimizer state names parameters this model lacks: {unknown[:5]}; "
                                       "the checkpoint was made by a different model or objective")
     for group in optimizer.param_groups:
+        on_device = bool(group.get("fused") or group.get("capturable"))  # these keep the step beside the parameter
         for p in group["params"]:
             slots = by_name.get(names[id(p)])
             if slots:
-                optimizer.state[p] = {k: (v.to(p.device) if k != "step" else v) for k, v in slots.items()}
+                optimizer.state[p] = {k: (v.to(p.device) if k != "step" or on_device else v) for k, v in slots.items()}
 
 
 def rng_state(generators: dict[str, torch.Generator]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:

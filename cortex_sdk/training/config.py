@@ -72,7 +72,9 @@ class TrainConfig(Config):
     progress: bool = True
     """A tqdm progress bar with loss and throughput on rank 0."""
     threads: int = 0
-    """torch intra-op threads per process (0: on CPU, half the cores per process, at least 1; on CUDA torch's default)."""
+    """torch intra-op threads per process (0: on CPU, the cores shared out over the processes, at least 1; on CUDA
+    torch's default). Two trainings side by side each want ``threads = cores // 2``: oversubscribed cores
+    run several times slower."""
 
     def __post_init__(self) -> None:
         self.betas = tuple(float(b) for b in self.betas)

@@ -36,6 +36,7 @@ from cortex_sdk.models.estimator import (POSE_WIDTH, EstimatorConfig, ObjectStat
                                          symmetric_pose_loss)
 from cortex_sdk.training import checkpoint as ckpt
 from cortex_sdk.training.data import dataset_fingerprint
+from cortex_sdk.training.loop import fused_adam
 from cortex_sdk.training.objectives import random_shift
 
 KIND = "estimator"
@@ -229,7 +230,8 @@ def train_estimator(data: str | Path | Sequence[str | Path], out: str | Path, co
     net.target_scale.copy_(target[fit].std(0) + 1e-4)
     twin = (half_turned(target) - net.target_shift) / net.target_scale  # the same pose, half turned
     target = (target - net.target_shift) / net.target_scale
-    opt = torch.optim.AdamW(net.parameters(), lr=train.lr, weight_decay=train.weight_decay)
+    opt = torch.optim.AdamW(net.parameters(), lr=train.lr, weight_decay=train.weight_decay,
+                            fused=fused_adam(list(net.named_parameters())))
     warmup = max(1, train.steps // 20)  # 5 % linear warm-up, then a cosine decay to zero
     schedule = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: min((i + 1) / warmup, 0.5 * (1 + math.cos(
         math.pi * min(1.0, max(0, i + 1 - warmup) / max(1, train.steps - warmup))))))

@@ -55,10 +55,10 @@ def _setup(train: TrainConfig) -> Distributed:
     if train.threads:
         torch.set_num_threads(train.threads)
     elif info.device.type == "cpu":
-        # Small models on a few shared cores: extra intra-op threads mostly contend (measured 10x
-        # slower with 2 threads than 1 on the 2-core dev machine under load).
+        # Every core to the one training (runs/s17_threads.log: the 256-wide head 1.31x faster on 2 threads
+        # than on 1 on the 2-core dev machine, idle); processes of one run share them out.
         cores = os.cpu_count() or 1
-        torch.set_num_threads(max(1, cores // (2 * info.world)))
+        torch.set_num_threads(max(1, cores // info.world))
     return info
 
 
