@@ -83,6 +83,12 @@ from cortex_sdk.runtime.policy import PlanResult, observation_packet
 
 VIDEO_SIZE = (320, 240)
 
+PLANNER_SWITCH_INTERVAL_S = 5e-4
+"""Python's GIL switch interval while a deployment runs (the default is 5 ms). The planner thread dispatches
+hundreds of small torch ops per decision, each needing the GIL back from the tick loop (IK, physics, telemetry
+in Python); at 5 ms a hand-over, decisions of the demo checkpoint that take 15 ms alone took 50 ms (p50, real
+time) beside the loop, 29 ms at 0.5 ms (pick_place seed 100000, runs/s17_switch.log)."""
+
 
 class Policy(Protocol):
     """Anything that turns an observation packet into a :class:`PlanResult` (local planner or server client)."""
@@ -351,6 +357,8 @@ class Deployment:
             viewer = open_viewer(backend)
         success, outcome = False, None
         pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="cortex-planner")
+        switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(PLANNER_SWITCH_INTERVAL_S)
         next_tick = time.perf_counter()
         try:
             while self.tick < ticks_total:
@@ -407,6 +415,7 @@ class Deployment:
             if self.pending is not None:
                 self.pending.future.cancel()
             pool.shutdown(wait=True)
+            sys.setswitchinterval(switch_interval)
             if video is not None:
                 video.close()
             if viewer is not None:
