@@ -9,10 +9,10 @@
    item's pose from the camera and the robot state, and the head plans from that estimate, never from the
    simulation's poses. Over evaluation seeds 100000-100049 the pair succeeded in 0.98 [0.90, 1.00]
    (docs/results/pick_place.md). ``--privileged`` plans on the simulation's poses instead
-   (``cortex deploy --privileged-state``). ``--retrain`` runs the default recipe without the reactive
-   head (``cortex train --task pick_place --embodiment single_ur --no-reactive``, about 28 minutes on
-   2 cores) and deploys what it trained; two runs of that recipe gave heads that succeeded from the camera
-   in 18/20 and 15/20 validation seeds (docs/training.md).
+   (``cortex deploy --privileged-state``). ``--retrain`` runs the default recipe (``cortex train --task
+   pick_place --embodiment single_ur``, about 28 minutes on 2 cores) and deploys what it trained; three runs
+   of those settings gave Cortex heads that succeeded from the camera in 18/20, 15/20 and 19/20 validation
+   seeds (docs/training.md).
 2. ``cortex deploy`` on pick_place / single_ur for three held-out seeds (100000-100002, seeds no
    demonstration was recorded with): the first paced in real time (30 Hz on the wall clock) with a
    video, the others as fast as the simulation runs (deadlines still counted in robot time, see
@@ -35,8 +35,8 @@ ROOT = Path(__file__).resolve().parent.parent
 CHECKPOINT = ROOT / "scripts" / "demo_checkpoint" / "pick_place_single_ur_state"
 OUT = ROOT / "outputs" / "demo"
 TASK, EMBODIMENT = "pick_place", "single_ur"
-RECIPE = dict(task=TASK, embodiment=EMBODIMENT, reactive=False)
-"""The default recipe (RecipeConfig's defaults) without the reactive baseline, which the demo does not run."""
+RECIPE = dict(task=TASK, embodiment=EMBODIMENT)
+"""The default recipe (RecipeConfig's defaults: the Cortex head, no reactive baseline)."""
 SEEDS = (100000, 100001, 100002)
 """Held-out seeds: no demonstration of the recipe (seeds 0-199) was recorded with them."""
 
@@ -45,7 +45,7 @@ def _retrain() -> Path:
     from cortex_sdk.training.recipe import RecipeConfig, run_recipe
 
     out = ROOT / "runs" / "demo"
-    print(f"$ cortex train --task {TASK} --embodiment {EMBODIMENT} --no-reactive --out {out}  (the default recipe; "
+    print(f"$ cortex train --task {TASK} --embodiment {EMBODIMENT} --out {out}  (the default recipe; "
           "about 28 minutes on 2 cores)", flush=True)
     run_recipe(RecipeConfig(out=str(out), progress=False, **RECIPE))
     return out

@@ -246,7 +246,7 @@ def test_recipe_runs_every_part_and_a_rerun_skips_them(runs, tmp_path):
     shutil.copytree(runs["data"], run / "data")  # the recipe collects only when RUN/data is empty
     config = RecipeConfig(task="pick_place", embodiment="single_ur", out=str(run), preset="tiny", observation="vision",
                           encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8,
-                          goal_dropout=0.25, model=(), progress=False)
+                          goal_dropout=0.25, model=(), reactive=True, progress=False)
     summary = run_recipe(config)
     assert set(summary["seconds"]) == {"encoder", "pro", "cortex", "reactive"}
     peaks = [summary["peak_rss_mb"][p] for p in ("encoder", "pro", "cortex", "reactive")]

@@ -160,7 +160,7 @@ def _pretrain_estimator(args: argparse.Namespace) -> int:
 
 
 def register_recipe(sub: argparse._SubParsersAction) -> None:
-    rec = sub.add_parser("train", help="the whole recipe: collect, pretrain encoder and PRO, finetune, reactive baseline")
+    rec = sub.add_parser("train", help="the whole recipe: collect, pretrain encoder and PRO, finetune (+ the reactive baseline)")
     rec.add_argument("--task", required=True)
     rec.add_argument("--embodiment", required=True)
     rec.add_argument("--out", type=types.out_dir, required=True, help="run directory (data, encoder, pro, cortex, reactive)")
@@ -174,7 +174,9 @@ def register_recipe(sub: argparse._SubParsersAction) -> None:
     rec.add_argument("--pro-steps", type=types.positive_int, default=None)
     rec.add_argument("--finetune-steps", type=types.positive_int, default=None)
     rec.add_argument("--batch-size", type=types.positive_int, default=None)
-    rec.add_argument("--no-reactive", action="store_true", help="skip the reactive baseline")
+    rec.add_argument("--reactive", action=argparse.BooleanOptionalAction, default=None,
+                     help="also train the reactive baseline, the ablation with no world model and no PRO "
+                          "(default: RecipeConfig.reactive, off)")
     rec.add_argument("--select-trials", type=types.nonneg_int, default=None, metavar="N",
                      help="choose each head's checkpoint by closed-loop success: N validation trials per snapshot "
                           "(RecipeConfig.select_snapshots of them, plus the final weights; writes RUN/<head>_best; "
@@ -195,8 +197,8 @@ def _recipe(args: argparse.Namespace) -> int:
               "pro_steps": args.pro_steps, "finetune_steps": args.finetune_steps, "batch_size": args.batch_size,
               "observation": args.obs, "select_trials": args.select_trials}
     config = RecipeConfig(**{k: v for k, v in values.items() if v is not None})
-    if args.no_reactive:
-        config.reactive = False
+    if args.reactive is not None:
+        config.reactive = args.reactive
     if args.no_progress:
         config.progress = False
     if args.set:

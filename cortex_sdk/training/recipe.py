@@ -1,4 +1,4 @@
-"""The one-command recipe: collect, pretrain the encoder, pretrain PRO, finetune, and train the reactive baseline.
+"""The one-command recipe: collect, pretrain the encoder, pretrain PRO, finetune (and with ``--reactive`` the baseline).
 
 ``cortex train --task T --embodiment E --out RUN`` lays out::
 
@@ -6,7 +6,7 @@
     RUN/encoder     pretrain-encoder checkpoint
     RUN/pro         pretrain-pro checkpoint (PRO frozen from here on)
     RUN/cortex      finetune checkpoint, stage 1 then stage 2 (the plan-and-act model)
-    RUN/reactive    the reactive ablation: same data, encoder, head and budget, no world model / PRO
+    RUN/reactive    with ``reactive``: the ablation, same data, encoder, head and budget, no world model / PRO
     RUN/estimator   ``--obs state`` only: the object-state estimator (cortex pretrain-estimator), attached to
                     every head (``RUN/cortex/estimator``, :func:`~cortex_sdk.training.estimator.attach_estimator`),
                     so that they deploy from the camera by default. With ``rollout_episodes``, trained on
@@ -84,8 +84,10 @@ class RecipeConfig(Config):
     """Fraction of the Cortex head's samples trained with the null rollout token
     (:attr:`FinetuneConfig.goal_dropout`, which records what it measured)."""
     lr: float = 3e-4
-    reactive: bool = True
-    """Also train the reactive baseline (same budget) for the ablation."""
+    reactive: bool = False
+    """Also train the reactive baseline (same data, encoder, head and budget) for the ablation (``cortex train
+    --reactive``). Off by default so that the recipe fits its 30 minutes on 2 cores: in ``runs/r17`` the head took
+    361 of 2056 s."""
     estimator_steps: int = 6000
     """State mode only: steps of the object-state estimator trained on the same data (0 skips it). With it
     the state heads plan from the camera (pick_place/single_ur: 196 s of training; reactive 0.94, Cortex
