@@ -215,3 +215,30 @@ def test_a_new_chunk_is_crossfaded_into_the_running_one(setup):
     assert not any(blended["none"])
     # Every chunk after the first arrives with the running one's lead_ticks rows still to go.
     assert blended["crossfade"][0] == 0 and all(1 <= n <= 6 for n in blended["crossfade"][1:]), blended
+
+
+def test_the_loop_shortens_the_gil_switch_interval_while_it_runs_and_restores_it(setup):
+    """The planner thread's torch ops each need the GIL back from the tick loop: a short switch interval while
+    the loop runs (runtime.loop.PLANNER_SWITCH_INTERVAL_S), the caller's own after it, also when the run fails."""
+    import sys
+
+    from cortex_sdk.errors import CortexError
+    from cortex_sdk.runtime.loop import PLANNER_SWITCH_INTERVAL_S
+
+    emb, task = setup
+    before = sys.getswitchinterval()
+    seen = set()
+    backend = SimBackend(emb, task)
+    deploy(backend, _policy(emb, task), DeployConfig(seed=3, seconds=0.3), cameras=camera_names(emb),
+           on_tick=lambda d: seen.add(sys.getswitchinterval()))
+    assert len(seen) == 1 and seen.pop() == pytest.approx(PLANNER_SWITCH_INTERVAL_S) and PLANNER_SWITCH_INTERVAL_S < before
+    assert sys.getswitchinterval() == before
+
+    class Broken(Faulty):
+        def plan(self, packet):
+            raise RuntimeError("planner down")
+
+    with pytest.raises(CortexError, match="in a row failed"):
+        deploy(backend, Broken(_policy(emb, task)), DeployConfig(seed=3, seconds=5.0), cameras=camera_names(emb))
+    backend.close()
+    assert sys.getswitchinterval() == before
