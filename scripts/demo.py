@@ -10,7 +10,7 @@
    simulation's poses. Over evaluation seeds 100000-100049 the pair succeeded in 0.98 [0.90, 1.00]
    (docs/results/pick_place.md). ``--privileged`` plans on the simulation's poses instead
    (``cortex deploy --privileged-state``). ``--retrain`` runs the default recipe (``cortex train --task
-   pick_place --embodiment single_ur``, about 28 minutes on 2 cores) and deploys what it trained; three runs
+   pick_place --embodiment single_ur``, 26 minutes on 2 cores at ``bd29738``) and deploys what it trained; three runs
    of those settings gave Cortex heads that succeeded from the camera in 18/20, 15/20 and 19/20 validation
    seeds (docs/training.md).
 2. ``cortex deploy`` on pick_place / single_ur for three held-out seeds (100000-100002, seeds no
@@ -46,7 +46,7 @@ def _retrain() -> Path:
 
     out = ROOT / "runs" / "demo"
     print(f"$ cortex train --task {TASK} --embodiment {EMBODIMENT} --out {out}  (the default recipe; "
-          "about 28 minutes on 2 cores)", flush=True)
+          "26 minutes on 2 cores at bd29738)", flush=True)
     run_recipe(RecipeConfig(out=str(out), progress=False, **RECIPE))
     return out
 
