@@ -231,7 +231,7 @@ def train_estimator(data: str | Path | Sequence[str | Path], out: str | Path, co
     twin = (half_turned(target) - net.target_shift) / net.target_scale  # the same pose, half turned
     target = (target - net.target_shift) / net.target_scale
     opt = torch.optim.AdamW(net.parameters(), lr=train.lr, weight_decay=train.weight_decay,
-                            fused=fused_adam(list(net.named_parameters())))
+                            fused=fused_adam(net.parameters()))
     warmup = max(1, train.steps // 20)  # 5 % linear warm-up, then a cosine decay to zero
     schedule = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: min((i + 1) / warmup, 0.5 * (1 + math.cos(
         math.pi * min(1.0, max(0, i + 1 - warmup) / max(1, train.steps - warmup))))))

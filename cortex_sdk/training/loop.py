@@ -29,7 +29,7 @@ import dataclasses
 import math
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -57,11 +57,12 @@ def learning_rate(step: int, config: TrainConfig) -> float:
     return config.lr * (m + (1.0 - m) * 0.5 * (1.0 + math.cos(math.pi * progress)))
 
 
-def fused_adam(params: Sequence[tuple[str, nn.Parameter]]) -> bool:
+def fused_adam(params: Iterable[nn.Parameter]) -> bool:
     """Whether AdamW can take its fused kernel: one pass over all parameters instead of about ten tensor ops
     each (1.18x faster steps of the 256-wide head on CPU, runs/s17_threads.log); needs floating-point
     parameters on the CPU or CUDA."""
-    return bool(params) and all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for _, p in params)
+    params = list(params)
+    return bool(params) and all(p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in params)
 
 
 @dataclasses.dataclass
@@ -142,7 +143,7 @@ class Trainer:
         params = [(self.names[id(p)], p) for g in self.groups for _, p in g.params]
         self.ema = EMA(params, config.ema_decay)
         self.optimizer = torch.optim.AdamW(self._optimizer_groups(), lr=config.lr, betas=config.betas,
-                                           weight_decay=config.weight_decay, fused=fused_adam(params))
+                                           weight_decay=config.weight_decay, fused=fused_adam(p for _, p in params))
         self.step = 0
         self.log = MetricsLog(self.out, enabled=dist.is_main)
         self.results: dict[str, Any] = {}
