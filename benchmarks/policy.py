@@ -14,7 +14,7 @@ For ``RUN/<method>`` (a finetune checkpoint of ``cortex train``) on its task and
   recorded chunk on held-out successful episodes, over all frames and over the grasp subtask's frames.
 - ``replay``: recorded expert actions of ``--replay`` clean episodes replayed through the deploy loop
   (no learning): the fraction that succeeds. What it cannot reproduce, no policy will.
-- ``head_samples_per_s``: the reactive head's training rate on cached latents (batch 256).
+- ``head_samples_per_s``: the reactive head's training rate on cached latents (batch 256, one thread).
 
 With ``--method cortex`` (a plan-and-act checkpoint), three planning diagnostics on the held-out successful
 episodes, per subtask (the task's labels), and their worst or median over subtasks:
@@ -31,6 +31,8 @@ episodes, per subtask (the task's labels), and their worst or median over subtas
   0's position after the last action) over ``k = 8`` candidate futures, each conditioning the head with
   the same action noise, against the spread over 8 action-noise draws (temperature 1) with the first
   candidate alone. Above 1 the choice of future moves the action more than the noise does; the aim is 2.
+- ``pro_real_vs_imagined``: PRO's score of the real (successful) future against its k = 8 imagined ones from
+  the same ``z_t``; issue 17 asks that reality rank above imagination on average (``advantage`` > 0).
 
 Writes ``benchmarks/results/policy.json`` (with the machine's load: the 2 shared cores are noisy).
 """
@@ -134,10 +136,11 @@ def chunk_error(run: Path, method: str) -> dict:
     starts = np.concatenate([np.arange(*data.reader.bounds[e]) for e in clean])
     pos = np.searchsorted(windows.index, starts)
     errors, grasp = [], []
+    gen = torch.Generator().manual_seed(0)  # the world model's candidates: the same every run
     with torch.no_grad():
         for i in range(0, len(pos), 256):
             batch = windows.__getitems__(pos[i:i + 256].tolist())
-            chunk = actions.unnormalize(planner.decide(observation_batch(batch, model.config)).chunk)
+            chunk = actions.unnormalize(planner.decide(observation_batch(batch, model.config), generator=gen).chunk)
             truth = data.relative_actions(batch["index"])
             err = torch.linalg.norm(chunk[..., :3] - truth[..., :3], dim=-1).mean(-1)
             errors.append(err)
@@ -147,10 +150,11 @@ def chunk_error(run: Path, method: str) -> dict:
             "grasp_cm": round(float(err[grasp_mask].mean()) * 100, 3) if bool(grasp_mask.any()) else None}
 
 
-def _held_out_latents(run: Path, method: str, max_frames: int):
+def _held_out_latents(run: Path, method: str, max_frames: int, steps: int | None = None):
     """The model, its action normaliser and, for up to ``max_frames`` frames of held-out successful episodes:
-    latents ``z_t``, contexts, direct observations, subtask labels, the recorded (relative) action chunk and
-    the latent ``goal_step * wm_stride`` frames later (frames without one in their episode are dropped)."""
+    latents ``z_t``, contexts, direct observations, subtask labels, the recorded (relative) action chunk,
+    ``future_seq``: the latents ``h * wm_stride`` frames later for ``h = 1..steps`` (default ``goal_step``;
+    frames without all of them in their episode are dropped) and ``future``: the one at ``goal_step``."""
     from cortex_sdk.training import load_action_normalizer, load_model
     from cortex_sdk.training.data import TrainingData, observation_batch
 
@@ -160,8 +164,9 @@ def _held_out_latents(run: Path, method: str, max_frames: int):
     data = TrainingData(c.record["dataset"]["root"], model.config, 0.1, 0)
     windows = data.val if data.val is not None else data.train
     clean = [e for e in windows.episodes if data.reader.episodes[e].get("success")]
-    ahead = model.config.goal_step * model.config.wm_stride
-    out = {k: [] for k in ("z", "s", "direct", "subtask", "future", "truth", "embodiment")}
+    stride, steps = model.config.wm_stride, steps or model.config.goal_step
+    ahead = steps * stride
+    out = {k: [] for k in ("z", "s", "direct", "subtask", "future_seq", "truth", "embodiment")}
     with torch.no_grad():
         for e in clean:
             lo, hi = data.reader.bounds[e]
@@ -177,17 +182,19 @@ def _held_out_latents(run: Path, method: str, max_frames: int):
             s, _ = model.context(z, l_t)
             direct = model.encoder.direct_observation(obs) if model.config.direct_dim else None
             index = {int(i): j for j, i in enumerate(batch["index"].tolist())}
-            src = [j for j, i in enumerate(batch["index"].tolist()) if int(i) + ahead in index]
-            dst = [index[int(batch["index"][j]) + ahead] for j in src]
+            src = [j for j, i in enumerate(batch["index"].tolist())
+                   if all(int(i) + h * stride in index for h in range(1, steps + 1))]
+            dst = [[index[int(batch["index"][j]) + h * stride] for h in range(1, steps + 1)] for j in src]
             out["z"].append(z[src])
             out["s"].append(s[src])
-            out["future"].append(z[dst])
+            out["future_seq"].append(z[torch.tensor(dst, dtype=torch.long).reshape(len(src), steps)])
             out["subtask"].append(batch["subtask_index"][src])
             out["truth"].append(data.relative_actions(batch["index"][src]))
             out["direct"].append(None if direct is None else direct[src])
             out["embodiment"] += [list(obs.embodiment_names())[j] for j in src]
     cat = {k: torch.cat(v) for k, v in out.items() if k not in ("direct", "embodiment")}
     cat["direct"] = None if out["direct"][0] is None else torch.cat(out["direct"])
+    cat["future"] = cat["future_seq"][:, model.config.goal_step - 1]
     n = len(cat["z"])
     pick = np.linspace(0, n - 1, min(n, max_frames)).round().astype(int)
     sample = {k: (None if v is None else v[pick]) for k, v in cat.items()}
@@ -300,6 +307,38 @@ def candidate_spread(run: Path, method: str, k: int = 8, frames: int = 300) -> d
             "all": round(float(cand.mean() / noise.mean()), 3)}
 
 
+def pro_real_vs_imagined(run: Path, method: str, k: int = 8, frames: int = 1500) -> dict:
+    """PRO's composite score of the real future against the world model's k imagined ones, per subtask.
+
+    On held-out frames of successful episodes, ``S(z_t, z_{t+1..t+H})`` with the encoder's latents of the
+    recorded frames (the real future, which succeeded) against ``S`` of k world-model samples from the same
+    ``z_t``: ``advantage`` is the mean of ``S(real) - mean_j S(imagined_j)``, ``real_above_fraction`` the share
+    of frames where the real future outscores the imagined mean. Issue 17's aim: real above imagined on average
+    (advantage > 0). Weights are the task's planner's (``PlannerConfig.from_thresholds``)."""
+    from cortex_sdk import registry
+    from cortex_sdk.planning import PlannerConfig
+    from cortex_sdk.training import Checkpoint
+
+    cfg_steps = Checkpoint.open(run / method).record["model"]["wm_horizon"]
+    model, _, d, episodes = _held_out_latents(run, method, frames, steps=cfg_steps)
+    if model.world_model is None or model.pro is None:
+        return {"skipped": f"{method} has no world model or PRO"}
+    task = registry.load_task(Checkpoint.open(run / method).record["task"])
+    planner = PlannerConfig.from_thresholds(task.thresholds, task.subtasks)
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        imagined = model.world_model.sample(d["z"], d["s"], k, generator=gen)
+        real, _ = model.pro.score(d["z"], d["future_seq"][:, None], planner.risk_weight, planner.completion_weight)
+        fake, _ = model.pro.score(d["z"], imagined, planner.risk_weight, planner.completion_weight)
+    gap = real[:, 0].float() - fake.float().mean(1)
+    by = {int(t): d["subtask"] == t for t in sorted(set(d["subtask"].tolist())) if int((d["subtask"] == t).sum()) >= 10}
+    return {"k": k, "episodes": episodes, "frames": int(len(gap)), "horizon_frames": cfg_steps * model.config.wm_stride,
+            "advantage": round(float(gap.mean()), 4), "real_above_fraction": round(float((gap > 0).float().mean()), 3),
+            "advantage_by_subtask": _per_subtask({t: [float(gap[m].mean())] for t, m in by.items()}),
+            "real_above_fraction_by_subtask": _per_subtask({t: [float((gap[m] > 0).float().mean())] for t, m in by.items()}),
+            "score_real": round(float(real.mean()), 4), "score_imagined": round(float(fake.mean()), 4)}
+
+
 def replay(task_name: str, embodiment_name: str, seeds: list[int], work: Path) -> dict:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     from test_runtime_replay import _Replay, _TickedDeployment
@@ -332,15 +371,16 @@ def replay(task_name: str, embodiment_name: str, seeds: list[int], work: Path) -
             "failed_seeds": [e.seed for e, s in zip([e for e in episodes if e.success], ok) if not s]}
 
 
-def head_rate(run: Path, work: Path) -> float:
+def head_rate(run: Path, method: str, work: Path) -> float:
+    """Samples/s of a 60-step reactive head on ``RUN/encoder``'s cached latents (batch 256)."""
     from cortex_sdk.training import Checkpoint, FinetuneConfig, TrainConfig, finetune
     from cortex_sdk.training.metrics import MetricsLog
 
     record = Checkpoint.open(run / "encoder").record
     out = work / "head"
-    finetune(record["dataset"]["root"], Checkpoint.open(run / "reactive").record["task"], out, encoder=run / "encoder",
+    finetune(record["dataset"]["root"], Checkpoint.open(run / method).record["task"], out, encoder=run / "encoder",
              train=TrainConfig(steps=60, batch_size=256, warmup_steps=2, save_every=60, val_batches=0, log_every=10,
-                               progress=False), objective=FinetuneConfig(stage="1", reactive=True))
+                               progress=False, threads=1), objective=FinetuneConfig(stage="1", reactive=True))
     rates = [r["samples_per_s"] for r in MetricsLog(out).read() if r["split"] == "train"][1:]
     return round(float(np.median(rates)), 1)
 
@@ -376,10 +416,11 @@ def main() -> None:
                          ("replay", lambda: replay(task, embodiment, list(range(
                              args.replay_seed_start, args.replay_seed_start + args.replay)), work)
                           if args.replay else {"skipped": True}),
-                         ("head_samples_per_s", lambda: head_rate(args.run, work)),
+                         ("head_samples_per_s", lambda: head_rate(args.run, args.method, work)),
                          *((("goal_error", lambda: goal_error(args.run, args.method)),
                             ("world_model_error_vs_no_change", lambda: world_model_error(args.run, args.method)),
-                            ("candidate_spread_vs_noise_spread", lambda: candidate_spread(args.run, args.method)))
+                            ("candidate_spread_vs_noise_spread", lambda: candidate_spread(args.run, args.method)),
+                            ("pro_real_vs_imagined", lambda: pro_real_vs_imagined(args.run, args.method)))
                            if not record["model"].get("reactive", False) else ())):
             if args.only and name not in args.only.split(","):
                 continue
