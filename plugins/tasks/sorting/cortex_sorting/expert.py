@@ -100,6 +100,8 @@ GRASP_WORKSPACE_MARGIN = 0.003
 """Grasp centres stay this far (m) inside the workspace box (the descent's tolerance is 5 mm)."""
 OFF_CENTRE_MAX = 0.006
 """Furthest (m) a grasp's centre moves across the closing direction to come inside the workspace box."""
+CENTRING_MARGIN = 0.006
+"""A centring grasp's far pad, the jaws fully open, clears the object's far side by this (m) as it comes down."""
 SQUEEZE_N = 40.0
 """Squeeze per finger on a held object (N; the heaviest weighs 150 g). With the full command (120 N) a pad
 closing on a tilted can's rim pressed it with the other's into the pile it lay on (seed 1004:
@@ -196,10 +198,11 @@ def grasp_scores(scene, slot: int, avoid=()) -> list[tuple[float, float, float]]
             continue
         z = grasp_z(scene, slot, support, tip, yaw)
         xy = grasp_centre(scene, slot, yaw, w)
+        o = opening_width(scene, slot, yaw, w, xy)  # the object's width, or a centring grasp's opening
         # A grasp whose fingers cannot reach the object under a tall neighbour's top, or would land on a
         # neighbour, waits (other objects first, or a nudge).
-        feasible = reaches(scene, slot, z, tip) and fingers_land_free(scene, slot, yaw, w, z, tip, xy)
-        scored.append((yaw, w, grasp_clearance(scene.layout, xy, yaw, w, z, near) if feasible else -1.0))
+        feasible = reaches(scene, slot, z, tip) and fingers_land_free(scene, slot, yaw, o, z, tip, xy)
+        scored.append((yaw, w, grasp_clearance(scene.layout, xy, yaw, o, z, near) if feasible else -1.0))
     return scored
 
 
@@ -212,14 +215,40 @@ def grasp_centre(scene, slot: int, yaw: float, width: float) -> np.ndarray:
     p = position(scene, slot)
     box = next((b for b in scene.layout.containers if b.contains(p, margin=-0.02)), None)
     if box is None:
-        return into_workspace(scene, p[:2].copy(), yaw)
+        return into_workspace(scene, p[:2].copy(), yaw, p[:2], width)
     # At most GRASP_SHIFT_MAX: shifted by the full 1.25 cm the near pad landed on a paper box's edge (seed 1005,
     # ``left | object_06`` 237 N).
     shift = float(np.clip(wall_safe_offset(box, p[:2], yaw, width), -GRASP_SHIFT_MAX, GRASP_SHIFT_MAX))
-    return into_workspace(scene, p[:2] + shift * closing_direction(yaw), yaw)
+    return into_workspace(scene, p[:2] + shift * closing_direction(yaw), yaw, p[:2], width)
 
 
-def into_workspace(scene, xy: np.ndarray, yaw: float) -> np.ndarray:
+def centring_max(scene, width: float) -> float:
+    """Furthest (m) a centring grasp's centre lies from the object's along the closing direction: the jaws open
+    fully and the far pad still clears the object's far side by :data:`CENTRING_MARGIN`."""
+    gripper = scene.embodiment.arms[0].gripper
+    if gripper is None:
+        return 0.0
+    return max(0.0, (gripper.stroke - width) / 2 - CENTRING_MARGIN)
+
+
+def centring(scene, slot: int, yaw: float, xy) -> bool:
+    """Whether the grasp centre ``xy`` lies further from the object's centre along the closing direction than
+    a wall shift does (:data:`GRASP_SHIFT_MAX`): a centring grasp (:func:`into_workspace`), made with the jaws
+    fully open."""
+    off = (np.asarray(xy, dtype=float) - position(scene, slot)[:2]) @ closing_direction(yaw)
+    return abs(float(off)) > GRASP_SHIFT_MAX + 1e-4
+
+
+def opening_width(scene, slot: int, yaw: float, width: float, xy) -> float:
+    """The width the jaws open around at grasp centre ``xy`` (as :func:`pregrasp_command` opens them, by its
+    2.5 cm margin): the object's ``width``, or for a centring grasp the full stroke less that margin."""
+    gripper = scene.embodiment.arms[0].gripper
+    if gripper is None or not centring(scene, slot, yaw, xy):
+        return width
+    return gripper.stroke - 0.025
+
+
+def into_workspace(scene, xy: np.ndarray, yaw: float, centre=None, width: float | None = None) -> np.ndarray:
     """A grasp centre outside the embodiment's workspace box (less :data:`GRASP_WORKSPACE_MARGIN`), moved into it
     along the fingers' width (across the closing direction) by at most :data:`OFF_CENTRE_MAX`; one that this
     does not bring inside stays (the IK then ends short of it: :func:`reachable_grasp` takes another yaw).
@@ -229,7 +258,16 @@ def into_workspace(scene, xy: np.ndarray, yaw: float) -> np.ndarray:
     (development seed 1000). The fingers, 1.1 cm wide each, still close on the object 6 mm off its centre
     (1.2 cm off, a tall box pivoted in the pads into the housing, seed 1003: a 27 mm overlap, a simulation
     fault); further out it is dragged in (:func:`drag_into_reach`). A grasp inside the box (every one on the
-    UR arms) stays where it is."""
+    UR arms) stays where it is.
+
+    With the object's ``centre`` and ``width``, a grasp centre this does not bring inside moves along the
+    closing direction instead (and by up to :data:`OFF_CENTRE_MAX` across it), as little as brings it inside,
+    at most :func:`centring_max` from the object's centre: a centring grasp. The jaws open fully
+    (:func:`opening_width`), the far pad lands beyond the object, and closing, it slides the object (about 1 N
+    of friction) onto the grasp centre before the near pad touches. Dragged by their top, such objects did not
+    move (development seed 1000: a box at x = 0.309 m, the fingers slid over its top), and a box at x = 0.31 to
+    0.32 m or a wrapper at x = 0.01 to 0.04 m (put back there by the task after falling off the table, seeds
+    1000, 1002, 1003) was left for the rest of the trial."""
     box = scene.embodiment.limits.workspace
     lo, hi = box.lower[:2] + GRASP_WORKSPACE_MARGIN, box.upper[:2] - GRASP_WORKSPACE_MARGIN
     xy = np.asarray(xy, dtype=float)
@@ -241,13 +279,28 @@ def into_workspace(scene, xy: np.ndarray, yaw: float) -> np.ndarray:
     for i in range(2):
         if abs(n[i]) < 1e-9:
             if not lo[i] <= xy[i] <= hi[i]:
-                return xy
+                t_lo, t_hi = 1.0, 0.0
             continue
         a, b = sorted(((lo[i] - xy[i]) / n[i], (hi[i] - xy[i]) / n[i]))
         t_lo, t_hi = max(t_lo, a), min(t_hi, b)
-    if t_lo > t_hi:
+    if t_lo <= t_hi:
+        return xy + float(np.clip(0.0, t_lo, t_hi)) * n
+    if centre is None or width is None:
         return xy
-    return xy + float(np.clip(0.0, t_lo, t_hi)) * n
+    # The centring grasp: the least shift along the closing direction (then across it) that comes inside.
+    c = np.asarray(centre, dtype=float)
+    reach = centring_max(scene, width)
+    if reach <= GRASP_SHIFT_MAX:
+        return xy
+    best = None
+    for a in np.linspace(-OFF_CENTRE_MAX, OFF_CENTRE_MAX, 13):
+        for off in np.linspace(-reach, reach, int(np.ceil(2 * reach / 5e-4)) + 1):
+            q = c + off * d + ((xy - c) @ n + a) * n
+            if np.all((q >= lo) & (q <= hi)):
+                key = (abs(off), abs(a))
+                if best is None or key < best[0]:
+                    best = (key, q)
+    return xy if best is None else best[1]
 
 
 def grasp_options(scene, slot: int) -> list[tuple[float, float]]:
@@ -733,7 +786,8 @@ def expert(scene, rng, failure=None):
             if failure is not None and not injected["done"]:
                 injected["done"] = True
                 perturb = pick_place_perturbation(failure, rng, layout.bin_for(not cat.trash).center + [0, 0, 0.08])
-            pre = pregrasp_command(width, gripper.stroke) if gripper else 0.0
+            opening = opening_width(scene, slot, yaw, width, grasp[:2])
+            pre = pregrasp_command(opening, gripper.stroke) if gripper else 0.0
             place, place_yaw = release_pose(scene, target_bin, slot, width, yaw, tip, rng,
                                             held_above_centre=grasp[2] - p[2], container=holder)
             let_go = pregrasp_command(width, gripper.stroke, RELEASE_MARGIN) if gripper else 0.0
@@ -762,7 +816,7 @@ def expert(scene, rng, failure=None):
                     # object_00`` 256 N on descend), and one replanned for each time it had moved rolled for a
                     # minute. Aim where it will be when the fingers get there, most of the way down, then again.
                     shift = grasp[:2] - p[:2]  # the grasp centre off the object's (grasp_centre)
-                    aim = intercept(scene, slot, yaw, width, float(grasp[2]), p[:2],
+                    aim = intercept(scene, slot, yaw, opening, float(grasp[2]), p[:2],
                                     (CLEARANCE_Z + table.top_z - grasp[2]) / 0.15 + 0.3, shift)
                     if aim is None:
                         break  # it moved otherwise since the grasp was planned: plan afresh
@@ -770,7 +824,7 @@ def expert(scene, rng, failure=None):
                                                label="descend")
                     part.positions[arm] = np.array([*(aim + shift), grasp[2] + DESCEND_LOOK])
                     yield part
-                    aim = intercept(scene, slot, yaw, width, float(grasp[2]), aim, DESCEND_LOOK / 0.15 + 0.3,
+                    aim = intercept(scene, slot, yaw, opening, float(grasp[2]), aim, DESCEND_LOOK / 0.15 + 0.3,
                                     shift)
                     if aim is None:
                         break
