@@ -81,6 +81,15 @@ PUSH_TOUCH_N = 10.0
 """... until they touch this hard (N): the drag then keeps that height."""
 PUSH_FORCE_LIMIT = 60.0
 """A push ends early once the arm presses this hard (N) on what it touches."""
+PUSH_TOUCH_LOAD = 0.4
+"""... or until one of the arm's joints carries this fraction of its torque limit; and while pushing, above
+:data:`PUSH_EASE_LOAD` the press eases off a millimetre a step, and above :data:`PUSH_STOP_LOAD` the push ends.
+The G1's wrist pitch (5 N m) saturates under a press of 25-30 N with the arm reaching near the body, well short
+of the force limits (development seed 1009: a drag at x = 0.057 m, ``left_wrist_pitch_joint`` at 0.57 of its
+limit at 27 N and at 1.0 three steps later, three protective stops in 8 s). A UR arm's joints carry under 0.3
+of their limits at :data:`PUSH_FORCE_LIMIT`, where nothing changes."""
+PUSH_EASE_LOAD = 0.55
+PUSH_STOP_LOAD = 0.8
 SETTLE_CHECKS = 8
 """After a nudge, wait up to this many 0.2 s holds for the object to come to rest before planning its grasp."""
 STRAY_REST_CHECKS = 5
@@ -1105,6 +1114,23 @@ def _wall_distance(box, q: np.ndarray, tip_z: float) -> float:
     return -float(np.min(np.where(d >= inner, np.minimum(d - inner, outer - d), np.inf)))
 
 
+def joint_load(scene, arm: int) -> float:
+    """The largest fraction of its torque limit (actuator force range) any of arm ``arm``'s joints carries now, as
+    its joint torque sensors would read it; 0 for joints without a limit."""
+    m, d = scene.model, scene.data
+    cache = scene.__dict__.setdefault("_sorting_joint_acts", {})
+    if arm not in cache:
+        joints = {m.joint(name).id for name in scene.embodiment.arms[arm].joints}
+        acts = [a for a in range(m.nu) if m.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT
+                and int(m.actuator_trnid[a, 0]) in joints and m.actuator_forcelimited[a]
+                and m.actuator_forcerange[a, 1] > 0]
+        cache[arm] = (np.array(acts, dtype=int), m.actuator_forcerange[acts, 1] if acts else np.zeros(0))
+    acts, limit = cache[arm]
+    if len(acts) == 0:
+        return 0.0
+    return float(np.max(np.abs(d.actuator_force[acts]) / limit))
+
+
 def arm_force(scene, arm: int) -> float:
     """Net contact force (N) of arm ``arm`` on everything but the robot, as its wrist sensor would read it."""
     index, m, d = scene.index, scene.model, scene.data
@@ -1153,7 +1179,8 @@ def nudge_moves(arm: int, n_arms: int, start: np.ndarray, end: np.ndarray, yaw: 
         touch = start.copy()
         touch[2] += PUSH_TOUCH_ABOVE
         yield move(touch + [0, 0, 0.02], 0.1, 0.005, "descend to push")
-        while touch[2] > start[2] + 1e-9 and arm_force(scene, arm) < PUSH_TOUCH_N:
+        while touch[2] > start[2] + 1e-9 and arm_force(scene, arm) < PUSH_TOUCH_N \
+                and joint_load(scene, arm) < PUSH_TOUCH_LOAD:
             touch[2] = max(touch[2] - PUSH_TOUCH_STEP, start[2])
             step = move(touch, 0.02, 0.003, "descend to push")
             step.dwell_s = 0.05  # arrived at once (within 3 mm): the reference moves on meanwhile
@@ -1162,8 +1189,11 @@ def nudge_moves(arm: int, n_arms: int, start: np.ndarray, end: np.ndarray, yaw: 
         offset = touch - start
         n = max(1, int(np.ceil(np.linalg.norm(end - start) / PUSH_STEP)))
         for t in np.linspace(0, 1, n + 1)[1:]:
-            if arm_force(scene, arm) > PUSH_FORCE_LIMIT:
+            load = joint_load(scene, arm)
+            if arm_force(scene, arm) > PUSH_FORCE_LIMIT or load > PUSH_STOP_LOAD:
                 break
+            if load > PUSH_EASE_LOAD:
+                offset[2] += PUSH_TOUCH_STEP  # a joint near its torque limit: press less
             step = move(start + offset + t * (end - start), 0.03, 0.003, "push")
             step.timeout_s = STEP_TIMEOUT_S
             yield step
