@@ -14,19 +14,26 @@ from cortex_sdk.sim.expert import (
     FINGER_HALF_WIDTH,
     closing_direction,
     pile_top,
+    pregrasp_command,
     top_down_rotation,
 )
 from cortex_sdk.sim.objects import set_free_pose
 from cortex_sdk.sim.scene import SimConfig
 from cortex_sdk.sim.trial import run_trial
 from cortex_sorting.expert import (
+    CENTRING_MARGIN,
     CLEARANCE_Z,
     GRASP_WORKSPACE_MARGIN,
+    PUSH_TOUCH_LOAD,
     REACH_TOL,
     RELEASE_MARGIN,
     best_grasp,
+    centring_max,
+    grasp_centre,
     ik_chain,
     into_workspace,
+    joint_load,
+    opening_width,
     place_point,
     reachable_grasp,
     reachable_pick,
@@ -211,3 +218,35 @@ def test_humanoid_grasp_beyond_the_workspace_box_moves_in_along_the_fingers(huma
     assert np.allclose(into_workspace(humanoid, outside, np.pi / 2), outside)
     inside = np.array([0.2, 0.1])
     assert np.allclose(into_workspace(humanoid, inside, 0.0), inside)
+
+
+def test_humanoid_grasp_beyond_the_box_along_the_closing_direction_is_a_centring_grasp(humanoid):
+    # A bottle standing 9 mm beyond the box's far end (development seed 1000 left a box at x = 0.309 m for the
+    # rest of the trial): closing along x, the grasp centre comes inside the box, as far off the bottle's centre
+    # as the fully open jaws allow with the far pad beyond it; the jaws then open fully.
+    box = humanoid.embodiment.limits.workspace
+    tote = humanoid.layout.tote
+    x = box.upper[0] + 0.009
+    only(humanoid, BOTTLE, [x, tote.center[1], tote.center[2] + 0.046], [1, 0, 0, 0])
+    width = 2 * category(BOTTLE).size[0]
+    xy = grasp_centre(humanoid, BOTTLE, np.pi / 2, width)
+    assert xy[0] <= box.upper[0] - GRASP_WORKSPACE_MARGIN + 1e-9
+    assert abs(xy[0] - x) <= centring_max(humanoid, width) + 1e-9
+    stroke = humanoid.embodiment.arms[0].gripper.stroke
+    opening = opening_width(humanoid, BOTTLE, np.pi / 2, width, xy)
+    assert opening == pytest.approx(stroke - 0.025) and pregrasp_command(opening, stroke) == 0.0
+    # The far pad, fully open, clears the bottle's far side.
+    assert xy[0] + stroke / 2 >= x + width / 2 + CENTRING_MARGIN - 1e-9
+    # Closing along y, a move along the closing direction does not bring it in: the grasp stays.
+    assert np.allclose(grasp_centre(humanoid, BOTTLE, 0.0, width)[0], x)
+    # Inside the box nothing changes: the object's own width.
+    only(humanoid, BOTTLE, [0.2, tote.center[1], tote.center[2] + 0.046], [1, 0, 0, 0])
+    xy = grasp_centre(humanoid, BOTTLE, np.pi / 2, width)
+    assert np.allclose(xy, [0.2, tote.center[1]]) and opening_width(humanoid, BOTTLE, np.pi / 2, width, xy) == width
+
+
+def test_joint_load_reads_the_arms_torque_fraction(sim, humanoid):
+    # At rest after a reset the arms carry little; the humanoid's wrist limits (5 N m) are part of the reading.
+    for s in (sim, humanoid):
+        s.reset(0)
+        assert 0.0 <= joint_load(s, 0) < PUSH_TOUCH_LOAD

@@ -81,15 +81,16 @@ PUSH_TOUCH_N = 10.0
 """... until they touch this hard (N): the drag then keeps that height."""
 PUSH_FORCE_LIMIT = 60.0
 """A push ends early once the arm presses this hard (N) on what it touches."""
-PUSH_TOUCH_LOAD = 0.4
+PUSH_TOUCH_LOAD = 0.25
 """... or until one of the arm's joints carries this fraction of its torque limit; and while pushing, above
 :data:`PUSH_EASE_LOAD` the press eases off a millimetre a step, and above :data:`PUSH_STOP_LOAD` the push ends.
 The G1's wrist pitch (5 N m) saturates under a press of 25-30 N with the arm reaching near the body, well short
 of the force limits (development seed 1009: a drag at x = 0.057 m, ``left_wrist_pitch_joint`` at 0.57 of its
-limit at 27 N and at 1.0 three steps later, three protective stops in 8 s). A UR arm's joints carry under 0.3
-of their limits at :data:`PUSH_FORCE_LIMIT`, where nothing changes."""
-PUSH_EASE_LOAD = 0.55
-PUSH_STOP_LOAD = 0.8
+limit at 27 N and at 1.0 three steps later, three protective stops in 8 s). The load is read once a step
+(0.2 s) and rose from 0.6 to saturation within one (0.55 and 0.8 left 4 and 6 stops in seeds 1005 and 1009).
+A UR arm's joints carry at most about 0.4 of their limits at :data:`PUSH_FORCE_LIMIT`."""
+PUSH_EASE_LOAD = 0.4
+PUSH_STOP_LOAD = 0.6
 SETTLE_CHECKS = 8
 """After a nudge, wait up to this many 0.2 s holds for the object to come to rest before planning its grasp."""
 STRAY_REST_CHECKS = 5
