@@ -319,11 +319,12 @@ def pro_real_vs_imagined(run: Path, method: str, k: int = 8, frames: int = 1500)
     from cortex_sdk.planning import PlannerConfig
     from cortex_sdk.training import Checkpoint
 
-    cfg_steps = Checkpoint.open(run / method).record["model"]["wm_horizon"]
+    record = Checkpoint.open(run / method).record
+    cfg_steps = record["model"]["wm_horizon"]  # the whole imagined sequence PRO scores
     model, _, d, episodes = _held_out_latents(run, method, frames, steps=cfg_steps)
     if model.world_model is None or model.pro is None:
         return {"skipped": f"{method} has no world model or PRO"}
-    task = registry.load_task(Checkpoint.open(run / method).record["task"])
+    task = registry.load_task(record["task"])
     planner = PlannerConfig.from_thresholds(task.thresholds, task.subtasks)
     gen = torch.Generator().manual_seed(0)
     with torch.no_grad():

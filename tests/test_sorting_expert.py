@@ -32,7 +32,6 @@ from cortex_sorting.expert import (
     grasp_centre,
     ik_chain,
     into_workspace,
-    joint_load,
     opening_width,
     place_point,
     reachable_grasp,
@@ -249,4 +248,4 @@ def test_joint_load_reads_the_arms_torque_fraction(sim, humanoid):
     # At rest after a reset the arms carry little; the humanoid's wrist limits (5 N m) are part of the reading.
     for s in (sim, humanoid):
         s.reset(0)
-        assert 0.0 <= joint_load(s, 0) < PUSH_TOUCH_LOAD
+        assert 0.0 <= s.joint_load(0) < PUSH_TOUCH_LOAD

@@ -143,6 +143,13 @@ class Simulation:
         self.monitor = ContactMonitor(self.model, self.index, self.n_arms, self._joint_act,
                                       task.thresholds.protective_stop.torque_fraction,
                                       tuple(a.name for a in embodiment.arms))
+        # Per arm, its torque-limited joint actuators and their limits (joint_load).
+        force_limited = {a for a in range(self.model.nu)
+                         if self.model.actuator_forcelimited[a] and self.model.actuator_forcerange[a, 1] > 0}
+        self._arm_torque_limits = []
+        for arm in embodiment.arms:
+            acts = np.array([a for a in map(self._actuator, arm.joints) if a in force_limited], dtype=int)
+            self._arm_torque_limits.append((acts, self.model.actuator_forcerange[acts, 1]))
         self.integrity = IntegrityMonitor(self.model, self.index, integrity)
         self.fault: SimulationFault | None = None
         """The first simulation fault since the reset (None while the simulation is sound)."""
@@ -255,6 +262,13 @@ class Simulation:
                 lo, hi = self.model.jnt_range[j]
                 widths[a] += hi - self.data.qpos[self.model.jnt_qposadr[j]]
         return widths
+
+    def joint_load(self, arm: int) -> float:
+        """The largest fraction of its torque limit (its actuator's force range) any joint of arm ``arm``
+        carries now, as joint torque sensors would read it; joints without a limit count 0. The protective
+        stop holds the same forces against the task's fraction of these limits (:class:`ContactMonitor`)."""
+        acts, limit = self._arm_torque_limits[arm]
+        return float(np.max(np.abs(self.data.actuator_force[acts]) / limit)) if len(acts) else 0.0
 
     def render(self, camera: str, width: int | None = None, height: int | None = None) -> np.ndarray:
         """(H, W, 3) uint8 RGB from ``camera`` (policy resolution unless given)."""

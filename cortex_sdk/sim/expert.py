@@ -375,7 +375,11 @@ def grasp_height(center_z: float, support_z: float, tip_depth: float, clearance:
     return max(center_z, support_z + tip_depth + clearance)
 
 
-def pregrasp_command(item_width: float, stroke: float, margin: float = 0.025) -> float:
+PREGRASP_MARGIN = 0.025
+"""How much wider than the item (m) the jaws open before a grasp (:func:`pregrasp_command`)."""
+
+
+def pregrasp_command(item_width: float, stroke: float, margin: float = PREGRASP_MARGIN) -> float:
     """Gripper command (0 open .. 1 closed) that opens the jaws to ``item_width + margin``."""
     return float(np.clip(1.0 - (item_width + margin) / stroke, 0.0, 1.0))
 

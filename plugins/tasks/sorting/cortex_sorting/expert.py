@@ -39,6 +39,7 @@ from cortex_sdk.sim.expert import (
     park_positions,
     pick_place_moves,
     pick_place_perturbation,
+    PREGRASP_MARGIN,
     pile_top,
     pregrasp_command,
     top_down_rotation,
@@ -250,12 +251,12 @@ def centring(scene, slot: int, yaw: float, xy) -> bool:
 
 
 def opening_width(scene, slot: int, yaw: float, width: float, xy) -> float:
-    """The width the jaws open around at grasp centre ``xy`` (as :func:`pregrasp_command` opens them, by its
-    2.5 cm margin): the object's ``width``, or for a centring grasp the full stroke less that margin."""
+    """The width the jaws open around at grasp centre ``xy`` (as :func:`pregrasp_command` opens them, by
+    :data:`PREGRASP_MARGIN`): the object's ``width``, or for a centring grasp the full stroke less that margin."""
     gripper = scene.embodiment.arms[0].gripper
     if gripper is None or not centring(scene, slot, yaw, xy):
         return width
-    return gripper.stroke - 0.025
+    return gripper.stroke - PREGRASP_MARGIN
 
 
 def into_workspace(scene, xy: np.ndarray, yaw: float, centre=None, width: float | None = None) -> np.ndarray:
@@ -302,15 +303,15 @@ def into_workspace(scene, xy: np.ndarray, yaw: float, centre=None, width: float 
     reach = centring_max(scene, width)
     if reach <= GRASP_SHIFT_MAX:
         return xy
-    best = None
-    for a in np.linspace(-OFF_CENTRE_MAX, OFF_CENTRE_MAX, 13):
-        for off in np.linspace(-reach, reach, int(np.ceil(2 * reach / 5e-4)) + 1):
-            q = c + off * d + ((xy - c) @ n + a) * n
-            if np.all((q >= lo) & (q <= hi)):
-                key = (abs(off), abs(a))
-                if best is None or key < best[0]:
-                    best = (key, q)
-    return xy if best is None else best[1]
+    m = int(np.ceil(2 * reach / 5e-4)) + 1
+    across = np.repeat(np.linspace(-OFF_CENTRE_MAX, OFF_CENTRE_MAX, 13), m)  # every shift across ...
+    along = np.tile(np.linspace(-reach, reach, m), 13)  # ... with every shift along
+    q = c + along[:, None] * d + ((xy - c) @ n + across)[:, None] * n
+    inside = np.flatnonzero(np.all((q >= lo) & (q <= hi), axis=1))
+    if not len(inside):
+        return xy
+    # The least shift along, then across; among equals the first (lexsort is stable).
+    return q[inside[np.lexsort((np.abs(across[inside]), np.abs(along[inside])))[0]]]
 
 
 def grasp_options(scene, slot: int) -> list[tuple[float, float]]:
@@ -1115,23 +1116,6 @@ def _wall_distance(box, q: np.ndarray, tip_z: float) -> float:
     return -float(np.min(np.where(d >= inner, np.minimum(d - inner, outer - d), np.inf)))
 
 
-def joint_load(scene, arm: int) -> float:
-    """The largest fraction of its torque limit (actuator force range) any of arm ``arm``'s joints carries now, as
-    its joint torque sensors would read it; 0 for joints without a limit."""
-    m, d = scene.model, scene.data
-    cache = scene.__dict__.setdefault("_sorting_joint_acts", {})
-    if arm not in cache:
-        joints = {m.joint(name).id for name in scene.embodiment.arms[arm].joints}
-        acts = [a for a in range(m.nu) if m.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT
-                and int(m.actuator_trnid[a, 0]) in joints and m.actuator_forcelimited[a]
-                and m.actuator_forcerange[a, 1] > 0]
-        cache[arm] = (np.array(acts, dtype=int), m.actuator_forcerange[acts, 1] if acts else np.zeros(0))
-    acts, limit = cache[arm]
-    if len(acts) == 0:
-        return 0.0
-    return float(np.max(np.abs(d.actuator_force[acts]) / limit))
-
-
 def arm_force(scene, arm: int) -> float:
     """Net contact force (N) of arm ``arm`` on everything but the robot, as its wrist sensor would read it."""
     index, m, d = scene.index, scene.model, scene.data
@@ -1181,7 +1165,7 @@ def nudge_moves(arm: int, n_arms: int, start: np.ndarray, end: np.ndarray, yaw: 
         touch[2] += PUSH_TOUCH_ABOVE
         yield move(touch + [0, 0, 0.02], 0.1, 0.005, "descend to push")
         while touch[2] > start[2] + 1e-9 and arm_force(scene, arm) < PUSH_TOUCH_N \
-                and joint_load(scene, arm) < PUSH_TOUCH_LOAD:
+                and scene.joint_load(arm) < PUSH_TOUCH_LOAD:
             touch[2] = max(touch[2] - PUSH_TOUCH_STEP, start[2])
             step = move(touch, 0.02, 0.003, "descend to push")
             step.dwell_s = 0.05  # arrived at once (within 3 mm): the reference moves on meanwhile
@@ -1190,7 +1174,7 @@ def nudge_moves(arm: int, n_arms: int, start: np.ndarray, end: np.ndarray, yaw: 
         offset = touch - start
         n = max(1, int(np.ceil(np.linalg.norm(end - start) / PUSH_STEP)))
         for t in np.linspace(0, 1, n + 1)[1:]:
-            load = joint_load(scene, arm)
+            load = scene.joint_load(arm)
             if arm_force(scene, arm) > PUSH_FORCE_LIMIT or load > PUSH_STOP_LOAD:
                 break
             if load > PUSH_EASE_LOAD:
