@@ -19,8 +19,8 @@ from cortex_sdk.data.features import camera_names, state_names  # noqa: E402
 from cortex_sdk.data.format import ENV_STATE_KEY  # noqa: E402
 from cortex_sdk.data.reader import open_dataset  # noqa: E402
 from cortex_sdk.errors import CheckpointMismatchError, ConfigError, CortexError, DatasetError, ModelError  # noqa: E402
-from cortex_sdk.models.estimator import (EstimatorConfig, ObjectStateEstimator, fold_yaw, half_turned,  # noqa: E402
-                                         symmetric_pose_loss)
+from cortex_sdk.models.estimator import (EstimatorConfig, ObjectStateEstimator, estimate_error,  # noqa: E402
+                                         fold_yaw, half_turned, symmetric_pose_loss)
 from cortex_sdk.runtime import LocalPolicy  # noqa: E402
 from cortex_sdk.runtime.policy import PlanResult, observation_packet  # noqa: E402
 from cortex_sdk.sim.env import SimConfig, Simulation  # noqa: E402
@@ -73,6 +73,49 @@ def test_a_half_turned_twin_is_the_same_pose_and_the_estimate_is_folded_into_the
     assert symmetric_pose_loss(poses, poses, twin, regression_loss) == 0.0
     assert symmetric_pose_loss(poses + torch.tensor([1.0] + [0.0] * 8, dtype=torch.float64), poses, twin,
                                regression_loss) > 0.0
+
+
+def _pose(x: float, y: float, z: float, yaw_deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+    return np.array([x, y, z, c, s, 0.0, -s, c, 0.0])  # 6D columns [R11 R21 R31 R12 R22 R32] of Rz(yaw)
+
+
+def test_estimate_error_measures_position_yaw_and_reach_and_counts_a_half_turn_as_no_error():
+    truth = _pose(0.50, 0.10, 0.04, 80.0)
+    estimate = _pose(0.51, 0.10, 0.05, -95.0)  # 1 cm off in x and z; -95 degrees is 85's half-turned twin
+    (err,) = estimate_error(estimate, truth, gripper=[0.50, 0.13, 0.30])
+    assert err == {"xy_cm": pytest.approx(1.0), "z_cm": pytest.approx(1.0), "yaw_deg": pytest.approx(5.0),
+                   "gripper_cm": pytest.approx(3.0)}
+    (strict,) = estimate_error(estimate, truth, gripper=[0.50, 0.13, 0.30], half_turn_symmetric=False)
+    assert strict["yaw_deg"] == pytest.approx(175.0)
+    two = estimate_error(np.concatenate([truth, estimate]), np.concatenate([truth, truth]), gripper=[0, 0, 0])
+    assert two[0]["xy_cm"] == 0.0 and two[1]["xy_cm"] == pytest.approx(1.0)
+    with pytest.raises(ModelError, match="compare like with like"):
+        estimate_error(estimate, np.concatenate([truth, truth]), gripper=[0, 0, 0])
+
+
+def test_a_deployment_logs_how_far_the_estimate_is_from_the_simulations_poses(tmp_path):
+    from cortex_sdk.runtime.backends import SimBackend
+    from cortex_sdk.runtime.log import read_log, summarize
+    from cortex_sdk.runtime.loop import DeployConfig, deploy
+
+    task, embodiment = registry.load_task("pick_place"), registry.load_embodiment("single_ur")
+    policy = LocalPolicy.from_checkpoint(DEMO, task, action_temperature=0.0)  # the attached estimator
+    backend = SimBackend(embodiment, task)
+    try:
+        report = deploy(backend, policy, DeployConfig(seed=50000, seconds=0.5), log_path=tmp_path / "log.jsonl",
+                        cameras=camera_names(embodiment))
+        truth = backend.sim.observe(render=False).environment_vector()  # the item has not been touched yet
+    finally:
+        backend.close()
+    decisions = [r for r in read_log(tmp_path / "log.jsonl") if r.get("type") == "decision"]
+    assert decisions and all("estimate_error" in d for d in decisions)
+    for d in decisions:  # each logged error is the estimate against the simulation's pose at that decision
+        (err,) = d["estimate_error"]
+        assert err["xy_cm"] == pytest.approx(100 * np.linalg.norm(np.subtract(d["estimate"][:2], truth[:2])), abs=2e-3)
+    summary = report["estimate_error"]
+    assert summary == summarize(tmp_path / "log.jsonl")["estimate_error"]
+    assert summary["samples"] == len(decisions) and summary["xy_cm"]["max"] < 5.0  # the shipped estimator, at home
 
 
 def test_end_effector_columns_are_found_by_name_or_refused():

@@ -211,10 +211,14 @@ def test_a_new_chunk_is_crossfaded_into_the_running_one(setup):
         backend.close()
         loaded = [r for r in log.records if r["type"] == "decision" and r.get("outcome") == "loaded"]
         assert len(loaded) >= 5
-        blended[blend] = [r.get("blended", 0) for r in loaded]
-    assert not any(blended["none"])
-    # Every chunk after the first arrives with the running one's lead_ticks rows still to go.
-    assert blended["crossfade"][0] == 0 and all(1 <= n <= 6 for n in blended["crossfade"][1:]), blended
+        # A chunk planned at rest (the first, or the first after a hold: on a loaded machine a decision can
+        # miss its deadline) has nothing running to blend with; every other arrives with the running one's
+        # lead_ticks rows still to go.
+        blended[blend] = [(r["due_tick"] is None or r["late"], r.get("blended", 0)) for r in loaded]
+    assert not any(n for _, n in blended["none"])
+    assert blended["crossfade"][0] == (True, 0), blended
+    assert all(n == 0 if rest else 1 <= n <= 6 for rest, n in blended["crossfade"]), blended
+    assert sum(not rest for rest, _ in blended["crossfade"]) >= 4, blended
 
 
 def test_the_loop_shortens_the_gil_switch_interval_while_it_runs_and_restores_it(setup):

@@ -396,7 +396,8 @@ def _policy_trial(config: EvalConfig, k: int | None, seed: int) -> TrialRecord:
         ms_per_decision=None if latency is None else float(latency), deadline_misses=int(report["deadline_misses"]),
         detail=str(report.get("detail", "")), wall_time_s=float(report.get("wall_s", 0.0)),
         video=None if video is None else str(video), log=str(log),
-        randomization=None if backend.sim.variation is None else backend.sim.variation.to_dict())
+        randomization=None if backend.sim.variation is None else backend.sim.variation.to_dict(),
+        estimate_error=report.get("estimate_error"))
 
 
 _PER_RUN = ("out", "trials", "seed_start", "workers", "videos")

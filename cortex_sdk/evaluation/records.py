@@ -53,6 +53,9 @@ class TrialRecord:
     randomization: dict[str, Any] | None = None
     """The robustness variation the trial's seed drew (:meth:`cortex_sdk.sim.randomize.Variation.to_dict`);
     None for the nominal scene (``randomize = none``)."""
+    estimate_error: dict[str, Any] | None = None
+    """How far the object-state estimator's poses were from the simulation's over the trial's decisions
+    (:func:`cortex_sdk.runtime.log.summarize`'s ``estimate_error``); None without an estimator."""
 
     @property
     def interventions_by_cause(self) -> dict[str, int]:

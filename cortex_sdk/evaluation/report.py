@@ -83,8 +83,18 @@ def aggregate(trials: list[TrialRecord]) -> list[dict[str, Any]]:
             "decisions": sum(t.decisions for t in ts),
             "deadline_misses": sum(t.deadline_misses for t in ts),
             "failed_videos": [t.video for t in ts if t.video],
+            "estimate_near_xy_cm": _pooled_mean(ts, "near_samples", "near_xy_cm"),
         })
     return groups
+
+
+def _pooled_mean(trials: list[TrialRecord], count: str, field: str) -> float | None:
+    """The mean of an estimate-error statistic over every decision of ``trials`` (each trial's mean weighted by
+    its ``count``); None where no trial logged one (no estimator)."""
+    parts = [(t.estimate_error[count], t.estimate_error[field]["mean"]) for t in trials
+             if t.estimate_error and t.estimate_error.get(count) and t.estimate_error[field]["mean"] is not None]
+    total = sum(n for n, _ in parts)
+    return round(sum(n * m for n, m in parts) / total, 3) if total else None
 
 
 def _fmt(est: dict[str, Any], digits: int, unit: str = "") -> str:

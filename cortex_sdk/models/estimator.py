@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn as nn
 from torch import Tensor
@@ -107,6 +108,26 @@ def fold_yaw(environment_state: Tensor) -> Tensor:
     poses = environment_state.reshape(environment_state.shape[0], -1, POSE_WIDTH)
     yaw = torch.atan2(poses[..., 4], poses[..., 3])  # R_21, R_11 of the 6D columns [R11 R21 R31 R12 R22 R32]
     return half_turned(environment_state, (yaw < -torch.pi / 2) | (yaw >= torch.pi / 2))
+
+
+def estimate_error(estimate: Any, truth: Any, gripper: Any, half_turn_symmetric: bool = True) -> list[dict[str, float]]:
+    """Per object, how far an estimated ``environment_state`` (9 n values, world frame) is from the true one:
+    ``xy_cm`` (horizontal position), ``z_cm``, ``yaw_deg`` (about world z, the nearer of the two half-turn twins
+    when ``half_turn_symmetric``, as the estimator's loss counts it) and ``gripper_cm``, the horizontal distance
+    of the true object from ``gripper`` (the first arm's end-effector position), since the wrist camera's error
+    depends on it (``record.json: validation.by_gripper_distance_cm``). NumPy in, plain floats out (a log line)."""
+    est = np.asarray(estimate, dtype=float).reshape(-1, POSE_WIDTH)
+    true = np.asarray(truth, dtype=float).reshape(-1, POSE_WIDTH)
+    if est.shape != true.shape:
+        raise ModelError(f"estimate has {est.size} values but the true state {true.size}; compare like with like")
+    period = np.pi if half_turn_symmetric else 2 * np.pi
+    yaw = np.arctan2(est[:, 4], est[:, 3]) - np.arctan2(true[:, 4], true[:, 3])  # R_21, R_11 (fold_yaw's columns)
+    yaw = (yaw + period / 2) % period - period / 2
+    xy = np.linalg.norm(est[:, :2] - true[:, :2], axis=1)
+    reach = np.linalg.norm(true[:, :2] - np.asarray(gripper, dtype=float)[:2], axis=1)
+    return [{"xy_cm": round(100 * float(a), 3), "z_cm": round(100 * float(abs(b)), 3),
+             "yaw_deg": round(float(np.degrees(abs(c))), 2), "gripper_cm": round(100 * float(d), 2)}
+            for a, b, c, d in zip(xy, est[:, 2] - true[:, 2], yaw, reach)]
 
 
 def to_gripper_position(points: Tensor, p_ee: Tensor, r_ee: Tensor) -> Tensor:

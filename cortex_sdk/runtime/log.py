@@ -134,6 +134,23 @@ def _percentiles(values: list[float]) -> dict[str, float | None]:
             "p95": round(float(np.percentile(arr, 95)), 3), "max": round(float(arr.max()), 3)}
 
 
+NEAR_GRIPPER_CM = 5.0
+"""An object this close (horizontally) to the gripper is where a grasp or a placement is decided."""
+
+
+def _estimate_error(decisions: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """Percentiles of the logged estimate errors (simulation runs with an estimator; None otherwise): over every
+    object of every decision, and over those within :data:`NEAR_GRIPPER_CM` of the gripper."""
+    errors = [e for d in decisions for e in d.get("estimate_error") or ()]
+    if not errors:
+        return None
+    near = [e for e in errors if e["gripper_cm"] < NEAR_GRIPPER_CM]
+    return {"samples": len(errors), "xy_cm": _percentiles([e["xy_cm"] for e in errors]),
+            "yaw_deg": _percentiles([e["yaw_deg"] for e in errors]),
+            "near_samples": len(near), "near_xy_cm": _percentiles([e["xy_cm"] for e in near]),
+            "near_yaw_deg": _percentiles([e["yaw_deg"] for e in near])}
+
+
 def summarize(records: list[dict[str, Any]] | str | Path) -> dict[str, Any]:
     """Counts and latency statistics of a deploy log (records or a path)."""
     if not isinstance(records, list):
@@ -170,6 +187,7 @@ def summarize(records: list[dict[str, Any]] | str | Path) -> dict[str, Any]:
                                       if d.get("timings_ms") and "inference" in d["timings_ms"]]),
         "e2e_ms": _percentiles([d["e2e_ms"] for d in decisions if d.get("e2e_ms") is not None]),
         "chosen_candidate": chosen,
+        "estimate_error": _estimate_error(decisions),
         "interventions": [{k: e[k] for k in ("tick", "cause", "detail") if k in e}
                           for e in events if e.get("kind") == "intervention"],
     }

@@ -77,6 +77,7 @@ from cortex_sdk.contract import ARM_ACTION_DIM
 from cortex_sdk.control.actions import crossfade, to_absolute, to_relative
 from cortex_sdk.control.rotations import DEGENERATE_EPS, rot6d_degeneracy
 from cortex_sdk.errors import CortexError
+from cortex_sdk.models.estimator import estimate_error
 from cortex_sdk.runtime.backends import Backend
 from cortex_sdk.runtime.log import DecisionLog, summarize
 from cortex_sdk.runtime.policy import PlanResult, observation_packet
@@ -144,6 +145,8 @@ class _Pending:
     ready_tick: int | None = None
     latency_s: float | None = None
     discarded: bool = False
+    object_state: np.ndarray | None = None
+    """The simulation's true object poses at ``obs_tick`` (None on a robot), to log an estimate's error."""
 
 
 def _plan_timed(policy: Policy, packet: dict[str, Any]) -> tuple[PlanResult | None, str | None, float]:
@@ -230,7 +233,7 @@ class Deployment:
         packet = observation_packet(obs, self.backend.embodiment.name, self.cameras)
         future = pool.submit(_plan_timed, self.policy, packet)
         self.pending = _Pending(self.decisions, self.tick, self.chunk_end, np.array(obs.ee_poses), time.perf_counter(),
-                                future)
+                                future, object_state=packet.get("environment_state"))
         self.decisions += 1
 
     def _resolve(self) -> None:
@@ -276,6 +279,11 @@ class Deployment:
                           timings_ms=result.timings_ms, horizon=int(np.asarray(result.chunk).shape[0]))
             if result.estimate is not None:  # the object poses an estimator gave the policy
                 record["estimate"] = [round(x, 5) for x in result.estimate]
+                if p.object_state is not None:  # a simulation knows the truth: log how far off the estimate is
+                    config = getattr(getattr(self.policy, "estimator", None), "config", None)
+                    record["estimate_error"] = estimate_error(
+                        result.estimate, p.object_state, p.ee_poses[0][:3, 3],
+                        half_turn_symmetric=getattr(config, "half_turn_symmetric", True))
         if p.discarded:
             record["outcome"] = "discarded"
             self.log.write(record)
