@@ -186,3 +186,35 @@ def test_cli_appends_and_prints_the_summary(collected, tmp_path, capsys):
     rc = main(["collect", "--task", "pick_place", "--embodiment", "single_ur", "--episodes", "1",
                "--camera-size", "64", "--out", str(root), "--no-progress"])
     assert rc == 2 and "record into a new directory" in capsys.readouterr().err.lower()
+
+
+def test_a_killed_collection_stops_its_workers_and_keeps_the_finished_episodes(tmp_path):
+    """`kill PID` (SIGTERM) on `cortex collect` stops it as a Ctrl-C does: the workers stop, the finished
+    episodes are published, and no orphaned worker goes on writing into the dataset."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "ds"
+    cmd = [sys.executable, "-c", "from cortex_cli.main import main; raise SystemExit(main())", "collect", "--task", "pick_place",
+           "--embodiment", "single_ur", "--episodes", "40", "--workers", "2", "--time-limit", "2", "--camera-size",
+           "32", "--out", str(out), "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and len(list(out.glob(".cortex/staging/*/ep-*/episode.json"))) < 1:
+            time.sleep(0.5)
+        assert proc.poll() is None, proc.communicate()[0]
+        workers = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+        assert len(workers) >= 2  # the workers (and multiprocessing's resource tracker)
+        proc.send_signal(signal.SIGTERM)
+        output = proc.communicate(timeout=120)[0]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, output
+    for pid in workers:  # gone, not reparented and still recording
+        assert not os.path.exists(f"/proc/{pid}") or "zombie" in open(f"/proc/{pid}/status").read().lower()
+    dataset = open_dataset(out)
+    assert 1 <= dataset.num_episodes < 40

@@ -34,6 +34,7 @@ import os
 import queue
 import signal
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable
@@ -197,6 +198,7 @@ def _build(config: CollectConfig) -> tuple[Embodiment, Task]:
 def _worker_main(worker: int, config_data: dict[str, Any], jobs: Any, results: Any) -> None:
     """A collection worker process: own simulation, own writer, episodes from ``jobs`` until a None."""
     # A Ctrl-C reaches the parent and its workers alike; the parent relays it when only it got one.
+    parent = os.getppid()
     try:
         from cortex_sdk.data.writer import DatasetWriter
         from cortex_sdk.sim.env import Simulation
@@ -222,6 +224,8 @@ def _worker_main(worker: int, config_data: dict[str, Any], jobs: Any, results: A
         return
     try:
         while True:
+            if os.getppid() != parent:
+                break  # orphaned (the parent was killed outright): nobody would publish what we record
             item = jobs.get()
             if item is None:
                 break
@@ -375,6 +379,11 @@ def collect(config: CollectConfig, progress: bool = True,
             except queue.Empty:
                 return
 
+    def terminate(signum: int, frame: Any) -> None:  # `kill PID` stops the run as a Ctrl-C does
+        raise KeyboardInterrupt
+
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, terminate) if in_main_thread else None
     try:
         while len(exited) < len(procs):
             try:
@@ -403,6 +412,8 @@ def collect(config: CollectConfig, progress: bool = True,
                 except ProcessLookupError:
                     pass
     finally:
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous)
         deadline = time.monotonic() + 20.0
         try:
             for p in procs.values():
