@@ -212,9 +212,10 @@ def test_a_new_chunk_is_crossfaded_into_the_running_one(setup):
         loaded = [r for r in log.records if r["type"] == "decision" and r.get("outcome") == "loaded"]
         assert len(loaded) >= 5
         # A chunk planned at rest (the first, or the first after a hold: on a loaded machine a decision can
-        # miss its deadline) has nothing running to blend with; every other arrives with the running one's
-        # lead_ticks rows still to go.
-        blended[blend] = [(r["due_tick"] is None or r["late"], r.get("blended", 0)) for r in loaded]
+        # miss its deadline) or ready only at its deadline has nothing running left to blend with; every other
+        # arrives with rows of the running one still to go.
+        blended[blend] = [(r["due_tick"] is None or r["ready_tick"] >= r["due_tick"], r.get("blended", 0))
+                          for r in loaded]
     assert not any(n for _, n in blended["none"])
     assert blended["crossfade"][0] == (True, 0), blended
     assert all(n == 0 if rest else 1 <= n <= 6 for rest, n in blended["crossfade"]), blended
