@@ -291,6 +291,34 @@ def test_recipe_in_the_state_mode_also_trains_the_object_state_estimator(runs, t
     assert run_recipe(config)["seconds"] == summary["seconds"]  # a rerun skips the finished estimator too
 
 
+def test_recipe_runs_a_second_dagger_round_from_the_camera(runs, tmp_path):
+    """camera_rollout_episodes: round 1's estimator (demonstrations + rollouts on the simulation's poses) plans
+    the head's next rollouts from the camera; the attached estimator trains on all three datasets."""
+    import shutil
+
+    from cortex_sdk.data.reader import open_dataset
+    from cortex_sdk.training.recipe import ROLLOUT_SEED_START, RecipeConfig, run_recipe
+
+    run = tmp_path / "recipe_dagger"
+    shutil.copytree(runs["data"], run / "data")
+    config = RecipeConfig(task="pick_place", embodiment="single_ur", out=str(run), preset="tiny", observation="state",
+                          encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8,
+                          reactive=False, estimator_steps=20, rollout_episodes=1, camera_rollout_episodes=1,
+                          time_limit_s=2.0, model=(), progress=False)
+    summary = run_recipe(config)
+    assert set(summary["seconds"]) == {"encoder", "pro", "cortex", "rollouts", "estimator_round1", "rollouts_camera",
+                                       "estimator"}
+    roots = lambda name: Checkpoint.open(run / name).record["dataset"]["roots"]  # noqa: E731
+    assert roots("estimator_round1") == [str((run / d).resolve()) for d in ("data", "rollouts")]
+    assert roots("estimator") == [str((run / d).resolve()) for d in ("data", "rollouts", "rollouts_camera")]
+    # The camera round's seeds follow round 1's, so no rollout seed is used twice.
+    assert [e["cortex/seed"] for e in open_dataset(run / "rollouts_camera").episodes] == [ROLLOUT_SEED_START + 1]
+    assert Checkpoint.open(run / "cortex" / "estimator").record["dataset"]["roots"] == roots("estimator")
+    with pytest.raises(ConfigError, match="camera_rollout_episodes needs rollout_episodes"):
+        RecipeConfig(task="pick_place", embodiment="single_ur", out=str(run), rollout_episodes=0,
+                     camera_rollout_episodes=1)
+
+
 def test_recipe_widens_the_state_to_a_two_arm_dataset(tmp_path):
     """dual_ur records a 44-entry robot state; the tiny preset's state_dim is 32."""
     from cortex_sdk.data.collect import CollectConfig, collect

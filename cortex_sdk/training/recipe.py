@@ -14,6 +14,11 @@
     RUN/rollouts    RUN/cortex's own rollouts (cortex collect --policy), planned on the simulation's object
                     poses, on seeds from :data:`ROLLOUT_SEED_START`: the states the policy visits, which the
                     demonstrations never show
+    RUN/estimator_round1, RUN/rollouts_camera
+                    with ``camera_rollout_episodes``, a second DAgger round: the estimator of RUN/data and
+                    RUN/rollouts (round 1), then RUN/cortex's rollouts planned from the camera through it (the
+                    states the deployed pair visits, its own misses included; the seeds follow round 1's), and
+                    RUN/estimator trained on all three
     RUN/cortex_best, RUN/reactive_best
                     with ``select_trials``: the snapshot (or final weights) of each head that succeeded
                     most on validation seeds (:mod:`cortex_sdk.training.selection`)
@@ -100,6 +105,10 @@ class RecipeConfig(Config):
     rollouts on the simulation's poses gave the estimate near the item 0.26 cm closed loop and 17/20 validation
     trials, against 0.42 cm and 15/20 with 60 (and 0.45 cm, 14/20 with 60 through an estimator trained on the
     demonstrations first, a stage the recipe no longer runs)."""
+    camera_rollout_episodes: int = 0
+    """State mode with the estimator and ``rollout_episodes``: a second DAgger round of this many episodes of
+    RUN/cortex planned from the camera through the first round's estimator (RUN/estimator_round1), after which
+    RUN/estimator trains on the demonstrations and both rounds of rollouts (0: one round)."""
     select_trials: int = 0
     """Checkpoint selection: validation trials per candidate (0 skips it). Each head then keeps
     :attr:`select_snapshots` snapshots and the one that succeeds most in the simulation, EMA or raw
@@ -126,6 +135,10 @@ class RecipeConfig(Config):
         require(self.seed + self.episodes <= ROLLOUT_SEED_START or self.rollout_episodes == 0,
                 f"recipe.seed + episodes = {self.seed + self.episodes} reaches the rollout seeds "
                 f"({ROLLOUT_SEED_START} on); lower recipe.seed or set rollout_episodes=0")
+        require(self.camera_rollout_episodes >= 0,
+                f"recipe.camera_rollout_episodes = {self.camera_rollout_episodes} must be >= 0 (0: one round)")
+        require(self.camera_rollout_episodes == 0 or self.rollout_episodes > 0,
+                "recipe.camera_rollout_episodes needs rollout_episodes > 0 (the first round's estimator plans them)")
         require(self.select_trials >= 0, f"recipe.select_trials = {self.select_trials} must be >= 0 (0: no selection)")
         require(self.select_temperature >= 0, f"recipe.select_temperature = {self.select_temperature} must be >= 0")
         require(self.observation in ("vision", "state"),
@@ -216,16 +229,26 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
         from cortex_sdk.training.estimator import EstimatorTrainConfig, train_estimator
 
         estimator_train = EstimatorTrainConfig(steps=config.estimator_steps, seed=config.seed)
+
+        def rollouts(name: str, episodes: int, first_seed: int, estimator: Path | None) -> Path:
+            """RUN/cortex's own rollouts: on the simulation's poses, or from the camera through ``estimator``."""
+            if not (run / name / "meta" / "info.json").is_file():
+                part(name, lambda out, _: collect(CollectConfig(
+                    task=config.task, embodiment=config.embodiment, episodes=episodes, out=str(out),
+                    workers=config.workers, seed=first_seed, time_limit_s=config.time_limit_s,
+                    camera_size=config.camera_size, policy=str(run / "cortex"),
+                    estimator=None if estimator is None else str(estimator), privileged_state=estimator is None),
+                    progress=config.progress).to_dict())
+            return run / name
+
         sources = [data]
         if config.rollout_episodes:
-            rollouts = run / "rollouts"
-            if not (rollouts / "meta" / "info.json").is_file():
-                part("rollouts", lambda out, _: collect(CollectConfig(
-                    task=config.task, embodiment=config.embodiment, episodes=config.rollout_episodes, out=str(out),
-                    workers=config.workers, seed=ROLLOUT_SEED_START + config.seed, time_limit_s=config.time_limit_s,
-                    camera_size=config.camera_size, policy=str(run / "cortex"), privileged_state=True),
-                    progress=config.progress).to_dict())
-            sources.append(rollouts)
+            sources.append(rollouts("rollouts", config.rollout_episodes, ROLLOUT_SEED_START + config.seed, None))
+        if config.camera_rollout_episodes:
+            part("estimator_round1", lambda out, _: train_estimator(list(sources), out, train=estimator_train)["results"],
+                 config.estimator_steps)
+            sources.append(rollouts("rollouts_camera", config.camera_rollout_episodes,
+                                    ROLLOUT_SEED_START + config.seed + config.rollout_episodes, run / "estimator_round1"))
         estimator = part("estimator", lambda out, _: train_estimator(sources, out, train=estimator_train)["results"],
                          config.estimator_steps)
         summary["results"]["estimator_val"] = estimator.get("validation")
