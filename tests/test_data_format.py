@@ -75,6 +75,9 @@ def test_embedded_images_round_trip_losslessly(tmp_path):
     r = open_dataset(tmp_path / "img")
     assert r.features["observation.images.top"]["dtype"] == "image"
     np.testing.assert_array_equal(r.frames("observation.images.top", [0, 1, 2, 3, 4]), np.stack(frames))
+    np.testing.assert_array_equal(r.episode_frames("observation.images.top", 0), np.stack(frames))
+    with pytest.raises(DatasetError, match="'action' is not a camera feature.*column"):
+        r.episode_frames("action", 0)  # not "an image cannot be decoded ... re-export": the data is fine
     assert r.episodes[0]["success"] is None
     col = pq.read_table(tmp_path / "img" / "data/chunk-000/file-000.parquet").schema.field("observation.images.top")
     assert [f.name for f in col.type] == ["bytes", "path"]  # the HF datasets Image layout LeRobot reads

@@ -317,6 +317,9 @@ class DatasetReader:
 
     def episode_frames(self, key: str, episode: int) -> np.ndarray:
         """Every frame of camera ``key`` in ``episode``, ``[T, H, W, 3]`` uint8 (a small LRU cache)."""
+        if key not in self.features or self.features[key]["dtype"] not in fmt.VISUAL_DTYPES:
+            raise DatasetError(f"{key!r} is not a camera feature; cameras are {self.camera_keys} (numeric features: "
+                               f"column({key!r})[lo:hi] with lo, hi = bounds[episode])")
         cache_key = (key, episode)
         if cache_key in self._frame_cache:
             self._frame_cache.move_to_end(cache_key)
