@@ -26,13 +26,10 @@ CLEARANCE_Z = 0.17
 """Carrying height above the table top (m): clears the bin walls with the item hanging below."""
 
 
-SETTLE_S = 0.5
+SETTLE_S = 0.2
 """Seconds the open hand rests at the grasp point before it closes (``pick_place_moves``): closing while the
 arm still descended pressed the item into the bin floor (150 to 170 N) in 4 of 10 validation trials of a
-cloned policy, and in 1 of 20 replays of recorded expert actions. Longer than one 12-action chunk (0.4 s) so
-that a chunk planned during the descent never holds the close: with 0.2 s the cloned head (``runs/r19``)
-closed with the hand p50 5 mm, p90 25 mm above the expert's grasp height and then drove the closed fingers
-down (docs/results/pick_place.md, session 19)."""
+cloned policy, and in 1 of 20 replays of recorded expert actions."""
 
 
 SQUEEZE_N = 30.0
