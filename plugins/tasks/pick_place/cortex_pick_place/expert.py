@@ -29,7 +29,10 @@ CLEARANCE_Z = 0.17
 SETTLE_S = 0.2
 """Seconds the open hand rests at the grasp point before it closes (``pick_place_moves``): closing while the
 arm still descended pressed the item into the bin floor (150 to 170 N) in 4 of 10 validation trials of a
-cloned policy, and in 1 of 20 replays of recorded expert actions."""
+cloned policy, and in 1 of 20 replays of recorded expert actions. Not longer than a chunk's executed part:
+with 0.5 s (``runs/r20``, session 19) the cloned head rested at the grasp height and did not close (its
+rollouts 44 % against 83 %, oscillation deadlocks): how long it has rested is not in its observation, so it
+re-planned the same late close every chunk."""
 
 
 SQUEEZE_N = 30.0
