@@ -98,7 +98,7 @@ VERBS: list[tuple[tuple[str, ...], dict[str, str]]] = [
       "--seed": "seed", "--weights": "choice"}),
     (("eval", "--task", "pick_place", "--embodiment", "single_ur", "--baseline", "expert", "--out", "new-eval"),
      {"--trials": "count", "--workers": "count", "--seed-start": "seed", "--time-limit": "seconds",
-      "--camera-size": "count", "--threads": "count", "--temperature": "nonneg", "--k": "ks",
+      "--camera-size": "count", "--threads": "count", "--temperature": "nonneg", "--k": "ks", "--lead-ticks": "count",
       "--baseline": "choice", "--blend": "choice", "--weights": "choice", "--out": "outdir"}),
     (("pretrain-encoder", "--data", "data", "--out", "new-enc"), {**TRAIN, "--preset": "choice"}),
     (("pretrain-pro", "--data", "data", "--encoder", "enc", "--out", "new-pro"), TRAIN),

@@ -92,6 +92,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="rendered camera side in pixels")
     parser.add_argument("--no-videos", action="store_true", help="do not keep videos of failed trials")
     parser.add_argument("--threads", type=types.positive_int, default=default["threads"], help="torch threads per worker")
+    parser.add_argument("--lead-ticks", type=types.positive_int, default=default["lead_ticks"],
+                        help="request the next chunk this many ticks before the current one runs out "
+                             f"(default {default['lead_ticks']}, as cortex deploy)")
     parser.add_argument("--blend", choices=("crossfade", "none"), default=default["blend"],
                         help=f"how a new chunk takes over from the running one (default {default['blend']})")
     parser.add_argument("--temperature", type=types.nonneg_float, default=default["action_temperature"],
@@ -163,7 +166,7 @@ def _handle(args: argparse.Namespace) -> int:
             trials=args.trials, ks=args.k, workers=args.workers,
             seed_start=_eval_defaults()["seed_start"] if args.seed_start is None else args.seed_start,
             time_limit_s=args.time_limit, camera_size=args.camera_size, videos=not args.no_videos,
-            failure=args.failure, threads=args.threads, blend=args.blend, action_temperature=args.temperature,
+            failure=args.failure, threads=args.threads, lead_ticks=args.lead_ticks, blend=args.blend, action_temperature=args.temperature,
             goal_guidance=args.goal_guidance, weights=args.weights, randomize=args.randomize,
             estimator=None if args.estimator is None else str(args.estimator), privileged_state=args.privileged_state)
         results = run_evaluation(config, progress=not args.quiet)
