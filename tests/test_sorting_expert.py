@@ -249,3 +249,31 @@ def test_joint_load_reads_the_arms_torque_fraction(sim, humanoid):
     for s in (sim, humanoid):
         s.reset(0)
         assert 0.0 <= s.joint_load(0) < PUSH_TOUCH_LOAD
+
+
+def test_humanoid_object_off_the_table_is_returned_into_reach_and_clear_of_the_others(humanoid):
+    # Two objects knocked off the table at once: each comes back upright into the tote, its centre inside the
+    # workspace box (the tote reaches 3.5 cm past the humanoid's near and far ends), and no two footprints overlap
+    # (a spot drawn over the whole tote dropped one object onto another: a simulation fault). With half the
+    # objects off the table at once there is no room left inside the box: still no overlap.
+    from cortex_sorting.failures import RETURN_WALL_MARGIN, lying_radius
+
+    box, tote = humanoid.layout.workspace, humanoid.layout.tote
+    for seed, half in ((0, False), (1, False), (2, False), (0, True)):
+        humanoid.reset(seed)
+        active = humanoid.task_state["active"]
+        fallen = active[: len(active) // 2] if half else active[3:5]
+        for s in fallen:
+            set_free_pose(humanoid.model, humanoid.data, SLOTS[s], storage(humanoid.table, s), [1, 0, 0, 0])
+        mujoco.mj_forward(humanoid.model, humanoid.data)
+        record = humanoid.step()
+        assert record.intervention is not None and record.intervention.cause == InterventionCause.UNRECOVERABLE
+        xy = {s: humanoid.data.body(SLOTS[s]).xpos[:2].copy() for s in active}
+        for s in fallen:
+            assert half or (np.all(xy[s] >= box.lower[:2]) and np.all(xy[s] <= box.upper[:2])), (seed, s, xy[s])
+            assert np.all(np.abs(xy[s] - tote.center[:2]) <= tote.inner_half - RETURN_WALL_MARGIN + 1e-9)
+            for o in active:
+                if o != s:
+                    gap = np.linalg.norm(xy[s] - xy[o]) - lying_radius(humanoid, s) - lying_radius(humanoid, o)
+                    assert gap > 0.0, (seed, s, o, gap)
+
