@@ -277,3 +277,21 @@ def test_humanoid_object_off_the_table_is_returned_into_reach_and_clear_of_the_o
                     gap = np.linalg.norm(xy[s] - xy[o]) - lying_radius(humanoid, s) - lying_radius(humanoid, o)
                     assert gap > 0.0, (seed, s, o, gap)
 
+
+TOY = 3  # slot 3 is a toy (a cube)
+
+
+def test_humanoid_lowering_an_object_lost_on_the_way_sends_the_arm_nowhere(humanoid):
+    # The object is not in the gripper (it lies in the tote) when the carry reaches the bin: no lowering move
+    # (measured as if held, the TCP went to z = 0.30 m, above the box); the release is where the TCP is.
+    from cortex_sdk.sim.expert import Move
+    from cortex_sorting.expert import lower_moves
+
+    tote = humanoid.layout.tote
+    only(humanoid, TOY, [0.2, tote.center[1], tote.center[2] + 0.023], [1, 0, 0, 0])
+    bin_ = humanoid.layout.item_bin
+    lower = Move([None, np.array([*bin_.center[:2], bin_.center[2] + 0.04])], [None, None], [0.0, 0.5], label="lower")
+    gen = lower_moves(humanoid, 1, lower, TOY, float(bin_.center[2]), 0.02)
+    with pytest.raises(StopIteration) as done:
+        next(gen)
+    assert np.allclose(done.value.value, humanoid.ee_poses()[1][:3, 3])

@@ -1068,11 +1068,18 @@ def lower_moves(scene, arm: int, lower: Move, slot: int, floor: float, planned_b
     detector's 7.5 s window for progress.
     """
     target = np.asarray(lower.positions[arm], dtype=float).copy()
+    tcp = scene.ee_poses()[arm][:3, 3]
+    if not scene.held(SLOTS[slot]):
+        # Lost on the way (it slipped out over the bin or its rim): nothing to lower; the fingers open where they
+        # are and the plan looks again. Measured as if held, the lost object's bottom lay 10 cm below the
+        # planned one and the TCP was sent to z = 0.30 m, above the humanoid's workspace box (0.25): the arm
+        # strained there until the move timed out, then the oscillation detector and three wrist-pitch
+        # protective stops fired (development seed 1009).
+        return tcp.copy()
     held = scene.object_names.index(SLOTS[slot])
     geoms = np.flatnonzero(scene.index.object_of_geom == held)
     half = geom_world_half_extents(scene.model, scene.data, geoms)
     centre = scene.data.geom_xpos[geoms]
-    tcp = scene.ee_poses()[arm][:3, 3]
     below = float(tcp[2] - np.min(centre[:, 2] - half[:, 2]))  # the object's bottom under the TCP
     lo, hi = np.min(centre[:, :2] - half[:, :2], axis=0), np.max(centre[:, :2] + half[:, :2], axis=0)
     foot = target[:2] + (lo + hi) / 2 - tcp[:2]
@@ -1085,6 +1092,9 @@ def lower_moves(scene, arm: int, lower: Move, slot: int, floor: float, planned_b
     # Fast only while the object's bottom stays a centimetre above whatever lies under its footprint (the
     # footprint's box is wider than the circle the release spot was chosen by: below it, in steps).
     near[2] = max(target[2] + LOWER_FAST_TO, support + below + 0.01)
+    # Never above the workspace box: the IK stops there and the move would wait its time limit.
+    top = float(scene.embodiment.limits.workspace.upper[2]) - WORKSPACE_MARGIN
+    target[2], near[2] = min(target[2], top), min(near[2], top)
     fast = dataclasses.replace(lower, positions=list(lower.positions), label="lower")
     fast.positions[arm] = near
     yield fast
