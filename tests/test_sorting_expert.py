@@ -256,7 +256,8 @@ def test_humanoid_object_off_the_table_is_returned_into_reach_and_clear_of_the_o
     # workspace box (the tote reaches 3.5 cm past the humanoid's near and far ends), and no two footprints overlap
     # (a spot drawn over the whole tote dropped one object onto another: a simulation fault). With half the
     # objects off the table at once there is no room left inside the box: still no overlap.
-    from cortex_sorting.failures import RETURN_WALL_MARGIN, lying_radius
+    from cortex_sorting.failures import RETURN_WALL_MARGIN
+    from cortex_sorting.scene import footprint
 
     box, tote = humanoid.layout.workspace, humanoid.layout.tote
     for seed, half in ((0, False), (1, False), (2, False), (0, True)):
@@ -274,7 +275,7 @@ def test_humanoid_object_off_the_table_is_returned_into_reach_and_clear_of_the_o
             assert np.all(np.abs(xy[s] - tote.center[:2]) <= tote.inner_half - RETURN_WALL_MARGIN + 1e-9)
             for o in active:
                 if o != s:
-                    gap = np.linalg.norm(xy[s] - xy[o]) - lying_radius(humanoid, s) - lying_radius(humanoid, o)
+                    gap = np.linalg.norm(xy[s] - xy[o]) - footprint(humanoid, s) - footprint(humanoid, o)
                     assert gap > 0.0, (seed, s, o, gap)
 
 

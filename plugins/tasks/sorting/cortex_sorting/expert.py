@@ -48,7 +48,7 @@ from cortex_sdk.sim.expert import (
 )
 
 from cortex_sorting.checks import is_sorted, position, undelivered
-from cortex_sorting.scene import SLOTS, category
+from cortex_sorting.scene import SLOTS, category, footprint
 
 HOUSING_HALF = (0.0625, 0.03)
 """Gripper housing half extents along and across the closing direction (m)."""
@@ -127,15 +127,6 @@ took 42 s and the deadlock detector fired; at 1.5 s a push still took 16 s, seed
 LOWER_STEP = 0.006
 """Steps (m) of the last descent to the release: lowering stops once the held object touches anything but
 the gripper."""
-
-
-def footprint(scene, slot: int) -> float:
-    """Radius of the circle around the object's footprint as it lies now."""
-    c = category(slot)
-    if c.shape == "box":
-        return float(np.hypot(c.size[0], c.size[1]))
-    R = scene.data.body(SLOTS[slot]).xmat.reshape(3, 3)
-    return float(c.size[0] if abs(R[2, 2]) > 0.7 else max(c.size))
 
 
 def support_z(scene, slot: int) -> float:

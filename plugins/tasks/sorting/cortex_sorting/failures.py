@@ -15,7 +15,7 @@ from cortex_sdk.sim.expert import PICK_PLACE_FAILURES
 from cortex_sdk.sim.objects import set_free_pose
 
 from cortex_sorting.checks import position
-from cortex_sorting.scene import SLOTS, category, item_spec
+from cortex_sorting.scene import SLOTS, category, footprint, item_spec
 
 FAILURES = PICK_PLACE_FAILURES
 RETURN_TRIES = 64
@@ -43,15 +43,6 @@ def upright_radius(slot: int) -> float:
     return float(np.hypot(c.size[0], c.size[1]) if c.shape == "box" else c.size[0])
 
 
-def lying_radius(scene, slot: int) -> float:
-    """Radius (m) of the circle around an object's footprint as it lies now."""
-    c = category(slot)
-    if c.shape == "box":
-        return float(np.hypot(c.size[0], c.size[1]))
-    R = scene.data.body(SLOTS[slot]).xmat.reshape(3, 3)
-    return float(c.size[0] if abs(R[2, 2]) > 0.7 else max(c.size))
-
-
 def return_xy(scene, slot: int, rng, exclude=()) -> np.ndarray:
     """Where in the tote an object fallen off the table is put back: among :data:`RETURN_TRIES` spots drawn
     :data:`RETURN_WALL_MARGIN` inside its walls and inside the embodiment's workspace box (where the tote reaches
@@ -75,7 +66,7 @@ def return_xy(scene, slot: int, rng, exclude=()) -> np.ndarray:
     if not others:
         return spots[0]
     centres = np.array([scene.data.body(SLOTS[s]).xpos[:2] for s in others])
-    radii = np.array([lying_radius(scene, s) for s in others])
+    radii = np.array([footprint(scene, s) for s in others])
     gaps = np.min(np.linalg.norm(spots[:, None, :] - centres[None], axis=2) - radii[None] - own, axis=1)
     reach = np.arange(len(spots)) < RETURN_TRIES
     for ok in (reach & (gaps >= RETURN_GAP), reach & (gaps >= RETURN_MIN_GAP), gaps >= RETURN_MIN_GAP):

@@ -114,3 +114,12 @@ def reset(scene, rng) -> None:
         quat = yaw_quat(yaw)
         set_free_pose(scene.model, scene.data, SLOTS[slot], [x, y, z0 + item_spec(slot).half_height + 0.002], quat)
     scene.task_state.update(active=active)
+
+
+def footprint(scene, slot: int) -> float:
+    """Radius of the circle around the object's footprint as it lies now."""
+    c = category(slot)
+    if c.shape == "box":
+        return float(np.hypot(c.size[0], c.size[1]))
+    R = scene.data.body(SLOTS[slot]).xmat.reshape(3, 3)
+    return float(c.size[0] if abs(R[2, 2]) > 0.7 else max(c.size))
