@@ -188,6 +188,14 @@ def test_cli_appends_and_prints_the_summary(collected, tmp_path, capsys):
     assert rc == 2 and "record into a new directory" in capsys.readouterr().err.lower()
 
 
+def _alive(pid: str) -> bool:
+    """Whether process ``pid`` still runs (a zombie, exited but not yet reaped, does not)."""
+    try:
+        return "zombie" not in open(f"/proc/{pid}/status").read().lower()
+    except FileNotFoundError:
+        return False
+
+
 def test_a_killed_collection_stops_its_workers_and_keeps_the_finished_episodes(tmp_path):
     """`kill PID` (SIGTERM) on `cortex collect` stops it as a Ctrl-C does: the workers stop, the finished
     episodes are published, and no orphaned worker goes on writing into the dataset."""
@@ -206,15 +214,52 @@ def test_a_killed_collection_stops_its_workers_and_keeps_the_finished_episodes(t
         while time.monotonic() < deadline and len(list(out.glob(".cortex/staging/*/ep-*/episode.json"))) < 1:
             time.sleep(0.5)
         assert proc.poll() is None, proc.communicate()[0]
-        workers = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
-        assert len(workers) >= 2  # the workers (and multiprocessing's resource tracker)
+        children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+        # The two spawned workers; multiprocessing's resource tracker, also a child, tidies up after the parent.
+        workers = [pid for pid in children if "spawn_main" in open(f"/proc/{pid}/cmdline").read()]
+        assert len(workers) == 2, children
         proc.send_signal(signal.SIGTERM)
         output = proc.communicate(timeout=120)[0]
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 130, output
-    for pid in workers:  # gone, not reparented and still recording
-        assert not os.path.exists(f"/proc/{pid}") or "zombie" in open(f"/proc/{pid}/status").read().lower()
+    assert not [pid for pid in workers if _alive(pid)]  # the parent joined them: gone, not reparented and recording
     dataset = open_dataset(out)
     assert 1 <= dataset.num_episodes < 40
+
+
+def test_workers_of_a_collection_killed_outright_stop_after_their_episode(tmp_path):
+    """SIGKILL gives `cortex collect` no chance to stop its workers: each notices it is orphaned before its next
+    episode and stops, instead of recording into a dataset nobody will publish."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "ds"
+    cmd = [sys.executable, "-c", "from cortex_cli.main import main; raise SystemExit(main())", "collect", "--task", "pick_place",
+           "--embodiment", "single_ur", "--episodes", "40", "--workers", "2", "--time-limit", "2", "--camera-size",
+           "32", "--out", str(out), "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and len(list(out.glob(".cortex/staging/*/ep-*/episode.json"))) < 1:
+            time.sleep(0.5)
+        children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+        workers = [pid for pid in children if "spawn_main" in open(f"/proc/{pid}/cmdline").read()]
+        assert len(workers) == 2, children
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and any(_alive(pid) for pid in workers):
+            time.sleep(0.5)
+        left = [pid for pid in workers if _alive(pid)]
+        for pid in left:
+            os.kill(int(pid), signal.SIGKILL)
+        assert not left, "orphaned workers kept running"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    recorded = len(list(out.glob(".cortex/staging/*/ep-*/episode.json")))
+    assert recorded < 40  # they stopped long before the plan's end
