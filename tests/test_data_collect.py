@@ -188,6 +188,11 @@ def test_cli_appends_and_prints_the_summary(collected, tmp_path, capsys):
     assert rc == 2 and "record into a new directory" in capsys.readouterr().err.lower()
 
 
+PLANNED = 400
+"""Episodes the killed collections plan: 2 s episodes at 32 px take about 0.4 s each, so 40 could all finish
+between the first episode and the signal (seen in a clean-clone CI run); 400 cannot."""
+
+
 def _alive(pid: str) -> bool:
     """Whether process ``pid`` still runs (a zombie, exited but not yet reaped, does not)."""
     try:
@@ -206,7 +211,7 @@ def test_a_killed_collection_stops_its_workers_and_keeps_the_finished_episodes(t
 
     out = tmp_path / "ds"
     cmd = [sys.executable, "-c", "from cortex_cli.main import main; raise SystemExit(main())", "collect", "--task", "pick_place",
-           "--embodiment", "single_ur", "--episodes", "40", "--workers", "2", "--time-limit", "2", "--camera-size",
+           "--embodiment", "single_ur", "--episodes", str(PLANNED), "--workers", "2", "--time-limit", "2", "--camera-size",
            "32", "--out", str(out), "--no-progress"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
@@ -226,7 +231,7 @@ def test_a_killed_collection_stops_its_workers_and_keeps_the_finished_episodes(t
     assert proc.returncode == 130, output
     assert not [pid for pid in workers if _alive(pid)]  # the parent joined them: gone, not reparented and recording
     dataset = open_dataset(out)
-    assert 1 <= dataset.num_episodes < 40
+    assert 1 <= dataset.num_episodes < PLANNED
 
 
 def test_workers_of_a_collection_killed_outright_stop_after_their_episode(tmp_path):
@@ -239,7 +244,7 @@ def test_workers_of_a_collection_killed_outright_stop_after_their_episode(tmp_pa
 
     out = tmp_path / "ds"
     cmd = [sys.executable, "-c", "from cortex_cli.main import main; raise SystemExit(main())", "collect", "--task", "pick_place",
-           "--embodiment", "single_ur", "--episodes", "40", "--workers", "2", "--time-limit", "2", "--camera-size",
+           "--embodiment", "single_ur", "--episodes", str(PLANNED), "--workers", "2", "--time-limit", "2", "--camera-size",
            "32", "--out", str(out), "--no-progress"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -262,4 +267,4 @@ def test_workers_of_a_collection_killed_outright_stop_after_their_episode(tmp_pa
         if proc.poll() is None:
             proc.kill()
     recorded = len(list(out.glob(".cortex/staging/*/ep-*/episode.json")))
-    assert recorded < 40  # they stopped long before the plan's end
+    assert recorded < PLANNED  # they stopped long before the plan's end
