@@ -69,3 +69,13 @@ def test_quat_multiply_composes_rotations():
     a = rot.matrix_to_quat(rot.axis_angle_to_matrix([0, 0, 1], 0.4))
     b = rot.matrix_to_quat(rot.axis_angle_to_matrix([1, 0, 0], -1.1))
     np.testing.assert_allclose(rot.quat_to_matrix(rot.quat_multiply(a, b)), rot.quat_to_matrix(a) @ rot.quat_to_matrix(b), atol=1e-12)
+
+
+def test_wrap_angle_folds_into_half_open_interval():
+    import pytest
+
+    from cortex_sdk.control.rotations import wrap_angle
+
+    assert wrap_angle(np.pi / 2, np.pi) == pytest.approx(-np.pi / 2)  # [-pi/2, pi/2): +pi/2 is its half-turned twin
+    assert wrap_angle(np.radians(175.0), np.pi) == pytest.approx(np.radians(-5.0))
+    np.testing.assert_allclose(wrap_angle(np.array([3 * np.pi, -0.1])), [-np.pi, -0.1])

@@ -201,28 +201,39 @@ def _alive(pid: str) -> bool:
         return False
 
 
-def test_a_killed_collection_stops_its_workers_and_keeps_the_finished_episodes(tmp_path):
-    """`kill PID` (SIGTERM) on `cortex collect` stops it as a Ctrl-C does: the workers stop, the finished
-    episodes are published, and no orphaned worker goes on writing into the dataset."""
-    import signal
+def _collection_at_work(out):
+    """A `cortex collect` subprocess of :data:`PLANNED` short episodes into ``out``, once its first episode is
+    recorded: ``(process, its two worker pids)``."""
     import subprocess
     import sys
     import time
 
-    out = tmp_path / "ds"
     cmd = [sys.executable, "-c", "from cortex_cli.main import main; raise SystemExit(main())", "collect", "--task", "pick_place",
            "--embodiment", "single_ur", "--episodes", str(PLANNED), "--workers", "2", "--time-limit", "2", "--camera-size",
            "32", "--out", str(out), "--no-progress"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and len(list(out.glob(".cortex/staging/*/ep-*/episode.json"))) < 1:
+        time.sleep(0.5)
+    if proc.poll() is not None:
+        raise AssertionError(proc.communicate()[0])
+    children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    # The two spawned workers; multiprocessing's resource tracker, also a child, tidies up after the parent.
+    workers = [pid for pid in children if "spawn_main" in open(f"/proc/{pid}/cmdline").read()]
+    if len(workers) != 2:
+        proc.kill()
+        raise AssertionError(f"expected 2 workers among {children}")
+    return proc, workers
+
+
+def test_a_killed_collection_stops_its_workers_and_keeps_the_finished_episodes(tmp_path):
+    """`kill PID` (SIGTERM) on `cortex collect` stops it as a Ctrl-C does: the workers stop, the finished
+    episodes are published, and no orphaned worker goes on writing into the dataset."""
+    import signal
+
+    out = tmp_path / "ds"
+    proc, workers = _collection_at_work(out)
     try:
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and len(list(out.glob(".cortex/staging/*/ep-*/episode.json"))) < 1:
-            time.sleep(0.5)
-        assert proc.poll() is None, proc.communicate()[0]
-        children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
-        # The two spawned workers; multiprocessing's resource tracker, also a child, tidies up after the parent.
-        workers = [pid for pid in children if "spawn_main" in open(f"/proc/{pid}/cmdline").read()]
-        assert len(workers) == 2, children
         proc.send_signal(signal.SIGTERM)
         output = proc.communicate(timeout=120)[0]
     finally:
@@ -238,22 +249,11 @@ def test_workers_of_a_collection_killed_outright_stop_after_their_episode(tmp_pa
     """SIGKILL gives `cortex collect` no chance to stop its workers: each notices it is orphaned before its next
     episode and stops, instead of recording into a dataset nobody will publish."""
     import signal
-    import subprocess
-    import sys
     import time
 
     out = tmp_path / "ds"
-    cmd = [sys.executable, "-c", "from cortex_cli.main import main; raise SystemExit(main())", "collect", "--task", "pick_place",
-           "--embodiment", "single_ur", "--episodes", str(PLANNED), "--workers", "2", "--time-limit", "2", "--camera-size",
-           "32", "--out", str(out), "--no-progress"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc, workers = _collection_at_work(out)
     try:
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and len(list(out.glob(".cortex/staging/*/ep-*/episode.json"))) < 1:
-            time.sleep(0.5)
-        children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
-        workers = [pid for pid in children if "spawn_main" in open(f"/proc/{pid}/cmdline").read()]
-        assert len(workers) == 2, children
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
         deadline = time.monotonic() + 120

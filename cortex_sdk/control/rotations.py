@@ -139,6 +139,13 @@ def matrix_to_axis_angle(R: np.ndarray) -> tuple[np.ndarray, float]:
     return q[1:] / s, 2.0 * float(np.arctan2(s, q[0]))
 
 
+def wrap_angle(angle: Any, period: float = 2 * np.pi) -> Any:
+    """``angle`` (rad, scalar or array) folded into ``[-period/2, period/2)``. With ``period = pi`` it is the yaw of
+    a body that looks the same after a half turn (the SDK's boxes and cylinders), or the nearer of two such yaws'
+    differences."""
+    return (angle + period / 2) % period - period / 2
+
+
 def yaw_quat(yaw: float) -> np.ndarray:
     """Quaternion (w, x, y, z) of a rotation by ``yaw`` about the world z axis."""
     return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
@@ -232,6 +239,7 @@ def pose_matrix(position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
 __all__ = [
     "DEGENERATE_EPS",
     "matrix_to_axis_angle",
+    "wrap_angle",
     "yaw_quat",
     "rot6d_to_matrix",
     "rot6d_to_matrix_checked",

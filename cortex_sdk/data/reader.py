@@ -300,11 +300,15 @@ class DatasetReader:
         """Episode index of each dataset index."""
         return np.searchsorted(self.bounds[:, 1], np.asarray(index), side="right")
 
+    def _check_camera(self, key: str) -> None:
+        if key not in self.features or self.features[key]["dtype"] not in fmt.VISUAL_DTYPES:
+            raise DatasetError(f"{key!r} is not a camera feature; cameras are {self.camera_keys} (numeric features: "
+                               f"column({key!r})[lo:hi] with lo, hi = bounds[episode])")
+
     def frames(self, key: str, indices: np.ndarray | list[int]) -> np.ndarray:
         """Camera ``key`` at dataset ``indices`` as ``[n, H, W, 3]`` uint8."""
         indices = np.asarray(indices, dtype=np.int64).reshape(-1)
-        if key not in self.features or self.features[key]["dtype"] not in fmt.VISUAL_DTYPES:
-            raise DatasetError(f"{key!r} is not a camera feature; cameras are {self.camera_keys}")
+        self._check_camera(key)
         if np.any(indices < 0) or np.any(indices >= self.num_frames):
             raise DatasetError(f"frame indices must lie in [0, {self.num_frames}); got {indices.min()}..{indices.max()}")
         out = np.empty((len(indices), *self.features[key]["shape"]), dtype=np.uint8)
@@ -317,9 +321,7 @@ class DatasetReader:
 
     def episode_frames(self, key: str, episode: int) -> np.ndarray:
         """Every frame of camera ``key`` in ``episode``, ``[T, H, W, 3]`` uint8 (a small LRU cache)."""
-        if key not in self.features or self.features[key]["dtype"] not in fmt.VISUAL_DTYPES:
-            raise DatasetError(f"{key!r} is not a camera feature; cameras are {self.camera_keys} (numeric features: "
-                               f"column({key!r})[lo:hi] with lo, hi = bounds[episode])")
+        self._check_camera(key)
         cache_key = (key, episode)
         if cache_key in self._frame_cache:
             self._frame_cache.move_to_end(cache_key)

@@ -36,7 +36,7 @@ import torch.nn as nn
 from torch import Tensor
 
 from cortex_sdk.config import Config, require
-from cortex_sdk.control.rotations import matrix_to_rot6d, rot6d_to_matrix
+from cortex_sdk.control.rotations import matrix_to_rot6d, rot6d_to_matrix, wrap_angle
 from cortex_sdk.errors import ModelError
 from cortex_sdk.models.encoder import KeypointTrunk
 
@@ -122,7 +122,7 @@ def estimate_error(estimate: Any, truth: Any, gripper: Any, half_turn_symmetric:
         raise ModelError(f"estimate has {est.size} values but the true state {true.size}; compare like with like")
     period = np.pi if half_turn_symmetric else 2 * np.pi
     yaw = np.arctan2(est[:, 4], est[:, 3]) - np.arctan2(true[:, 4], true[:, 3])  # R_21, R_11 (fold_yaw's columns)
-    yaw = (yaw + period / 2) % period - period / 2
+    yaw = wrap_angle(yaw, period)
     xy = np.linalg.norm(est[:, :2] - true[:, :2], axis=1)
     reach = np.linalg.norm(true[:, :2] - np.asarray(gripper, dtype=float)[:2], axis=1)
     return [{"xy_cm": round(100 * float(a), 3), "z_cm": round(100 * float(abs(b)), 3),

@@ -226,6 +226,9 @@ class Deployment:
         self.overruns = 0
         self.frame: np.ndarray | None = None
         """The scene-camera frame last written to the video (``VIDEO_SIZE``), for ``on_tick`` (None without video)."""
+        estimator = getattr(getattr(policy, "estimator", None), "config", None)
+        self.half_turn_symmetric = getattr(estimator, "half_turn_symmetric", True)
+        """How a logged estimate's yaw error is counted (the local estimator's own convention; remote: the SDK's)."""
 
     # ------------------------------------------------------------------ decisions
     def _submit(self, pool: concurrent.futures.ThreadPoolExecutor) -> None:
@@ -280,10 +283,8 @@ class Deployment:
             if result.estimate is not None:  # the object poses an estimator gave the policy
                 record["estimate"] = [round(x, 5) for x in result.estimate]
                 if p.object_state is not None:  # a simulation knows the truth: log how far off the estimate is
-                    config = getattr(getattr(self.policy, "estimator", None), "config", None)
-                    record["estimate_error"] = estimate_error(
-                        result.estimate, p.object_state, p.ee_poses[0][:3, 3],
-                        half_turn_symmetric=getattr(config, "half_turn_symmetric", True))
+                    record["estimate_error"] = estimate_error(result.estimate, p.object_state, p.ee_poses[0][:3, 3],
+                                                              half_turn_symmetric=self.half_turn_symmetric)
         if p.discarded:
             record["outcome"] = "discarded"
             self.log.write(record)

@@ -39,6 +39,7 @@ from cortex_sdk.control.rotations import (
     matrix_to_axis_angle,
     matrix_to_rot6d,
     rotation_error,
+    wrap_angle,
 )
 from cortex_sdk.robots.mjcf import GRIPPER_SATURATION_LAG
 from cortex_sdk.sim.env import Observation
@@ -478,8 +479,7 @@ def pick_place_perturbation(failure: str, rng: np.random.Generator, wrong_place:
 def object_yaw(scene, name: str) -> float:
     """Yaw of body ``name`` about world z, folded to [-pi/2, pi/2) (boxes and cylinders repeat every half turn)."""
     R = scene.data.body(name).xmat.reshape(3, 3)
-    yaw = float(np.arctan2(R[1, 0], R[0, 0]))
-    return (yaw + np.pi / 2) % np.pi - np.pi / 2
+    return float(wrap_angle(np.arctan2(R[1, 0], R[0, 0]), np.pi))
 
 
 class ReplanningExpert(WaypointExpert):

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from cortex_sdk.control.rotations import wrap_angle
 from cortex_sdk.sim.expert import (
     WaypointExpert,
     closing_direction,
@@ -52,8 +53,7 @@ arms' wrists turn freely: they keep the grasp yaw."""
 def home_yaw(scene, arm: int) -> float:
     """Yaw (:func:`~cortex_sdk.sim.expert.top_down_rotation`'s, folded to [-pi/2, pi/2)) of arm ``arm``'s tool at home."""
     closing = scene.home_ee_poses()[arm][:3, 1]
-    yaw = float(np.arctan2(-closing[0], closing[1]))
-    return (yaw + np.pi / 2) % np.pi - np.pi / 2
+    return float(wrap_angle(np.arctan2(-closing[0], closing[1]), np.pi))
 
 
 def expert(scene, rng, failure=None) -> WaypointExpert:

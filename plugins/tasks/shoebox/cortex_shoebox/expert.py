@@ -19,7 +19,7 @@ import dataclasses
 import numpy as np
 from scipy.spatial import ConvexHull
 
-from cortex_sdk.control.rotations import axis_angle_to_matrix
+from cortex_sdk.control.rotations import axis_angle_to_matrix, wrap_angle
 from cortex_sdk.sim.expert import (
     Move,
     Perturbation,
@@ -467,7 +467,7 @@ def move_shoe(scene, rng, one_arm, go_home, n_arms, slip=False):
     body = scene.data.body(shoe)
     R_shoe = body.xmat.reshape(3, 3)
     # The jaws are symmetric: fold the grasp yaw to [-pi/2, pi/2) so the wrist never turns half round.
-    yaw = (float(np.arctan2(R_shoe[1, 0], R_shoe[0, 0])) + np.pi / 2) % np.pi - np.pi / 2
+    yaw = float(wrap_angle(np.arctan2(R_shoe[1, 0], R_shoe[0, 0]), np.pi))
     arm = n_arms - 1  # the right arm: shoes go to the right bin
     gripper = scene.embodiment.arms[arm].gripper
     grasp = body.xpos + R_shoe @ [SHOE.upper_x + 0.01, 0, 0]

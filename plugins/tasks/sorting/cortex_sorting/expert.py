@@ -25,6 +25,7 @@ import dataclasses
 import mujoco
 import numpy as np
 
+from cortex_sdk.control.rotations import wrap_angle
 from cortex_sdk.sim.expert import (
     FINGER_HALF_THICKNESS,
     FINGER_HALF_WIDTH,
@@ -186,7 +187,7 @@ def grasp_scores(scene, slot: int, avoid=()) -> list[tuple[float, float, float]]
     options = grasp_options(scene, slot)
 
     def avoided(yaw):
-        return any(abs((yaw - a + np.pi / 2) % np.pi - np.pi / 2) < 0.2 for a in avoid)
+        return any(abs(wrap_angle(yaw - a, np.pi)) < 0.2 for a in avoid)
 
     if all(avoided(yaw) for yaw, _ in options):
         avoid = ()
@@ -800,7 +801,7 @@ def expert(scene, rng, failure=None):
             yaw = wrist_safe_yaw(scene, arm, yaw, [grasp, place])
             # The release's turn from the grasp (the jaws are symmetric: at most a quarter turn), its yaw kept
             # inside the wrist's range too.
-            place_yaw = wrist_safe_yaw(scene, arm, yaw + (turn + np.pi / 2) % np.pi - np.pi / 2, [place])
+            place_yaw = wrist_safe_yaw(scene, arm, yaw + wrap_angle(turn, np.pi), [place])
             if failure is None:
                 yaw, place, place_yaw = reachable_pick(scene, arm, slot, target_bin, grasp, yaw, place, place_yaw,
                                                        width, tip, rng, grasp[2] - p[2], holder, then_arm)
@@ -935,7 +936,7 @@ def reachable_grasp(scene, arm: int, slot: int, yaw: float, width: float, cleara
     carry = CLEARANCE_Z + scene.layout.table.top_z
     tries = [(yaw, width, clearance)] + sorted(
         ((y, w, c) for y, w, c in grasp_scores(scene, slot, avoid)
-         if c >= min(0.0, clearance) and abs((y - yaw + np.pi / 2) % np.pi - np.pi / 2) > 1e-6),
+         if c >= min(0.0, clearance) and abs(wrap_angle(y - yaw, np.pi)) > 1e-6),
         key=lambda t: -t[2])
     best = None
     for y, w, c in tries:
