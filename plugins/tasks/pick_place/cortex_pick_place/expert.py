@@ -36,15 +36,6 @@ rollouts 44 % against 83 %, oscillation deadlocks): how long it has rested is no
 re-planned the same late close every chunk."""
 
 
-GRASP_HEIGHT_SPREAD = 0.015
-"""Up to this much above the item's centre (m; uniform, drawn per grasp from the episode's seeded rng) the
-expert closes. Demonstrations that all close exactly at the centre left a cloned head unable to tell "hold
-still" from "go to the centre" after its own close: a head that stopped and closed 12 mm or more above the
-centre then commanded the held item down into the bin floor (r19's rollouts, session 20: 71 % of those closes
-commanded more than 3 mm down against 24 % of closes within 3 mm). The item is 60 mm tall: closed 15 mm high
-the pads still hold it well below its top."""
-
-
 SQUEEZE_N = 30.0
 """Squeeze per finger that holds the 120 g item (pads' friction 1.2: 72 N of grip against about 2 N of weight and
 inertia), not the gripper's full 120 N: squeezed that hard, a grasp a few degrees off the item's yaw, or closed
@@ -82,7 +73,7 @@ def expert(scene, rng, failure=None) -> WaypointExpert:
             gripper = scene.embodiment.arms[arm].gripper
             grasp = p.copy()
             grasp[2] = grasp_height(max(p[2], source.center[2] + ITEM.half_height), source.center[2],
-                                    gripper.tip_depth if gripper else 0.0) + rng.uniform(0.0, GRASP_HEIGHT_SPREAD)
+                                    gripper.tip_depth if gripper else 0.0)
             # Beside a wall, the grasp centre shifts away from it: a finger on a wall top, or on the item, is a
             # protective stop.
             grasp[:2] += wall_safe_offset(source, p[:2], yaw, ITEM.grasp_width) * closing_direction(yaw)
