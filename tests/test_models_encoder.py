@@ -88,6 +88,34 @@ def test_state_observation_mode_without_images() -> None:
         model.encode(ObservationBatch({}, torch.randn(2, 6), "single_ur", ["pick", "place"]))
 
 
+def test_a_model_without_joint_velocity_never_reads_them() -> None:
+    """``joint_velocity = False``: states that differ only in the velocity entries give the same latent and the
+    same direct observation; a position change still moves both; an embodiment without recorded entries is refused."""
+    model = tiny_model(object_state_dim=9, joint_velocity=False, velocity_entries={"single_ur": [2, 3]})
+    model.eval()
+    env = torch.randn(2, 7)
+    state = torch.randn(2, 6)
+    moved_velocity, moved_position = state.clone(), state.clone()
+    moved_velocity[:, 2:4] += 5.0
+    moved_position[:, 0] += 1.0
+
+    def read(s):
+        obs = ObservationBatch({}, s, "single_ur", ["pick", "place"], object_state=env)
+        return model.encode(obs)[0], model.encoder.direct_observation(obs)
+
+    (z, direct), (z_v, direct_v), (z_p, direct_p) = read(state), read(moved_velocity), read(moved_position)
+    assert torch.equal(z, z_v) and torch.equal(direct, direct_v)
+    assert not torch.allclose(z, z_p) and not torch.allclose(direct, direct_p)
+    assert torch.all(direct[:, 2:4] == 0)
+    with pytest.raises(ModelError, match="joint velocities.*dual_ur"):
+        model.encode(ObservationBatch({}, state, "dual_ur", ["pick", "place"], object_state=env))
+    reading = tiny_model(object_state_dim=9)  # the default reads them
+    obs = ObservationBatch({}, state, "single_ur", ["pick", "place"], object_state=env)
+    assert not torch.allclose(reading.encoder.direct_observation(obs),
+                              reading.encoder.direct_observation(ObservationBatch({}, moved_velocity, "single_ur",
+                                                                                  ["pick", "place"], object_state=env)))
+
+
 @pytest.mark.parametrize("features,kind", [("flatten", "cortex_vision"), ("keypoints", "cortex_keypoints")])
 def test_text_and_vision_backbones_load_from_a_local_directory(tmp_path, features, kind) -> None:
     source = tiny_model(seed=3, vision_features=features)

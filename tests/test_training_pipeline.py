@@ -227,6 +227,21 @@ def test_mismatched_checkpoints_name_the_differing_part(runs, tmp_path, tmp_path
                  train=fast(2))
 
 
+def test_an_encoder_without_joint_velocity_records_where_they_are(runs, tmp_path):
+    """``joint_velocity=false``: pretrain-encoder finds the '<joint>.vel' entries by the dataset's state names, records
+    them, and the loaded model hides exactly those."""
+    from cortex_sdk.data.reader import DatasetReader
+    from cortex_sdk.training import load_model
+
+    names = DatasetReader(runs["data"]).features["observation.state"]["names"]
+    pretrain_encoder(runs["data"], tmp_path / "enc", model_overrides=["joint_velocity=false"], train=fast(2, val_batches=0))
+    entries = Checkpoint.open(tmp_path / "enc").record["model"]["velocity_entries"]
+    assert entries == {"single_ur": [i for i, n in enumerate(names) if n.endswith(".vel")]} and len(entries["single_ur"]) == 6
+    model, _ = load_model(tmp_path / "enc")
+    mask = model.encoder.state_mask[model.encoder.embodiment_index["single_ur"]]
+    assert mask[entries["single_ur"]].sum() == 0 and mask.sum() == model.config.state_dim - 6
+
+
 def test_cli_reports_mismatch_as_error(runs, tmp_path, capsys):
     from cortex_cli.main import main
 

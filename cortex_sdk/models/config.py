@@ -118,6 +118,17 @@ class ModelConfig(Config):
     """Feed the normalised robot state (and object state) to the action head directly, beside ``z_t``:
     a head that sees proprioception only through a 32-wide latent cannot place the gripper to a centimetre.
     Records without the field predate it: False."""
+    joint_velocity: bool = True
+    """Whether the model reads the robot's joint velocities (``observation.state``'s ``<joint>.vel``
+    entries). False zeroes them after normalisation, in training and at deployment alike, for the
+    embodiments in :attr:`velocity_entries`, which ``pretrain-encoder`` fills from the dataset's state names.
+    Why: a head that reads its own recent motion copies it. In the demonstrations a hand at rest near the
+    item has arrived, so a head that slowed early read its own slowing as arrival and closed 10-25 mm above
+    the item (pick_place/single_ur, session 20: first-close height p50 7.4 mm, 30 % over 10 mm; without
+    velocities -2.8 mm, none over 10 mm)."""
+    velocity_entries: dict[str, list[int]] = dataclasses.field(default_factory=dict)
+    """Embodiment name -> indices of its joint velocities in its robot state; read only when
+    ``joint_velocity`` is False (recorded by ``pretrain-encoder``; an embodiment missing here is refused)."""
     reactive: bool = False
     """Reactive ablation: no world model, no PRO; the policy sees s_t and z_t only."""
     goal_dropout: float = 0.0

@@ -191,6 +191,13 @@ class ObservationEncoder(nn.Module):
         self.force_proj = nn.Linear(config.force_dim + 1, h)
         self.text_proj = nn.Linear(config.text_dim, h)
         self.object_proj = nn.Linear(config.object_state_dim, h) if config.object_state_dim else None
+        # 1 on the robot-state entries the model reads, per embodiment (ModelConfig.joint_velocity)
+        state_mask = torch.ones(len(self.embodiment_index), config.state_dim)
+        if not config.joint_velocity:
+            for name, entries in config.velocity_entries.items():
+                if name in self.embodiment_index:
+                    state_mask[self.embodiment_index[name], list(entries)] = 0.0
+        self.register_buffer("state_mask", state_mask, persistent=False)
         parts = 4 + (1 if self.object_proj is not None else 0)
         self.fuse = mlp(parts * h, h, config.latent_dim, layers=1)
         self.out_norm = nn.LayerNorm(config.latent_dim, elementwise_affine=False)
@@ -205,6 +212,20 @@ class ObservationEncoder(nn.Module):
                 "add it to ModelConfig.embodiments and train its adapters"
             ) from None
         return torch.tensor(ids, dtype=torch.long, device=device)
+
+    def robot_state(self, obs: ObservationBatch, ids: Tensor) -> Tensor:
+        """``r_t`` zero-padded to ``state_dim``; without :attr:`~ModelConfig.joint_velocity` its joint
+        velocities are zeroed (the normalised state's mean) for every sample's embodiment."""
+        cfg = self.config
+        state = _pad(obs.state.to(ids.device), cfg.state_dim, "robot state", "raise model.state_dim")
+        if cfg.joint_velocity:
+            return state
+        unknown = sorted({n for n in obs.embodiment_names() if n not in cfg.velocity_entries})
+        if unknown:
+            raise ModelError(f"this model does not read joint velocities (model.joint_velocity = False) but knows "
+                             f"where they are only for {sorted(cfg.velocity_entries)}, not {unknown}; pretrain the "
+                             "encoder on data of that embodiment (or pass --set velocity_entries=...)")
+        return state * self.state_mask[ids]
 
     def _images(self, obs: ObservationBatch, batch: int, device: torch.device) -> Tensor:
         cfg = self.config
@@ -234,7 +255,7 @@ class ObservationEncoder(nn.Module):
         """``[r_t; o^obj]`` zero-padded to ``state_dim (+ object_state_dim)``: what the action head reads beside z_t."""
         cfg = self.config
         device = self.camera_embedding.weight.device
-        parts = [_pad(obs.state.to(device), cfg.state_dim, "robot state", "raise model.state_dim")]
+        parts = [self.robot_state(obs, self.embodiment_ids(obs.embodiment_names(), device))]
         if cfg.object_state_dim:
             if obs.object_state is None:
                 raise ModelError("this model reads privileged object state (object_state_dim > 0); "
@@ -251,7 +272,7 @@ class ObservationEncoder(nn.Module):
             raise ModelError(f"instruction embedding has shape {tuple(instruction_embedding.shape)}; "
                              f"expected ({batch}, {cfg.text_dim}) from CortexModel.embed_instruction")
         ids = self.embodiment_ids(obs.embodiment_names(), device)
-        state = _pad(obs.state.to(device), cfg.state_dim, "robot state", "raise model.state_dim")
+        state = self.robot_state(obs, ids)
         if obs.force is None:
             force = torch.zeros(batch, cfg.force_dim + 1, device=device)
         else:

@@ -92,6 +92,19 @@ def _widths(reader) -> tuple[int, int]:
     return state, force
 
 
+def velocity_entries(reader) -> dict[str, list[int]]:
+    """``{robot_type: indices}`` of the joint velocities (``<joint>.vel`` names) in the dataset's robot state
+    (:attr:`~cortex_sdk.models.ModelConfig.velocity_entries`)."""
+    names = reader.features[reader.feature_map.state].get("names") or []
+    entries = [i for i, name in enumerate(names) if str(name).endswith(".vel")]
+    robot = reader.info.get("robot_type")
+    if not entries or not robot:
+        raise DatasetError(f"dataset {reader.root} names no '<joint>.vel' entries in its robot state (or no robot_type), "
+                           "so model.joint_velocity = False cannot tell which to hide; record it with `cortex collect` "
+                           "or pass --set velocity_entries='{\"<embodiment>\": [indices]}'")
+    return {str(robot): entries}
+
+
 def environment_width(reader) -> int:
     """Entries of the dataset's ``observation.environment_state`` (0 when it records none)."""
     key = reader.feature_map.environment_state
@@ -249,6 +262,8 @@ def pretrain_encoder(data: str | Path, out: str | Path, *, preset_name: str = "t
         cfg = _model_config(preset_name, (), model_overrides)
         td = TrainingData(data, cfg, train.val_fraction, train.seed)
         cfg = _model_config(preset_name, td.cameras, model_overrides)
+        if not cfg.joint_velocity and not cfg.velocity_entries:
+            cfg = dataclasses.replace(cfg, velocity_entries=velocity_entries(td.reader))
         td.model = cfg
         _check_widths(td, cfg)
         if objective.object_weight > 0 and not objective.object_dim:
