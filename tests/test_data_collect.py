@@ -268,3 +268,21 @@ def test_workers_of_a_collection_killed_outright_stop_after_their_episode(tmp_pa
             proc.kill()
     recorded = len(list(out.glob(".cortex/staging/*/ep-*/episode.json")))
     assert recorded < PLANNED  # they stopped long before the plan's end
+
+
+def test_a_collection_whose_workers_all_die_raises_and_names_the_likely_cause(tmp_path):
+    """A script calling collect() with workers > 1 outside a ``__main__`` guard: each spawned worker re-runs the
+    script and dies before its first episode. Nothing is recorded, so collect raises (a recipe would otherwise train
+    on an empty dataset) and says what the usual cause is."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "from cortex_sdk.data.collect import CollectConfig, collect\n"
+        f"collect(CollectConfig(task='pick_place', embodiment='single_ur', episodes=2, out={str(tmp_path / 'ds')!r}, "
+        "workers=2, time_limit_s=1.0, camera_size=32), progress=False)\n")
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0
+    assert "SimulationError: no episode was recorded" in proc.stderr and "__main__" in proc.stderr, proc.stderr[-2000:]
+    assert not list((tmp_path / "ds").glob("data/**/*.parquet"))  # nothing published

@@ -304,7 +304,7 @@ def collect(config: CollectConfig, progress: bool = True,
 
     Raises :class:`~cortex_sdk.errors.CortexError` subclasses for bad
     configuration, and :class:`~cortex_sdk.errors.SimulationError` when no
-    worker could start; per-episode failures are returned in
+    worker could start or no episode was recorded; per-episode failures are returned in
     :attr:`CollectResult.errors` instead, beside the episodes that worked.
     A Ctrl-C stops the workers, publishes the finished episodes and returns
     with :attr:`CollectResult.interrupted` set (the CLI then exits 130).
@@ -435,6 +435,14 @@ def collect(config: CollectConfig, progress: bool = True,
     if not done and fatal and not interrupted:
         raise SimulationError(f"no collection worker could start; {fatal[0]}")
     info = repair(config.out)  # publish committed episodes; drop those the workers left unfinished
+    if not done and errors and not interrupted:
+        # Nothing recorded: a caller (the recipe) must not go on to train on an empty dataset.
+        died = any("died" in e for e in errors)
+        raise SimulationError(
+            f"no episode was recorded into {config.out}: {errors[0]}"
+            + (f" ({len(errors) - 1} more)" if len(errors) > 1 else "")
+            + ("; workers that die before their first episode are often a script that calls collect() with "
+               "workers > 1 outside an `if __name__ == \"__main__\":` guard (the workers re-run it)" if died else ""))
     done.sort(key=lambda e: e.index)
     missing = [p.index for p in plans if p.index not in finished]
     return CollectResult(config=config, episodes=done, errors=errors, missing=missing, interrupted=interrupted,
