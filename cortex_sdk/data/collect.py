@@ -343,6 +343,7 @@ def collect(config: CollectConfig, progress: bool = True,
     done: list[EpisodeSummary] = []
     errors: list[str] = []
     fatal: list[str] = []
+    died: list[int] = []  # workers that exited without saying so
     in_flight: dict[int, int | None] = {w: None for w in procs}
     exited: set[int] = set()
     finished: set[int] = set()
@@ -400,6 +401,7 @@ def collect(config: CollectConfig, progress: bool = True,
                     lost = in_flight[w]
                     where = f" while recording episode {lost} (seed {config.seed + lost})" if lost is not None else ""
                     errors.append(f"worker {w} died (exit code {p.exitcode}){where}; its finished episodes are kept")
+                    died.append(w)
                     if lost is not None:
                         finished.add(lost)
                         in_flight[w] = None
@@ -437,7 +439,6 @@ def collect(config: CollectConfig, progress: bool = True,
     info = repair(config.out)  # publish committed episodes; drop those the workers left unfinished
     if not done and errors and not interrupted:
         # Nothing recorded: a caller (the recipe) must not go on to train on an empty dataset.
-        died = any("died" in e for e in errors)
         raise SimulationError(
             f"no episode was recorded into {config.out}: {errors[0]}"
             + (f" ({len(errors) - 1} more)" if len(errors) > 1 else "")

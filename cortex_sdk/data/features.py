@@ -61,10 +61,19 @@ def camera_names(embodiment: Embodiment) -> tuple[str, ...]:
     return tuple(a.camera.name for a in embodiment.arms if a.camera) + (SCENE_CAMERA,)
 
 
+VELOCITY_SUFFIX = ".vel"
+"""Suffix of the joint-velocity entries of ``observation.state`` (:func:`state_names`)."""
+
+
+def joint_velocity_indices(names: Sequence[str]) -> list[int]:
+    """Positions of the joint velocities among ``observation.state``'s entry ``names``."""
+    return [i for i, name in enumerate(names) if str(name).endswith(VELOCITY_SUFFIX)]
+
+
 def state_names(embodiment: Embodiment) -> list[str]:
     """Names of :meth:`Observation.state_vector` entries, in order."""
     joints = list(embodiment.joint_names)
-    names = [f"{j}.pos" for j in joints] + [f"{j}.vel" for j in joints]
+    names = [f"{j}.pos" for j in joints] + [f"{j}{VELOCITY_SUFFIX}" for j in joints]
     for arm in embodiment.arms:
         names += [f"{arm.name}.ee.{c}" for c in ("x", "y", "z")]
         names += [f"{arm.name}.ee.{r}" for r in ROTATION_NAMES]
@@ -159,6 +168,7 @@ __all__ = [
     "collection_spec",
     "ee_poses_from_state",
     "environment_state_names",
+    "joint_velocity_indices",
     "scene_object_names",
     "state_names",
 ]

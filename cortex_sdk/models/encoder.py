@@ -213,19 +213,22 @@ class ObservationEncoder(nn.Module):
             ) from None
         return torch.tensor(ids, dtype=torch.long, device=device)
 
-    def robot_state(self, obs: ObservationBatch, ids: Tensor) -> Tensor:
+    def robot_state(self, obs: ObservationBatch, ids: Tensor | None = None) -> Tensor:
         """``r_t`` zero-padded to ``state_dim``; without :attr:`~ModelConfig.joint_velocity` its joint
-        velocities are zeroed (the normalised state's mean) for every sample's embodiment."""
+        velocities are zeroed (the normalised state's mean) for every sample's embodiment (``ids``: the
+        samples' :meth:`embodiment_ids`, computed here when not given)."""
         cfg = self.config
-        state = _pad(obs.state.to(ids.device), cfg.state_dim, "robot state", "raise model.state_dim")
+        device = self.camera_embedding.weight.device
+        state = _pad(obs.state.to(device), cfg.state_dim, "robot state", "raise model.state_dim")
         if cfg.joint_velocity:
             return state
-        unknown = sorted({n for n in obs.embodiment_names() if n not in cfg.velocity_entries})
+        names = obs.embodiment_names()
+        unknown = sorted(set(names) - set(cfg.velocity_entries))
         if unknown:
             raise ModelError(f"this model does not read joint velocities (model.joint_velocity = False) but knows "
                              f"where they are only for {sorted(cfg.velocity_entries)}, not {unknown}; pretrain the "
                              "encoder on data of that embodiment (or pass --set velocity_entries=...)")
-        return state * self.state_mask[ids]
+        return state * self.state_mask[self.embodiment_ids(names, device) if ids is None else ids]
 
     def _images(self, obs: ObservationBatch, batch: int, device: torch.device) -> Tensor:
         cfg = self.config
@@ -255,7 +258,7 @@ class ObservationEncoder(nn.Module):
         """``[r_t; o^obj]`` zero-padded to ``state_dim (+ object_state_dim)``: what the action head reads beside z_t."""
         cfg = self.config
         device = self.camera_embedding.weight.device
-        parts = [self.robot_state(obs, self.embodiment_ids(obs.embodiment_names(), device))]
+        parts = [self.robot_state(obs)]
         if cfg.object_state_dim:
             if obs.object_state is None:
                 raise ModelError("this model reads privileged object state (object_state_dim > 0); "

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from cortex_sdk.data.features import joint_velocity_indices
 from cortex_sdk.data.loaders import LatentCache, WindowDataset
 from cortex_sdk.errors import CheckpointError, CheckpointMismatchError, ConfigError, DatasetError
 from cortex_sdk.models.config import ModelConfig, preset
@@ -95,8 +96,7 @@ def _widths(reader) -> tuple[int, int]:
 def velocity_entries(reader) -> dict[str, list[int]]:
     """``{robot_type: indices}`` of the joint velocities (``<joint>.vel`` names) in the dataset's robot state
     (:attr:`~cortex_sdk.models.ModelConfig.velocity_entries`)."""
-    names = reader.features[reader.feature_map.state].get("names") or []
-    entries = [i for i, name in enumerate(names) if str(name).endswith(".vel")]
+    entries = joint_velocity_indices(reader.features[reader.feature_map.state].get("names") or [])
     robot = reader.info.get("robot_type")
     if not entries or not robot:
         raise DatasetError(f"dataset {reader.root} names no '<joint>.vel' entries in its robot state (or no robot_type), "
