@@ -91,3 +91,22 @@ def test_a_centred_grasp_beside_a_wall_trips_the_protective_stop(sim, monkeypatc
     record = _trial_at_the_wall(sim)
     details = [i.detail for i in record.interventions]
     assert any("protective stop" in d and "source_bin" in d for d in details), details
+
+
+def test_grasp_point_is_the_item_centre_in_the_middle_and_shifted_away_from_a_near_wall(sim):
+    """``grasp_point`` (what the expert closes on, and what benchmarks/policy.py's grasp_error measures
+    against) is the item's centre away from the walls, and beside the -y wall lies on the item's far side."""
+    sim.reset(0)
+    box = sim.layout.source
+    for xy, away_from_wall in (([box.center[0], box.center[1]], False),
+                               ([box.center[0], box.center[1] - box.inner_half[1] + WALL_MARGIN], True)):
+        set_free_pose(sim.model, sim.data, ITEM.name, [*xy, box.center[2] + ITEM.half_height], yaw_quat(0.0))
+        mujoco.mj_forward(sim.model, sim.data)
+        grasp = pick_place_expert.grasp_point(sim)
+        shift = grasp[:2] - np.asarray(xy)
+        if away_from_wall:
+            assert shift[1] > 0.003 and abs(shift[0]) < 1e-9, shift  # along the closing direction (y at yaw 0)
+            wall, item = _clearances(box, xy, 0.0, shift[1])
+            assert min(wall, item) >= 0.0035
+        else:
+            np.testing.assert_allclose(shift, 0.0, atol=1e-9)

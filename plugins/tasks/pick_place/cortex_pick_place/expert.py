@@ -56,6 +56,22 @@ def home_yaw(scene, arm: int) -> float:
     return float(wrap_angle(np.arctan2(-closing[0], closing[1]), np.pi))
 
 
+def grasp_point(scene, arm: int = 0) -> np.ndarray:
+    """Where the expert closes ``arm``'s gripper on the item as it lies now (world m): over the item's centre,
+    at :func:`grasp_height`, and beside a wall shifted along the closing direction by :func:`wall_safe_offset`
+    (a finger on a wall top, or on the item, is a protective stop). The fingers close along
+    ``closing_direction(object_yaw(scene, "item"))``."""
+    source = scene.layout.source
+    p = item_position(scene)
+    yaw = object_yaw(scene, ITEM.name)
+    gripper = scene.embodiment.arms[arm].gripper
+    grasp = p.copy()
+    grasp[2] = grasp_height(max(p[2], source.center[2] + ITEM.half_height), source.center[2],
+                            gripper.tip_depth if gripper else 0.0)
+    grasp[:2] += wall_safe_offset(source, p[:2], yaw, ITEM.grasp_width) * closing_direction(yaw)
+    return grasp
+
+
 def expert(scene, rng, failure=None) -> WaypointExpert:
     n_arms = len(scene.embodiment.arms)
     source, target, table = scene.layout.source, scene.layout.target, scene.layout.table
@@ -71,12 +87,7 @@ def expert(scene, rng, failure=None) -> WaypointExpert:
             perturb = (pick_place_perturbation(failure, rng, source.center + [0, 0, ITEM.half_height + 0.015])
                        if failure else None)
             gripper = scene.embodiment.arms[arm].gripper
-            grasp = p.copy()
-            grasp[2] = grasp_height(max(p[2], source.center[2] + ITEM.half_height), source.center[2],
-                                    gripper.tip_depth if gripper else 0.0)
-            # Beside a wall, the grasp centre shifts away from it: a finger on a wall top, or on the item, is a
-            # protective stop.
-            grasp[:2] += wall_safe_offset(source, p[:2], yaw, ITEM.grasp_width) * closing_direction(yaw)
+            grasp = grasp_point(scene, arm)
             pre = pregrasp_command(ITEM.grasp_width, gripper.stroke) if gripper else 0.0
             hold = hold_command(ITEM.grasp_width, gripper.stroke, gripper.max_force, SQUEEZE_N) if gripper else 1.0
             yield from pick_place_moves(arm, n_arms, grasp, yaw, place, CLEARANCE_Z + table.top_z,
