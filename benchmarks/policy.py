@@ -12,6 +12,14 @@ For ``RUN/<method>`` (a finetune checkpoint of ``cortex train``) on its task and
   scripted expert's, and both spreads (cm). A head that ignores where the item is shows r ~ 0.
 - ``chunk_error_cm``: mean position error of the deterministic chunk (temperature 0) against the
   recorded chunk on held-out successful episodes, over all frames and over the grasp subtask's frames.
+- ``grasp_error``: the head's precision at the grasp, offline and in closed loop. Offline: the deterministic
+  chunk's endpoint against the recorded one (mm, xy) on held-out frames near the grasp (hand within 2 cm in
+  xy and 0-4 cm above the first object, gripper open). Closed loop (pick_place only: the expert's grasp point
+  is its :func:`~cortex_pick_place.expert.grasp_point`): over ``--seeds`` validation seeds on the
+  simulation's poses, the running chunk's commanded position at the head's first close against that point,
+  along and across the closing direction (mm), beside walls (the expert's shift over 3 mm) and elsewhere.
+  A closed-loop error well above the offline one is covariate shift: the head errs in states the
+  demonstrations do not show.
 - ``replay``: recorded expert actions of ``--replay`` clean episodes replayed through the deploy loop
   (no learning): the fraction that succeeds. What it cannot reproduce, no policy will.
 - ``head_samples_per_s``: the reactive head's training rate on cached latents (batch 256, one thread).
@@ -340,6 +348,117 @@ def pro_real_vs_imagined(run: Path, method: str, k: int = 8, frames: int = 1500)
             "score_real": round(float(real.mean()), 4), "score_imagined": round(float(fake.mean()), 4)}
 
 
+NEAR_GRASP_XY = 0.02
+"""Hand-to-object distance in xy (m) under which a frame counts as near the grasp (:func:`grasp_error`)."""
+NEAR_GRASP_Z = 0.04
+"""Height of the hand above the object's centre (m) under which a frame counts as near the grasp."""
+
+
+def _near_grasp(reader, rows: np.ndarray) -> np.ndarray:
+    """Frames ``rows`` where the first arm's hand is open and near the first object (above it, within
+    :data:`NEAR_GRASP_XY` in xy and :data:`NEAR_GRASP_Z` in height)."""
+    from cortex_sdk.contract import ARM_ACTION_DIM  # an arm's gripper command is its last action entry
+
+    names = list(reader.features[reader.feature_map.state]["names"])
+    x = next(i for i, n in enumerate(names) if n.endswith(".ee.x"))  # the first arm's hand: .ee.x, .ee.y, .ee.z
+    ee = np.asarray(reader.column(reader.feature_map.state))[rows, x:x + 3]
+    obj = np.asarray(reader.column(reader.feature_map.environment_state))[rows][:, :3]
+    gripper = np.asarray(reader.column(reader.feature_map.action))[rows, ARM_ACTION_DIM - 1]
+    above = ee[:, 2] - obj[:, 2]
+    near = np.linalg.norm(ee[:, :2] - obj[:, :2], axis=1) < NEAR_GRASP_XY
+    return near & (above > 0) & (above < NEAR_GRASP_Z) & (gripper < 0.4)
+
+
+def grasp_error(run: Path, method: str, seeds: list[int]) -> dict:
+    """Offline and closed-loop grasp precision (the module docstring)."""
+    from cortex_sdk import registry
+    from cortex_sdk.data.features import camera_names
+    from cortex_sdk.planning import Planner, PlannerConfig
+    from cortex_sdk.runtime import DeployConfig, LocalPolicy, SimBackend
+    from cortex_sdk.runtime.loop import deploy
+    from cortex_sdk.sim.expert import closing_direction, object_yaw
+    from cortex_sdk.training import load_action_normalizer, load_model
+    from cortex_sdk.training.data import TrainingData, observation_batch
+
+    model, c = load_model(run / method)
+    actions = load_action_normalizer(c)
+    data = TrainingData(c.record["dataset"]["root"], model.config, 0.1, 0)
+    if data.reader.feature_map.environment_state is None:
+        return {"skipped": "no observation.environment_state: the object's pose is unknown"}
+    task = registry.load_task(c.record["task"])
+    planner = Planner(model, PlannerConfig.from_thresholds(task.thresholds, task.subtasks, device="cpu",
+                                                           action_temperature=0.0))
+    windows = data.val if data.val is not None else data.train
+    clean = [e for e in windows.episodes if data.reader.episodes[e].get("success")]
+    rows = np.concatenate([np.arange(*data.reader.bounds[e]) for e in clean])
+    rows = rows[_near_grasp(data.reader, rows)]
+    pos = np.searchsorted(windows.index, rows)
+    errors = []
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for i in range(0, len(pos), 256):
+            batch = windows.__getitems__(pos[i:i + 256].tolist())
+            chunk = actions.unnormalize(planner.decide(observation_batch(batch, model.config), generator=gen).chunk)
+            truth = data.relative_actions(batch["index"])
+            errors.append(torch.linalg.norm(chunk[:, -1, :2] - truth[:, -1, :2], dim=-1) * 1000)
+    offline = torch.cat(errors).numpy()
+    out = {"offline": {"episodes": len(clean), "frames": int(len(offline)),
+                       "endpoint_xy_mm": round(float(offline.mean()), 2),
+                       "endpoint_xy_p90_mm": round(float(np.percentile(offline, 90)), 2)}}
+    if c.record["task"] != "pick_place":
+        out["closed_loop"] = {"skipped": "the expert's grasp point is known for pick_place only"}
+        return out
+    from cortex_pick_place.expert import grasp_point
+
+    embodiment = registry.load_embodiment(c.record["embodiments"][0])
+    trials = []
+    for seed in seeds:
+        policy = LocalPolicy.from_checkpoint(run / method, task, seed=seed, action_temperature=0.0,
+                                             privileged_state=True)
+        policy.generator.manual_seed(seed)  # as cortex eval: each trial's decisions depend on its seed only
+        backend = SimBackend(embodiment, task)
+        state: dict = {"closed": None, "previous": 0.0}
+
+        def on_tick(deployment, state=state):
+            sim = deployment.backend.sim
+            obs = sim.observe(render=False)
+            command = float(obs.gripper_commands[0])
+            if state["closed"] is None and command > 0.4 >= state["previous"]:
+                # The commanded position at this tick (the hand itself when no chunk is running).
+                target = obs.ee_poses[0][:2, 3]
+                if deployment.running is not None:
+                    row0, targets = deployment.running
+                    target = targets[min(deployment.tick - row0, len(targets) - 1), :2]
+                grasp, d = grasp_point(sim, 0), closing_direction(object_yaw(sim, "item"))
+                error = 1000 * (target - grasp[:2])
+                state["closed"] = {"along_mm": float(error @ d), "across_mm": float(error @ np.array([-d[1], d[0]])),
+                                   "wall_shift_mm": float(1000 * (grasp[:2] - sim.data.body("item").xpos[:2]) @ d)}
+            state["previous"] = command
+
+        try:
+            report = deploy(backend, policy, DeployConfig(seed=seed), cameras=camera_names(embodiment), on_tick=on_tick)
+        finally:
+            backend.close()
+        trials.append({"seed": seed, "success": bool(report.get("success")), **(state["closed"] or {})})
+    closed = [t for t in trials if "along_mm" in t]
+
+    def summary(ts: list[dict]) -> dict:
+        along = np.array([t["along_mm"] for t in ts])
+        return {"trials": len(ts), "success": sum(t["success"] for t in ts),
+                "along_abs_mm": round(float(np.abs(along).mean()), 2) if len(ts) else None,
+                "along_rms_mm": round(float(np.sqrt((along ** 2).mean())), 2) if len(ts) else None,
+                "across_abs_mm": round(float(np.mean([abs(t["across_mm"]) for t in ts])), 2) if len(ts) else None}
+
+    wall = [t for t in closed if abs(t["wall_shift_mm"]) > 3]
+    out["closed_loop"] = {"seeds": [seeds[0], seeds[-1]], "never_closed": len(trials) - len(closed),
+                          "all": summary(closed), "beside_walls": summary(wall),
+                          "elsewhere": summary([t for t in closed if abs(t["wall_shift_mm"]) <= 3]),
+                          "towards_centre_beside_walls_mm": round(float(np.mean(
+                              [-t["along_mm"] * np.sign(t["wall_shift_mm"]) for t in wall])), 2) if wall else None,
+                          "trials_detail": trials}
+    return out
+
+
 def replay(task_name: str, embodiment_name: str, seeds: list[int], work: Path) -> dict:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
     from test_runtime_replay import _Replay, _TickedDeployment
@@ -414,6 +533,8 @@ def main() -> None:
                          ("home_endpoint", lambda: home_endpoint(
                              args.run, args.method, list(range(args.seed_start, args.seed_start + args.seeds)))),
                          ("chunk_error_cm", lambda: chunk_error(args.run, args.method)),
+                         ("grasp_error", lambda: grasp_error(
+                             args.run, args.method, list(range(args.seed_start, args.seed_start + args.seeds)))),
                          ("replay", lambda: replay(task, embodiment, list(range(
                              args.replay_seed_start, args.replay_seed_start + args.replay)), work)
                           if args.replay else {"skipped": True}),
