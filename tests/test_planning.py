@@ -216,3 +216,16 @@ def test_cuda_bfloat16_decision_tracks_cpu(model) -> None:
     model.to("cpu")
     assert gpu.chunk.dtype == torch.float32 and torch.isfinite(gpu.chunk).all()
     assert torch.allclose(gpu.latent.cpu(), cpu.latent, atol=0.1)
+
+
+def test_a_planner_from_a_tasks_thresholds_imagines_that_tasks_k_futures(model) -> None:
+    """The task's planning budget reaches the planner (`cortex eval` / `deploy` without --k): pick_place plans
+    with 4 candidates, a task that keeps the contract's default with 2."""
+    from cortex_sdk import registry
+    from cortex_sdk.contract import PLANNING_BUDGET
+
+    for name, k in (("pick_place", 4), ("screws", PLANNING_BUDGET)):
+        task = registry.load_task(name)
+        cfg = PlannerConfig.from_thresholds(task.thresholds, task.subtasks, device="cpu")
+        d = Planner(model, cfg).decide(observations(model, batch=2), generator=torch.Generator().manual_seed(0))
+        assert d.candidates.shape[1] == d.scores.shape[1] == k, name

@@ -112,11 +112,13 @@ def test_cortex_serve_command_serves_the_shipped_checkpoint(world):
         assert url.startswith("ws://127.0.0.1:")
         client = RemotePolicy(url, timeout_s=30)
         health = client.health()
-        assert health["checkpoint"] == str(checkpoint) and health["task"] == "pick_place" and health["k"] == 2
+        assert health["checkpoint"] == str(checkpoint) and health["task"] == "pick_place"
+        assert health["k"] == registry.load_task("pick_place").thresholds.k == 4  # no --k: the task's own budget
         # The demo dataset's 200 episodes from seed 0: what `cortex eval --remote` keeps its seeds disjoint from.
         assert (health["train_seeds"]["start"], health["train_seeds"]["stop"]) == (0, 200)
         result = client.plan(packet)
-        assert result.chunk.shape == (12, 20) and np.all(np.isfinite(result.chunk)) and len(result.scores) == 2
+        assert result.chunk.shape == (12, 20) and np.all(np.isfinite(result.chunk))
+        assert len(result.scores) == health["k"]
         # The trained policy's relative actions are small (centimetres), unlike an untrained model's.
         assert np.abs(result.chunk[:, :3]).max() < 0.2
         client.close()
