@@ -369,13 +369,13 @@ def _near_grasp(reader, rows: np.ndarray) -> np.ndarray:
     return near & (above > 0) & (above < NEAR_GRASP_Z) & (gripper < 0.4)
 
 
-def grasp_error(run: Path, method: str, seeds: list[int]) -> dict:
-    """Offline and closed-loop grasp precision (the module docstring)."""
+def grasp_error(run: Path, method: str, seeds: list[int], k: int | None = None) -> dict:
+    """Offline and closed-loop grasp precision (the module docstring); ``k`` candidates per decision (default:
+    the task's)."""
     from cortex_sdk import registry
     from cortex_sdk.data.features import camera_names
     from cortex_sdk.planning import Planner, PlannerConfig
-    from cortex_sdk.runtime import DeployConfig, LocalPolicy, SimBackend
-    from cortex_sdk.runtime.loop import deploy
+    from cortex_sdk.runtime import DeployConfig, LocalPolicy, SimBackend, deploy
     from cortex_sdk.sim.expert import closing_direction, object_yaw
     from cortex_sdk.training import load_action_normalizer, load_model
     from cortex_sdk.training.data import TrainingData, observation_batch
@@ -387,7 +387,7 @@ def grasp_error(run: Path, method: str, seeds: list[int]) -> dict:
         return {"skipped": "no observation.environment_state: the object's pose is unknown"}
     task = registry.load_task(c.record["task"])
     planner = Planner(model, PlannerConfig.from_thresholds(task.thresholds, task.subtasks, device="cpu",
-                                                           action_temperature=0.0))
+                                                           action_temperature=0.0, **({} if k is None else {"k": k})))
     windows = data.val if data.val is not None else data.train
     clean = [e for e in windows.episodes if data.reader.episodes[e].get("success")]
     rows = np.concatenate([np.arange(*data.reader.bounds[e]) for e in clean])
@@ -402,18 +402,19 @@ def grasp_error(run: Path, method: str, seeds: list[int]) -> dict:
             truth = data.relative_actions(batch["index"])
             errors.append(torch.linalg.norm(chunk[:, -1, :2] - truth[:, -1, :2], dim=-1) * 1000)
     offline = torch.cat(errors).numpy()
-    out = {"offline": {"episodes": len(clean), "frames": int(len(offline)),
+    out = {"k": planner.config.k, "offline": {"episodes": len(clean), "frames": int(len(offline)),
                        "endpoint_xy_mm": round(float(offline.mean()), 2),
                        "endpoint_xy_p90_mm": round(float(np.percentile(offline, 90)), 2)}}
     if c.record["task"] != "pick_place":
         out["closed_loop"] = {"skipped": "the expert's grasp point is known for pick_place only"}
         return out
     from cortex_pick_place.expert import grasp_point
+    from cortex_pick_place.scene import ITEM
 
     embodiment = registry.load_embodiment(c.record["embodiments"][0])
     trials = []
     for seed in seeds:
-        policy = LocalPolicy.from_checkpoint(run / method, task, seed=seed, action_temperature=0.0,
+        policy = LocalPolicy.from_checkpoint(run / method, task, seed=seed, k=k, action_temperature=0.0,
                                              privileged_state=True)
         policy.generator.manual_seed(seed)  # as cortex eval: each trial's decisions depend on its seed only
         backend = SimBackend(embodiment, task)
@@ -429,14 +430,15 @@ def grasp_error(run: Path, method: str, seeds: list[int]) -> dict:
                 if deployment.running is not None:
                     row0, targets = deployment.running
                     target = targets[min(deployment.tick - row0, len(targets) - 1), :2]
-                grasp, d = grasp_point(sim, 0), closing_direction(object_yaw(sim, "item"))
+                grasp, d = grasp_point(sim, 0), closing_direction(object_yaw(sim, ITEM.name))
                 error = 1000 * (target - grasp[:2])
                 state["closed"] = {"along_mm": float(error @ d), "across_mm": float(error @ np.array([-d[1], d[0]])),
-                                   "wall_shift_mm": float(1000 * (grasp[:2] - sim.data.body("item").xpos[:2]) @ d)}
+                                   "wall_shift_mm": float(1000 * (grasp[:2] - sim.data.body(ITEM.name).xpos[:2]) @ d)}
             state["previous"] = command
 
         try:
-            report = deploy(backend, policy, DeployConfig(seed=seed), cameras=camera_names(embodiment), on_tick=on_tick)
+            report = deploy(backend, policy, DeployConfig(seed=seed), cameras=camera_names(embodiment),
+                            on_tick=on_tick)
         finally:
             backend.close()
         trials.append({"seed": seed, "success": bool(report.get("success")), **(state["closed"] or {})})
@@ -511,6 +513,7 @@ def main() -> None:
     parser.add_argument("--method", default="reactive", help="checkpoint under RUN to diagnose (reactive or cortex)")
     parser.add_argument("--seeds", type=int, default=20, help="validation seeds for the home-pose endpoint")
     parser.add_argument("--seed-start", type=int, default=50000, help="first validation seed")
+    parser.add_argument("--k", type=int, default=None, help="candidates per decision for grasp_error (default: the task's)")
     parser.add_argument("--replay", type=int, default=20, help="clean episodes to replay (0: skip)")
     parser.add_argument("--replay-seed-start", type=int, default=0)
     parser.add_argument("--only", default=None, help="comma-separated diagnostics to run (default: all)")
@@ -534,7 +537,7 @@ def main() -> None:
                              args.run, args.method, list(range(args.seed_start, args.seed_start + args.seeds)))),
                          ("chunk_error_cm", lambda: chunk_error(args.run, args.method)),
                          ("grasp_error", lambda: grasp_error(
-                             args.run, args.method, list(range(args.seed_start, args.seed_start + args.seeds)))),
+                             args.run, args.method, list(range(args.seed_start, args.seed_start + args.seeds)), args.k)),
                          ("replay", lambda: replay(task, embodiment, list(range(
                              args.replay_seed_start, args.replay_seed_start + args.replay)), work)
                           if args.replay else {"skipped": True}),
