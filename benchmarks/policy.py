@@ -130,29 +130,42 @@ def home_endpoint(run: Path, method: str, seeds: list[int]) -> dict:
             "mean_error_cm": round(float(np.linalg.norm(ours - expert, axis=1).mean()) * 100, 3)}
 
 
+def _held_out_rows(data) -> tuple:
+    """The held-out windows (the training ones if none are held out), their successful episodes, and those
+    episodes' frame rows."""
+    windows = data.val if data.val is not None else data.train
+    clean = [e for e in windows.episodes if data.reader.episodes[e].get("success")]
+    return windows, clean, np.concatenate([np.arange(*data.reader.bounds[e]) for e in clean])
+
+
+def _decided_chunks(planner, actions, data, windows, rows: np.ndarray):
+    """``(batch, chunk, truth)`` per batch of 256 frames ``rows``: the planner's deterministic chunk and the
+    recorded one, both relative and unnormalised."""
+    from cortex_sdk.training.data import observation_batch
+
+    pos = np.searchsorted(windows.index, rows)
+    gen = torch.Generator().manual_seed(0)  # the world model's candidates: the same every run
+    with torch.no_grad():
+        for i in range(0, len(pos), 256):
+            batch = windows.__getitems__(pos[i:i + 256].tolist())
+            decision = planner.decide(observation_batch(batch, planner.model.config), generator=gen)
+            yield batch, actions.unnormalize(decision.chunk), data.relative_actions(batch["index"])
+
+
 def chunk_error(run: Path, method: str) -> dict:
     from cortex_sdk.planning import Planner, PlannerConfig
     from cortex_sdk.training import load_action_normalizer, load_model
-    from cortex_sdk.training.data import TrainingData, observation_batch
+    from cortex_sdk.training.data import TrainingData
 
     model, c = load_model(run / method)
     actions = load_action_normalizer(c)
     data = TrainingData(c.record["dataset"]["root"], model.config, 0.1, 0)
     planner = Planner(model, PlannerConfig(device="cpu", action_temperature=0.0))
-    windows = data.val if data.val is not None else data.train
-    clean = [e for e in windows.episodes if data.reader.episodes[e].get("success")]
-    starts = np.concatenate([np.arange(*data.reader.bounds[e]) for e in clean])
-    pos = np.searchsorted(windows.index, starts)
+    windows, clean, rows = _held_out_rows(data)
     errors, grasp = [], []
-    gen = torch.Generator().manual_seed(0)  # the world model's candidates: the same every run
-    with torch.no_grad():
-        for i in range(0, len(pos), 256):
-            batch = windows.__getitems__(pos[i:i + 256].tolist())
-            chunk = actions.unnormalize(planner.decide(observation_batch(batch, model.config), generator=gen).chunk)
-            truth = data.relative_actions(batch["index"])
-            err = torch.linalg.norm(chunk[..., :3] - truth[..., :3], dim=-1).mean(-1)
-            errors.append(err)
-            grasp.append(batch["subtask_index"] == 0)
+    for batch, chunk, truth in _decided_chunks(planner, actions, data, windows, rows):
+        errors.append(torch.linalg.norm(chunk[..., :3] - truth[..., :3], dim=-1).mean(-1))
+        grasp.append(batch["subtask_index"] == 0)
     err, grasp_mask = torch.cat(errors), torch.cat(grasp)
     return {"episodes": len(clean), "frames": int(len(err)), "all_cm": round(float(err.mean()) * 100, 3),
             "grasp_cm": round(float(err[grasp_mask].mean()) * 100, 3) if bool(grasp_mask.any()) else None}
@@ -378,7 +391,7 @@ def grasp_error(run: Path, method: str, seeds: list[int], k: int | None = None) 
     from cortex_sdk.runtime import DeployConfig, LocalPolicy, SimBackend, deploy
     from cortex_sdk.sim.expert import closing_direction, object_yaw
     from cortex_sdk.training import load_action_normalizer, load_model
-    from cortex_sdk.training.data import TrainingData, observation_batch
+    from cortex_sdk.training.data import TrainingData
 
     model, c = load_model(run / method)
     actions = load_action_normalizer(c)
@@ -388,19 +401,10 @@ def grasp_error(run: Path, method: str, seeds: list[int], k: int | None = None) 
     task = registry.load_task(c.record["task"])
     planner = Planner(model, PlannerConfig.from_thresholds(task.thresholds, task.subtasks, device="cpu",
                                                            action_temperature=0.0, **({} if k is None else {"k": k})))
-    windows = data.val if data.val is not None else data.train
-    clean = [e for e in windows.episodes if data.reader.episodes[e].get("success")]
-    rows = np.concatenate([np.arange(*data.reader.bounds[e]) for e in clean])
+    windows, clean, rows = _held_out_rows(data)
     rows = rows[_near_grasp(data.reader, rows)]
-    pos = np.searchsorted(windows.index, rows)
-    errors = []
-    gen = torch.Generator().manual_seed(0)
-    with torch.no_grad():
-        for i in range(0, len(pos), 256):
-            batch = windows.__getitems__(pos[i:i + 256].tolist())
-            chunk = actions.unnormalize(planner.decide(observation_batch(batch, model.config), generator=gen).chunk)
-            truth = data.relative_actions(batch["index"])
-            errors.append(torch.linalg.norm(chunk[:, -1, :2] - truth[:, -1, :2], dim=-1) * 1000)
+    errors = [torch.linalg.norm(chunk[:, -1, :2] - truth[:, -1, :2], dim=-1) * 1000
+              for _, chunk, truth in _decided_chunks(planner, actions, data, windows, rows)]
     offline = torch.cat(errors).numpy()
     out = {"k": planner.config.k, "offline": {"episodes": len(clean), "frames": int(len(offline)),
                        "endpoint_xy_mm": round(float(offline.mean()), 2),
@@ -413,35 +417,38 @@ def grasp_error(run: Path, method: str, seeds: list[int], k: int | None = None) 
 
     embodiment = registry.load_embodiment(c.record["embodiments"][0])
     trials = []
-    for seed in seeds:
-        policy = LocalPolicy.from_checkpoint(run / method, task, seed=seed, k=k, action_temperature=0.0,
-                                             privileged_state=True)
-        policy.generator.manual_seed(seed)  # as cortex eval: each trial's decisions depend on its seed only
-        backend = SimBackend(embodiment, task)
-        state: dict = {"closed": None, "previous": 0.0}
+    # One policy and one backend for every trial, reseeded per trial, as cortex eval runs them.
+    policy = LocalPolicy.from_checkpoint(run / method, task, seed=seeds[0], k=k, action_temperature=0.0,
+                                         privileged_state=True)
+    backend = SimBackend(embodiment, task)
+    try:
+        for seed in seeds:
+            policy.generator.manual_seed(seed)  # each trial's decisions depend on its seed only
+            state: dict = {"closed": None, "previous": 0.0}
 
-        def on_tick(deployment, state=state):
-            sim = deployment.backend.sim
-            obs = sim.observe(render=False)
-            command = float(obs.gripper_commands[0])
-            if state["closed"] is None and command > 0.4 >= state["previous"]:
-                # The commanded position at this tick (the hand itself when no chunk is running).
-                target = obs.ee_poses[0][:2, 3]
-                if deployment.running is not None:
-                    row0, targets = deployment.running
-                    target = targets[min(deployment.tick - row0, len(targets) - 1), :2]
-                grasp, d = grasp_point(sim, 0), closing_direction(object_yaw(sim, ITEM.name))
-                error = 1000 * (target - grasp[:2])
-                state["closed"] = {"along_mm": float(error @ d), "across_mm": float(error @ np.array([-d[1], d[0]])),
-                                   "wall_shift_mm": float(1000 * (grasp[:2] - sim.data.body(ITEM.name).xpos[:2]) @ d)}
-            state["previous"] = command
+            def on_tick(deployment, state=state):
+                sim = deployment.backend.sim
+                obs = sim.observe(render=False)
+                command = float(obs.gripper_commands[0])
+                if state["closed"] is None and command > 0.4 >= state["previous"]:
+                    # The commanded position at this tick (the hand itself when no chunk is running).
+                    target = obs.ee_poses[0][:2, 3]
+                    if deployment.running is not None:
+                        row0, targets = deployment.running
+                        target = targets[min(deployment.tick - row0, len(targets) - 1), :2]
+                    grasp, d = grasp_point(sim, 0), closing_direction(object_yaw(sim, ITEM.name))
+                    error = 1000 * (target - grasp[:2])
+                    centre = sim.data.body(ITEM.name).xpos[:2]
+                    state["closed"] = {"along_mm": float(error @ d),
+                                       "across_mm": float(error @ np.array([-d[1], d[0]])),
+                                       "wall_shift_mm": float(1000 * (grasp[:2] - centre) @ d)}
+                state["previous"] = command
 
-        try:
             report = deploy(backend, policy, DeployConfig(seed=seed), cameras=camera_names(embodiment),
                             on_tick=on_tick)
-        finally:
-            backend.close()
-        trials.append({"seed": seed, "success": bool(report.get("success")), **(state["closed"] or {})})
+            trials.append({"seed": seed, "success": bool(report.get("success")), **(state["closed"] or {})})
+    finally:
+        backend.close()
     closed = [t for t in trials if "along_mm" in t]
 
     def summary(ts: list[dict]) -> dict:
