@@ -42,7 +42,9 @@ class PickPlace(Task):
     # k = 4 candidate futures, not the contract's 2: on single_ur, every validation pair of the default recipe's
     # heads (r19, r21 to r24 and s20_novel, 50000-50049, camera and simulation's poses) scored at least as
     # many successes at k = 4 as at k = 2 (docs/results/pick_place.md, session 21; rule 2 of runs/s21_rule.txt).
-    # On the evaluation seeds the two traded places (r19: 0.84 vs 0.82; r25: 0.76 vs 0.88): to be re-decided.
+    # On the evaluation seeds the two traded places (r19: 0.84 vs 0.82; r25: 0.76 vs 0.88), so it was re-decided on
+    # 100 fresh seeds (60090-60189, rule 4 of runs/s22_rule.txt, session 22): r25 from the camera 90/100 at k = 4,
+    # 86/100 at k = 2. It stays 4.
     thresholds = Thresholds(eps={"grasp": 0.02, "transport": 0.01, "place": 0.02}, time_limit_s=40.0, k=4)
     failure_modes = failures.FAILURES
 
