@@ -116,6 +116,41 @@ def test_a_model_without_joint_velocity_never_reads_them() -> None:
                                                                                   ["pick", "place"], object_state=env)))
 
 
+def test_relative_object_features_are_the_hand_to_object_offset_in_metres() -> None:
+    """``relative_object``: the direct observation ends with ``d / sqrt(d^2 + s^2)`` of the object's position minus
+    the hand's, both un-normalised with the recorded statistics; it moves with the item by the millimetre, is 0
+    with the hand over the item, zero for a missing arm, and an embodiment without recorded hands is refused."""
+    from cortex_sdk.models.config import RELATIVE_SCALE_M
+
+    entries = {"objects": {"index": [[0, 1, 2]], "shift": [[0.5, 0.1, 0.07]], "scale": [[0.02, 0.05, 0.05]]},
+               "single_ur": {"index": [[3, 4, 5]], "shift": [[0.5, 0.07, 0.13]], "scale": [[0.02, 0.05, 0.05]]}}
+    model = tiny_model(object_state_dim=9, relative_object=True, relative_entries=entries)
+    c = model.config
+    assert c.relative_dim == 3 * max(c.embodiments.values()) and c.direct_dim == c.state_dim + 9 + c.relative_dim
+    hand = torch.tensor([0.52, 0.09, 0.20])
+    item = torch.tensor([0.52 + 0.003, 0.09, 0.20 - 0.01])  # 3 mm along x, 1 cm below the hand
+
+    def direct(hand_xyz, item_xyz):
+        state = torch.zeros(1, 6)
+        state[0, 3:6] = (hand_xyz - torch.tensor([0.5, 0.07, 0.13])) / torch.tensor([0.02, 0.05, 0.05])
+        env = torch.zeros(1, 9)
+        env[0, :3] = (item_xyz - torch.tensor([0.5, 0.1, 0.07])) / torch.tensor([0.02, 0.05, 0.05])
+        return model.encoder.direct_observation(ObservationBatch({}, state, "single_ur", ["pick"], object_state=env))
+
+    u = direct(hand, item)[0, -c.relative_dim:]
+    delta = item - hand
+    torch.testing.assert_close(u[:3], delta / torch.sqrt(delta ** 2 + RELATIVE_SCALE_M ** 2), atol=1e-5, rtol=1e-4)
+    assert torch.all(u[3:] == 0)  # single_ur has one arm: the second slot stays empty
+    torch.testing.assert_close(direct(hand, hand)[0, -c.relative_dim:], torch.zeros(c.relative_dim), atol=1e-5, rtol=0)
+    moved = direct(hand, item + torch.tensor([0.001, 0.0, 0.0]))[0, -c.relative_dim:]
+    assert 0.04 < float(moved[0] - u[0]) < 0.05  # a millimetre near the item is about 0.05 units
+    with pytest.raises(ModelError, match="hand-to-object.*dual_ur"):
+        model.encoder.direct_observation(ObservationBatch({}, torch.zeros(1, 6), "dual_ur", ["pick"],
+                                                          object_state=torch.zeros(1, 9)))
+    with pytest.raises(ModelError, match="relative_entries records no object"):
+        tiny_model(object_state_dim=9, relative_object=True)
+
+
 @pytest.mark.parametrize("features,kind", [("flatten", "cortex_vision"), ("keypoints", "cortex_keypoints")])
 def test_text_and_vision_backbones_load_from_a_local_directory(tmp_path, features, kind) -> None:
     source = tiny_model(seed=3, vision_features=features)

@@ -242,6 +242,35 @@ def test_an_encoder_without_joint_velocity_records_where_they_are(runs, tmp_path
     assert mask[entries["single_ur"]].sum() == 0 and mask.sum() == model.config.state_dim - 6
 
 
+def test_an_encoder_with_relative_object_records_where_hands_and_objects_are(runs, tmp_path):
+    """``relative_object=true``: pretrain-encoder finds the hand ('<arm>.ee.x/y/z') and object ('<object>.x/y/z')
+    positions by the dataset's names and records them with their normalisation, and the loaded model's direct
+    observation carries the hand-to-item offset of a real frame."""
+    from cortex_sdk.data.reader import DatasetReader
+    from cortex_sdk.models.config import RELATIVE_SCALE_M
+    from cortex_sdk.training import load_model
+    from cortex_sdk.training.data import TrainingData, observation_batch
+
+    reader = DatasetReader(runs["data"])
+    names = reader.features["observation.state"]["names"]
+    env_names = reader.features["observation.environment_state"]["names"]
+    pretrain_encoder(runs["data"], tmp_path / "enc", model_overrides=["relative_object=true", "object_state_dim=9",
+                                                                      "observation_mode=state"],
+                     train=fast(2, val_batches=0))
+    entries = Checkpoint.open(tmp_path / "enc").record["model"]["relative_entries"]
+    assert entries["single_ur"]["index"] == [[names.index(f"arm.ee.{a}") for a in "xyz"]]
+    assert entries["objects"]["index"] == [[env_names.index(f"item.{a}") for a in "xyz"]]
+    model, _ = load_model(tmp_path / "enc")
+    data = TrainingData(runs["data"], model.config, 0.1, 0)
+    batch = data.train.__getitems__([0, 40])
+    direct = model.encoder.direct_observation(observation_batch(batch, model.config))
+    raw_state = torch.as_tensor(reader.column("observation.state")[batch["index"].numpy()])
+    raw_env = torch.as_tensor(reader.column("observation.environment_state")[batch["index"].numpy()])
+    delta = (raw_env[:, :3] - raw_state[:, entries["single_ur"]["index"][0]]).float()
+    torch.testing.assert_close(direct[:, -model.config.relative_dim:][:, :3],
+                               delta / torch.sqrt(delta ** 2 + RELATIVE_SCALE_M ** 2), atol=1e-4, rtol=1e-3)
+
+
 def test_cli_reports_mismatch_as_error(runs, tmp_path, capsys):
     from cortex_cli.main import main
 

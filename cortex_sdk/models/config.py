@@ -22,6 +22,8 @@ from cortex_sdk.errors import ConfigError
 
 DEFAULT_EMBODIMENTS = {"single_ur": 1, "dual_ur": 2, "humanoid": 2}
 DEFAULT_CAMERAS = ("scene", "wrist", "wrist_left", "wrist_right")
+RELATIVE_SCALE_M = 0.02
+"""Distance (m) at which a hand-to-object feature (:attr:`ModelConfig.relative_object`) is 0.71 of its bound 1."""
 
 
 @dataclasses.dataclass
@@ -129,6 +131,20 @@ class ModelConfig(Config):
     velocity_entries: dict[str, list[int]] = dataclasses.field(default_factory=dict)
     """Embodiment name -> indices of its joint velocities in its robot state; read only when
     ``joint_velocity`` is False (recorded by ``pretrain-encoder``; an embodiment missing here is refused)."""
+    relative_object: bool = False
+    r"""Feed the action head, beside ``[r_t; o^obj]``, each object's position relative to each end effector,
+    :math:`u = \Delta / \sqrt{\Delta^2 + s^2}` per axis with :math:`\Delta` = object - hand (world m) and
+    ``s`` = :data:`RELATIVE_SCALE_M`: a millimetre near the item is 0.05 units, where the normalised
+    positions, each on a scale of up to 5 cm (``cortex_sdk.data.loaders``), give 0.02 and leave the
+    subtraction to the head, which learned it only on the demonstrations' paths (a head arriving a few mm
+    beside the point above the item kept that error down its descent: docs/results/pick_place.md,
+    session 22). Needs :attr:`relative_entries`, which ``pretrain-encoder`` fills from the dataset."""
+    relative_entries: dict[str, dict[str, list[list[float]]]] = dataclasses.field(default_factory=dict)
+    """Where :attr:`relative_object` reads positions, with their normalisation (recorded by
+    ``pretrain-encoder``): ``{"objects": {"index", "shift", "scale"}, <embodiment>: {"index", "shift",
+    "scale"}}``, each ``index`` a list of ``[x, y, z]`` positions (in ``observation.environment_state`` for
+    the objects, in the embodiment's robot state for its hands, one per arm) and ``shift`` / ``scale`` their
+    normalisation (``raw = normalised * scale + shift``)."""
     reactive: bool = False
     """Reactive ablation: no world model, no PRO; the policy sees s_t and z_t only."""
     goal_dropout: float = 0.0
@@ -141,6 +157,8 @@ class ModelConfig(Config):
         self.cameras = tuple(self.cameras)
         require(len(self.cameras) >= 1, "model.cameras must name at least one camera")
         require(0.0 <= self.goal_dropout < 1.0, f"model.goal_dropout = {self.goal_dropout} must lie in [0, 1)")
+        require(not self.relative_object or (self.object_state_dim > 0 and self.policy_observation),
+                "model.relative_object needs the object state read directly (object_state_dim > 0, policy_observation)")
         require(len(set(self.cameras)) == len(self.cameras), f"model.cameras names a camera twice: {self.cameras}")
         for name in self.cameras:
             require(isinstance(name, str) and bool(name), f"model.cameras entry {name!r} must be a non-empty string")
@@ -202,9 +220,17 @@ class ModelConfig(Config):
         return not self.reactive and self.goal_dropout > 0
 
     @property
+    def relative_dim(self) -> int:
+        """Width of the hand-to-object features (:attr:`relative_object`): 3 per arm (of the widest
+        embodiment) and recorded object."""
+        if not self.relative_object:
+            return 0
+        return 3 * max(self.embodiments.values()) * len(self.relative_entries.get("objects", {}).get("index", []))
+
+    @property
     def direct_dim(self) -> int:
         """Width of the observation vector the action head reads directly (0 without ``policy_observation``)."""
-        return self.state_dim + self.object_state_dim if self.policy_observation else 0
+        return self.state_dim + self.object_state_dim + self.relative_dim if self.policy_observation else 0
 
     @property
     def goal_step(self) -> int:

@@ -31,7 +31,7 @@ import torch
 from torch import Tensor, nn
 
 from cortex_sdk.errors import ModelError
-from cortex_sdk.models.config import ModelConfig
+from cortex_sdk.models.config import RELATIVE_SCALE_M, ModelConfig
 from cortex_sdk.models.layers import NormedLinear, PerEmbodimentLinear, mlp
 from cortex_sdk.models.text import Instruction
 
@@ -198,9 +198,57 @@ class ObservationEncoder(nn.Module):
                 if name in self.embodiment_index:
                     state_mask[self.embodiment_index[name], list(entries)] = 0.0
         self.register_buffer("state_mask", state_mask, persistent=False)
+        self._relative_buffers(config)
         parts = 4 + (1 if self.object_proj is not None else 0)
         self.fuse = mlp(parts * h, h, config.latent_dim, layers=1)
         self.out_norm = nn.LayerNorm(config.latent_dim, elementwise_affine=False)
+
+    def _relative_buffers(self, config: ModelConfig) -> None:
+        """Gather indices and normalisation of the hands' and objects' positions (ModelConfig.relative_object)."""
+        self.relative_embodiments: set[str] = set()
+        if not config.relative_object:
+            return
+        entries = config.relative_entries
+        if not entries.get("objects", {}).get("index"):
+            raise ModelError("model.relative_object is set but model.relative_entries records no object positions; "
+                             "pretrain the encoder on a dataset with observation.environment_state (it fills them)")
+        arms = max(config.embodiments.values())
+        n = len(self.embodiment_index)
+        index, shift, scale = torch.zeros(n, arms, 3, dtype=torch.long), torch.zeros(n, arms, 3), torch.ones(n, arms, 3)
+        present = torch.zeros(n, arms)
+        for name, i in self.embodiment_index.items():
+            if name not in entries:
+                continue
+            hands = entries[name]
+            k = len(hands["index"])
+            index[i, :k] = torch.tensor(hands["index"], dtype=torch.long)
+            shift[i, :k], scale[i, :k] = torch.tensor(hands["shift"]), torch.tensor(hands["scale"])
+            present[i, :k] = 1.0
+            self.relative_embodiments.add(name)
+        objects = entries["objects"]
+        for key, value in (("hand_index", index), ("hand_shift", shift), ("hand_scale", scale), ("hand_present", present),
+                           ("object_index", torch.tensor(objects["index"], dtype=torch.long)),
+                           ("object_shift", torch.tensor(objects["shift"])),
+                           ("object_scale", torch.tensor(objects["scale"]))):
+            self.register_buffer(key, value, persistent=False)
+
+    def relative_positions(self, obs: ObservationBatch, state: Tensor, objects: Tensor, ids: Tensor) -> Tensor:
+        r"""``(B, 3 * arms * objects)`` hand-to-object features :math:`\Delta / \sqrt{\Delta^2 + s^2}`
+        (:attr:`~cortex_sdk.models.ModelConfig.relative_object`) from the normalised, zero-padded robot
+        ``state`` and object state ``objects``; zeros for arms an embodiment lacks."""
+        unknown = sorted(set(obs.embodiment_names()) - self.relative_embodiments)
+        if unknown:
+            raise ModelError(f"this model reads hand-to-object positions (model.relative_object) but knows where the "
+                             f"hands are only for {sorted(self.relative_embodiments)}, not {unknown}; pretrain the "
+                             "encoder on data of that embodiment")
+        batch = state.shape[0]
+        idx = self.hand_index[ids]  # (B, arms, 3)
+        hands = torch.gather(state, 1, idx.reshape(batch, -1)).reshape(idx.shape) * self.hand_scale[ids] \
+            + self.hand_shift[ids]
+        things = objects[:, self.object_index] * self.object_scale + self.object_shift  # (B, objects, 3)
+        delta = things[:, None, :, :] - hands[:, :, None, :]  # (B, arms, objects, 3), metres
+        u = delta / torch.sqrt(delta ** 2 + RELATIVE_SCALE_M ** 2)
+        return (u * self.hand_present[ids][:, :, None, None]).reshape(batch, -1)
 
     def embodiment_ids(self, names: Sequence[str], device: torch.device) -> Tensor:
         """Adapter index per sample; unknown names fail with the known ones listed."""
@@ -263,8 +311,13 @@ class ObservationEncoder(nn.Module):
             if obs.object_state is None:
                 raise ModelError("this model reads privileged object state (object_state_dim > 0); "
                                  "pass ObservationBatch.object_state (observation.environment_state)")
-            parts.append(_pad(obs.object_state.to(device), cfg.object_state_dim, "object state",
-                              "raise model.object_state_dim"))
+            objects = _pad(obs.object_state.to(device), cfg.object_state_dim, "object state",
+                           "raise model.object_state_dim")
+            parts.append(objects)
+            if cfg.relative_object:
+                state = _pad(obs.state.to(device), cfg.state_dim, "robot state", "raise model.state_dim")
+                ids = self.embodiment_ids(obs.embodiment_names(), device)
+                parts.append(self.relative_positions(obs, state, objects, ids))
         return torch.cat(parts, -1)
 
     def forward(self, obs: ObservationBatch, instruction_embedding: Tensor) -> Tensor:

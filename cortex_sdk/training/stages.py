@@ -105,6 +105,38 @@ def velocity_entries(reader) -> dict[str, list[int]]:
     return {str(robot): entries}
 
 
+def relative_entries(reader, normalizer) -> dict[str, dict[str, list[list[float]]]]:
+    """Where the hands' (``<arm>.ee.x/y/z`` of the robot state) and the objects' (``<object>.x/y/z`` of
+    ``observation.environment_state``) positions are, with their normalisation
+    (:attr:`~cortex_sdk.models.ModelConfig.relative_entries`)."""
+    fm = reader.feature_map
+    robot = reader.info.get("robot_type")
+    state_names = list(reader.features[fm.state].get("names") or [])
+    env_names = list(reader.features[fm.environment_state].get("names") or []) if fm.environment_state else []
+
+    def positions(names: list[str], suffix: str) -> list[list[int]]:
+        found = []
+        for i, name in enumerate(names):
+            if name.endswith(suffix + "x"):
+                stem = name[: -1]
+                if stem + "y" in names and stem + "z" in names:
+                    found.append([i, names.index(stem + "y"), names.index(stem + "z")])
+        return found
+
+    hands, objects = positions(state_names, ".ee."), positions(env_names, ".")
+    if not robot or not hands or not objects:
+        raise DatasetError(f"dataset {reader.root} names no '<arm>.ee.x/y/z' robot-state entries (or no robot_type) or "
+                           "no '<object>.x/y/z' environment-state entries, so model.relative_object cannot tell where "
+                           "the hands and objects are; record it with `cortex collect`")
+
+    def entry(key: str, index: list[list[int]]) -> dict[str, list[list[float]]]:
+        shift, scale = normalizer.shift[key], normalizer.scale[key]
+        return {"index": index, "shift": [[float(shift[i]) for i in p] for p in index],
+                "scale": [[float(scale[i]) for i in p] for p in index]}
+
+    return {"objects": entry(fm.environment_state, objects), str(robot): entry(fm.state, hands)}
+
+
 def environment_width(reader) -> int:
     """Entries of the dataset's ``observation.environment_state`` (0 when it records none)."""
     key = reader.feature_map.environment_state
@@ -264,6 +296,8 @@ def pretrain_encoder(data: str | Path, out: str | Path, *, preset_name: str = "t
         cfg = _model_config(preset_name, td.cameras, model_overrides)
         if not cfg.joint_velocity and not cfg.velocity_entries:
             cfg = dataclasses.replace(cfg, velocity_entries=velocity_entries(td.reader))
+        if cfg.relative_object and not cfg.relative_entries:
+            cfg = dataclasses.replace(cfg, relative_entries=relative_entries(td.reader, td.normalizer))
         td.model = cfg
         _check_widths(td, cfg)
         if objective.object_weight > 0 and not objective.object_dim:
