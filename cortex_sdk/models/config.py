@@ -136,9 +136,11 @@ class ModelConfig(Config):
     :math:`u = \Delta / \sqrt{\Delta^2 + s^2}` per axis with :math:`\Delta` = object - hand (world m) and
     ``s`` = :data:`RELATIVE_SCALE_M`: a millimetre near the item is 0.05 units, where the normalised
     positions, each on a scale of up to 5 cm (``cortex_sdk.data.loaders``), give 0.02 and leave the
-    subtraction to the head, which learned it only on the demonstrations' paths (a head arriving a few mm
-    beside the point above the item kept that error down its descent: docs/results/pick_place.md,
-    session 22). Needs :attr:`relative_entries`, which ``pretrain-encoder`` fills from the dataset."""
+    subtraction to the head, which sees it only on the demonstrations' paths (a head arriving a few mm
+    beside the point above the item kept that error down its descent). Measured on pick_place/single_ur
+    (docs/results/pick_place.md, session 22): 50/50 on the simulation's poses (the default head 48/50); from
+    the camera it is as good as the estimator it deploys through. Needs :attr:`relative_entries`, which
+    ``pretrain-encoder`` fills from the dataset."""
     relative_entries: dict[str, dict[str, list[list[float]]]] = dataclasses.field(default_factory=dict)
     """Where :attr:`relative_object` reads positions, with their normalisation (recorded by
     ``pretrain-encoder``): ``{"objects": {"index", "shift", "scale"}, <embodiment>: {"index", "shift",
