@@ -235,7 +235,7 @@ class ObservationEncoder(nn.Module):
     def relative_positions(self, obs: ObservationBatch, state: Tensor, objects: Tensor, ids: Tensor) -> Tensor:
         r"""``(B, 3 * arms * objects)`` hand-to-object features :math:`\Delta / \sqrt{\Delta^2 + s^2}`
         (:attr:`~cortex_sdk.models.ModelConfig.relative_object`) from the normalised, zero-padded robot
-        ``state`` and object state ``objects``; zeros for arms an embodiment lacks."""
+        ``state`` (:meth:`robot_state`'s) and object state ``objects``; zeros for arms an embodiment lacks."""
         unknown = sorted(set(obs.embodiment_names()) - self.relative_embodiments)
         if unknown:
             raise ModelError(f"this model reads hand-to-object positions (model.relative_object) but knows where the "
@@ -306,7 +306,9 @@ class ObservationEncoder(nn.Module):
         """``[r_t; o^obj]`` zero-padded to ``state_dim (+ object_state_dim)``: what the action head reads beside z_t."""
         cfg = self.config
         device = self.camera_embedding.weight.device
-        parts = [self.robot_state(obs)]
+        ids = self.embodiment_ids(obs.embodiment_names(), device) if cfg.relative_object else None
+        state = self.robot_state(obs, ids)
+        parts = [state]
         if cfg.object_state_dim:
             if obs.object_state is None:
                 raise ModelError("this model reads privileged object state (object_state_dim > 0); "
@@ -315,8 +317,6 @@ class ObservationEncoder(nn.Module):
                            "raise model.object_state_dim")
             parts.append(objects)
             if cfg.relative_object:
-                state = _pad(obs.state.to(device), cfg.state_dim, "robot state", "raise model.state_dim")
-                ids = self.embodiment_ids(obs.embodiment_names(), device)
                 parts.append(self.relative_positions(obs, state, objects, ids))
         return torch.cat(parts, -1)
 
