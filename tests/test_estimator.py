@@ -24,8 +24,9 @@ from cortex_sdk.models.estimator import (EstimatorConfig, ObjectStateEstimator, 
 from cortex_sdk.runtime import LocalPolicy  # noqa: E402
 from cortex_sdk.runtime.policy import PlanResult, observation_packet  # noqa: E402
 from cortex_sdk.sim.env import SimConfig, Simulation  # noqa: E402
-from cortex_sdk.training.estimator import (EstimatorTrainConfig, end_effector_columns, load_estimator,  # noqa: E402
-                                           regression_loss, train_estimator)
+from cortex_sdk.training.estimator import (CAMERA_RATIO_MIN, EstimatorData, EstimatorTrainConfig,  # noqa: E402
+                                           camera_check, camera_warning, end_effector_columns, load_estimator,
+                                           regression_loss, train_estimator, validation_report)
 
 DEMO = Path(__file__).resolve().parent.parent / "scripts" / "demo_checkpoint" / "pick_place_single_ur_state"
 
@@ -152,6 +153,36 @@ def test_the_estimator_learns_where_the_item_is_and_round_trips(estimator_run):
     assert net.config.objects == 1 and net.config.state_dim == len(state_names(registry.load_embodiment("single_ur")))
     with pytest.raises(CheckpointMismatchError, match="'estimator'"):
         load_estimator(DEMO)  # a finetune checkpoint is not an estimator
+
+
+def test_the_checkpoint_holds_the_final_weights_with_their_validation_curve(estimator_run):
+    """No snapshot is picked on a handful of validation episodes (one such pick did not read its camera)."""
+    data, path, record = estimator_run
+    results = record["results"]
+    assert [c["step"] for c in results["validation_curve"]] == [100, 200, 300, 400]
+    assert results["validation"]["step"] == 400
+    d = EstimatorData.load(data, load_estimator(path).config)
+    rows = np.flatnonzero(np.isin(d.episode, record["dataset"]["val_episodes"]))
+    again = validation_report(load_estimator(path), d, rows[:: max(1, len(rows) // 3000)])
+    assert again["object_xy_rms_cm"] == results["validation"]["object_xy_rms_cm"]
+    assert again["object_xy_rms_cm"] == results["validation_curve"][-1]["object_xy_rms_cm"]
+    assert set(results["camera_check"]) == {"near_cm", "near_images_shuffled_cm", "ratio", "reads_camera"}
+
+
+def test_the_camera_check_catches_an_estimator_that_ignores_its_camera(estimator_run):
+    data, path, _ = estimator_run
+    net = load_estimator(path)
+    d = EstimatorData.load(data, net.config)
+    rows = np.arange(len(d.episode))
+    with torch.no_grad():  # constant image features: only the robot state is left to predict from
+        net.trunk.out[0].weight.zero_()
+    blind = camera_check(net, d, rows)
+    assert blind["ratio"] == 1.0 and not blind["reads_camera"], blind
+    line = camera_warning({"camera_check": blind}, "RUN/estimator")
+    assert "RUN/estimator" in line and "cortex pretrain-estimator" in line and "attach-estimator" in line
+    assert camera_warning({"camera_check": {**blind, "reads_camera": True}}, "RUN/estimator") is None
+    assert camera_warning({}, "RUN/estimator") is None  # trained before the check existed
+    assert CAMERA_RATIO_MIN > 1.0
 
 
 def test_a_state_policy_plans_from_the_estimate_without_privileged_poses(estimator_run):

@@ -138,7 +138,7 @@ def _pretrain_estimator(args: argparse.Namespace) -> int:
     import sys
 
     from cortex_sdk.models.estimator import EstimatorConfig
-    from cortex_sdk.training.estimator import EstimatorTrainConfig, train_estimator
+    from cortex_sdk.training.estimator import EstimatorTrainConfig, camera_warning, train_estimator
 
     config = EstimatorConfig().override(args.set)
     config = dataclasses.replace(config, **{k: v for k, v in (("camera", args.camera), ("image_size", args.size))
@@ -148,6 +148,9 @@ def _pretrain_estimator(args: argparse.Namespace) -> int:
                                           if v is not None})
     log = None if args.no_progress else (lambda entry: print(json.dumps(entry), file=sys.stderr, flush=True))
     record = train_estimator(args.data, args.out, config, train, log=log)
+    warning = camera_warning(record["results"], str(args.out))
+    if warning:
+        print(warning, file=sys.stderr)
     if args.json:
         print_json(record)
     else:
@@ -190,6 +193,9 @@ def register_recipe(sub: argparse._SubParsersAction) -> None:
 
 
 def _recipe(args: argparse.Namespace) -> int:
+    import sys
+
+    from cortex_sdk.training.estimator import camera_warning
     from cortex_sdk.training.recipe import RecipeConfig, run_recipe
 
     values = {"task": args.task, "embodiment": args.embodiment, "out": str(args.out), "preset": args.preset,
@@ -206,6 +212,10 @@ def _recipe(args: argparse.Namespace) -> int:
     if args.model:
         config.model = (*config.model, *args.model)
     summary = run_recipe(config)
+    warning = camera_warning({"camera_check": summary["results"].get("estimator_camera_check")},
+                             str(args.out / "estimator"))
+    if warning:
+        print(warning, file=sys.stderr)
     if args.json:
         print_json(summary)
     else:

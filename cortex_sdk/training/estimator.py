@@ -7,10 +7,18 @@ The dataset must record the estimator's camera and ``observation.environment_sta
 the expert's demonstrations and a policy's own rollouts (``cortex collect --policy``), which show the
 estimator the states that policy visits. Every frame is a sample:
 estimation is not imitation, so failure episodes teach it too. Episodes split into training and
-validation as the other stages split them (``split_episodes``); the checkpoint keeps the weights
-with the lowest validation error near the gripper (:func:`selection_error`) and records the error
-(``record.json: results.validation``) split into the held object and the others by how far the
-gripper is from them. It does not resume: a cut run trains again (minutes).
+validation as the other stages split them (``split_episodes``). The checkpoint keeps the final
+weights (the cosine schedule ends at a learning rate of zero) and records their validation error
+(``record.json: results.validation``), split into the held object and the others by how far the
+gripper is from them, the validation curve (``results.validation_curve``) and the camera check
+(:func:`camera_check`). It does not resume: a cut run trains again (minutes).
+
+Why the final weights, not the best on validation: on runs/r27's data the seed-0 run scored best on its
+validation split at step 1000 (0.93 cm near the item, final weights 1.07) and that snapshot did not read
+the camera: with the camera frames shuffled its error rose only to 1.31 cm. On 120 rollouts that no
+estimator trained on (runs/r25/rollouts) it was 1.12 cm off, its final weights 0.58 (3.74 shuffled), and
+from the camera the policy it was attached to succeeded in 4 of 100 trials. Seven to fifty validation
+episodes are too few to pick among snapshots of one run.
 """
 
 from __future__ import annotations
@@ -199,12 +207,49 @@ def validation_report(net: ObjectStateEstimator, data: EstimatorData, rows: np.n
     return report
 
 
-def selection_error(report: dict[str, Any]) -> float:
-    """What the kept weights minimise: the xy error of objects not held within 5 cm of the gripper (where a
-    grasp is decided), else the overall error. The overall error is dominated by the few failure episodes
-    that throw the item out of view (on runs/r13's data 2.7 cm overall, 0.34 cm on its clean episodes)."""
+def near_error(report: dict[str, Any]) -> float:
+    """The error that decides a grasp: the xy error of objects not held within 5 cm of the gripper, else the
+    overall error. The overall error is dominated by the few failure episodes that throw the item out of view
+    (on runs/r13's data 2.7 cm overall, 0.34 cm on its clean episodes)."""
     near = report["by_gripper_distance_cm"].get("0-5")
     return float(near["object_xy_rms_cm"] if near else report["object_xy_rms_cm"])
+
+
+CAMERA_RATIO_MIN = 2.0
+""":func:`camera_check` passes when shuffling the camera frames multiplies the near-item error at least this
+much. Measured on runs/r27's data (near-item cm on its own validation split, true / shuffled): estimators that
+read the camera 0.43 / 2.46 (5.8x); the snapshot that did not 0.93 / 1.31 (1.4x)."""
+
+
+def camera_check(net: ObjectStateEstimator, data: EstimatorData, rows: np.ndarray, seed: int = 0) -> dict[str, Any]:
+    """Does ``net`` read its camera? Its :func:`near_error` on ``rows``, and again with the camera frames
+    permuted among those rows (each frame's robot state and truth kept). A net that predicts the item from the
+    arm's state alone (near the item the expert's hand is over it) loses little when its frames are
+    shuffled, and in closed loop its estimate follows the hand, so nothing corrects the hand's error.
+    ``reads_camera``: the ratio is at least :data:`CAMERA_RATIO_MIN`."""
+    rows_t = torch.from_numpy(rows)
+    subset = dataclasses.replace(data, images=data.images[rows_t], state=data.state[rows_t],
+                                 environment_state=data.environment_state[rows_t], episode=data.episode[rows],
+                                 grasp=None if data.grasp is None else data.grasp[rows_t])
+    every = np.arange(len(rows))
+    true = near_error(validation_report(net, subset, every))
+    order = torch.randperm(len(rows), generator=torch.Generator().manual_seed(seed))
+    moved = near_error(validation_report(net, dataclasses.replace(subset, images=subset.images[order]), every))
+    ratio = moved / max(true, 1e-6)
+    return {"near_cm": round(true, 3), "near_images_shuffled_cm": round(moved, 3), "ratio": round(ratio, 2),
+            "reads_camera": bool(ratio >= CAMERA_RATIO_MIN)}
+
+
+def camera_warning(results: dict[str, Any], where: str) -> str | None:
+    """The line to print when the estimator at ``where`` failed its :func:`camera_check` (its record's
+    ``results``); None when it passed or was not checked (trained before the check existed)."""
+    check = results.get("camera_check")
+    if not check or check["reads_camera"]:
+        return None
+    return (f"warning: the estimator {where} hardly reads its camera: near-item error {check['near_cm']} cm, "
+            f"{check['near_images_shuffled_cm']} cm with its camera frames shuffled (x{check['ratio']}, under "
+            f"x{CAMERA_RATIO_MIN}); in closed loop its estimate follows the hand. Retrain it with more data or "
+            "another seed (cortex pretrain-estimator --train seed=1) and attach it (cortex attach-estimator)")
 
 
 def train_estimator(data: str | Path | Sequence[str | Path], out: str | Path, config: EstimatorConfig | None = None,
@@ -235,7 +280,7 @@ def train_estimator(data: str | Path | Sequence[str | Path], out: str | Path, co
     warmup = max(1, train.steps // 20)  # 5 % linear warm-up, then a cosine decay to zero
     schedule = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: min((i + 1) / warmup, 0.5 * (1 + math.cos(
         math.pi * min(1.0, max(0, i + 1 - warmup) / max(1, train.steps - warmup))))))
-    best: tuple[float, dict[str, torch.Tensor], dict[str, Any], int] | None = None
+    curve: list[dict[str, float]] = []
     start = time.perf_counter()
     for step in range(1, train.steps + 1):
         rows = torch.from_numpy(rng.choice(train_rows, train.batch_size))
@@ -257,21 +302,20 @@ def train_estimator(data: str | Path | Sequence[str | Path], out: str | Path, co
                      **report}
             if log is not None:
                 log(entry)
-            score = selection_error(report)
-            if best is None or score < best[0]:
-                best = (score, {k: v.clone() for k, v in net.state_dict().items()}, report, step)
-    assert best is not None
+            curve.append({"step": step, "near_cm": near_error(report), "object_xy_rms_cm": report["object_xy_rms_cm"]})
+    camera = camera_check(net, d, val_rows, train.seed)
     mean_xy = d.environment_state[train_rows].reshape(len(train_rows), -1, POSE_WIDTH)[..., :2].mean(0)
     mean_error = (d.environment_state[val_rows].reshape(len(val_rows), -1, POSE_WIDTH)[..., :2] - mean_xy).norm(dim=-1)
     record = {"kind": KIND, "estimator": d.config.to_dict(), "train": train.to_dict(),
               "dataset": {"root": d.roots[0], "roots": list(d.roots), "fingerprint": d.fingerprint, "episodes": episodes,
                           "frames": int(len(d.episode)), "train_episodes": train_eps, "val_episodes": val_eps,
                           "cameras": [d.config.camera]},
-              "results": {"validation": {**best[2], "step": best[3]},
+              "results": {"validation": {**report, "step": train.steps}, "validation_curve": curve,
+                          "camera_check": camera,
                           "mean_predictor_xy_rms_cm": round(float(mean_error.pow(2).mean().sqrt()) * 100, 3)},
               "state": {"step": train.steps},
               "seconds": round(time.perf_counter() - start, 1)}
-    ckpt.save(out, {"estimator": best[1]}, record)
+    ckpt.save(out, {"estimator": net.state_dict()}, record)
     return record
 
 

@@ -252,6 +252,7 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
         estimator = part("estimator", lambda out, _: train_estimator(sources, out, train=estimator_train)["results"],
                          config.estimator_steps)
         summary["results"]["estimator_val"] = estimator.get("validation")
+        summary["results"]["estimator_camera_check"] = estimator.get("camera_check")
     if config.select_trials:
         selection = summary.setdefault("selection", {})
         for head in ("cortex", "reactive") if config.reactive else ("cortex",):
