@@ -289,7 +289,7 @@ def test_recipe_runs_every_part_and_a_rerun_skips_them(runs, tmp_path):
     run = tmp_path / "recipe"
     shutil.copytree(runs["data"], run / "data")  # the recipe collects only when RUN/data is empty
     config = RecipeConfig(task="pick_place", embodiment="single_ur", out=str(run), preset="tiny", observation="vision",
-                          encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8,
+                          episodes=12, encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8,
                           goal_dropout=0.25, model=(), reactive=True, progress=False)
     summary = run_recipe(config)
     assert set(summary["seconds"]) == {"encoder", "pro", "cortex", "reactive"}
@@ -303,6 +303,23 @@ def test_recipe_runs_every_part_and_a_rerun_skips_them(runs, tmp_path):
     assert again["seconds"] == summary["seconds"]  # nothing re-ran
 
 
+def test_recipe_refuses_a_dataset_in_place_it_would_not_have_collected(runs, tmp_path):
+    """RUN/data found in place is trained on as it is: another episode count or embodiment is refused before any
+    training, with the fix named, and nothing in the folder is touched."""
+    import shutil
+
+    from cortex_sdk.training.recipe import RecipeConfig, run_recipe
+
+    run = tmp_path / "recipe_reuse"
+    shutil.copytree(runs["data"], run / "data")  # 12 episodes on single_ur
+    for embodiment, episodes, match in (("single_ur", 200, "holds 12 episodes.*--set episodes=12"),
+                                        ("dual_ur", 12, "recorded on 'single_ur', not 'dual_ur'")):
+        with pytest.raises(DatasetError, match=match):
+            run_recipe(RecipeConfig(task="pick_place", embodiment=embodiment, out=str(run), episodes=episodes,
+                                    progress=False))
+    assert sorted(p.name for p in run.iterdir()) == ["data"]
+
+
 def test_recipe_in_the_state_mode_also_trains_the_object_state_estimator(runs, tmp_path):
     import shutil
 
@@ -312,7 +329,7 @@ def test_recipe_in_the_state_mode_also_trains_the_object_state_estimator(runs, t
     run = tmp_path / "recipe_state"
     shutil.copytree(runs["data"], run / "data")
     config = RecipeConfig(task="pick_place", embodiment="single_ur", out=str(run), preset="tiny", observation="state",
-                          encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8,
+                          episodes=12, encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8,
                           reactive=False, estimator_steps=20, rollout_episodes=1, time_limit_s=2.0, model=(),
                           progress=False)
     summary = run_recipe(config)
@@ -346,7 +363,7 @@ def test_recipe_runs_a_second_dagger_round_from_the_camera(runs, tmp_path):
     run = tmp_path / "recipe_dagger"
     shutil.copytree(runs["data"], run / "data")
     config = RecipeConfig(task="pick_place", embodiment="single_ur", out=str(run), preset="tiny", observation="state",
-                          encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8,
+                          episodes=12, encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8,
                           reactive=False, estimator_steps=20, rollout_episodes=1, camera_rollout_episodes=1,
                           time_limit_s=2.0, model=(), progress=False)
     summary = run_recipe(config)

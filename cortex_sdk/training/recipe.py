@@ -172,6 +172,24 @@ def _done(out: Path, steps: int) -> bool:
     return record.is_file() and json.loads(record.read_text())["state"]["step"] >= steps
 
 
+def check_reused_data(data: Path, config: RecipeConfig) -> None:
+    """A ``RUN/data`` this recipe did not collect is trained on as it is, so refuse one it would not have
+    written: another embodiment, or another episode count (a copy, or a stopped collection whose episodes stay
+    beside a copy: session 22's runs/r27 trained on 206 episodes where 200 were meant)."""
+    from cortex_sdk.data.reader import open_dataset
+    from cortex_sdk.errors import DatasetError
+
+    reader = open_dataset(data)
+    robot = reader.info.get("robot_type")
+    if robot and robot != config.embodiment:
+        raise DatasetError(f"{data} was recorded on {robot!r}, not {config.embodiment!r}; remove it to collect again "
+                           "or choose a new --out")
+    if reader.num_episodes != config.episodes:
+        raise DatasetError(f"{data} holds {reader.num_episodes} episodes but recipe.episodes is {config.episodes}; "
+                           "this recipe did not write it as it stands. Remove it to collect again, or pass "
+                           f"--set episodes={reader.num_episodes} to train on it as it is")
+
+
 def run_recipe(config: RecipeConfig) -> dict[str, Any]:
     """Run (or finish) every part of the recipe; returns and writes ``RUN/recipe.json``."""
     from cortex_sdk.data.collect import CollectConfig, collect
@@ -196,7 +214,10 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
         return result
 
     data = run / "data"
-    if not (data / "meta" / "info.json").is_file():
+    if (data / "meta" / "info.json").is_file():
+        if "data" not in seconds:  # not this recipe's own collection
+            check_reused_data(data, config)
+    else:
         part("data", lambda out, _: collect(CollectConfig(
             task=config.task, embodiment=config.embodiment, episodes=config.episodes, out=str(out),
             failure_rate=config.failure_rate, workers=config.workers, seed=config.seed,
