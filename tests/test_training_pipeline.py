@@ -289,8 +289,8 @@ def test_recipe_runs_every_part_and_a_rerun_skips_them(runs, tmp_path):
     run = tmp_path / "recipe"
     shutil.copytree(runs["data"], run / "data")  # the recipe collects only when RUN/data is empty
     config = RecipeConfig(task="pick_place", embodiment="single_ur", out=str(run), preset="tiny", observation="vision",
-                          episodes=12, encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8,
-                          goal_dropout=0.25, model=(), reactive=True, progress=False)
+                          episodes=12, encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8,
+                          finetune_batch_size=8, goal_dropout=0.25, model=(), reactive=True, progress=False)
     summary = run_recipe(config)
     assert set(summary["seconds"]) == {"encoder", "pro", "cortex", "reactive"}
     peaks = [summary["peak_rss_mb"][p] for p in ("encoder", "pro", "cortex", "reactive")]
@@ -329,7 +329,8 @@ def test_recipe_in_the_state_mode_also_trains_the_object_state_estimator(runs, t
     run = tmp_path / "recipe_state"
     shutil.copytree(runs["data"], run / "data")
     config = RecipeConfig(task="pick_place", embodiment="single_ur", out=str(run), preset="tiny", observation="state",
-                          episodes=12, encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8,
+                          episodes=12, encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8,
+                          finetune_batch_size=8,
                           reactive=False, estimator_steps=20, rollout_episodes=1, time_limit_s=2.0, model=(),
                           progress=False)
     summary = run_recipe(config)
@@ -363,7 +364,8 @@ def test_recipe_runs_a_second_dagger_round_from_the_camera(runs, tmp_path):
     run = tmp_path / "recipe_dagger"
     shutil.copytree(runs["data"], run / "data")
     config = RecipeConfig(task="pick_place", embodiment="single_ur", out=str(run), preset="tiny", observation="state",
-                          episodes=12, encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8, finetune_batch_size=8,
+                          episodes=12, encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8,
+                          finetune_batch_size=8,
                           reactive=False, estimator_steps=20, rollout_episodes=1, camera_rollout_episodes=1,
                           time_limit_s=2.0, model=(), progress=False)
     summary = run_recipe(config)

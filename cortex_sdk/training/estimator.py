@@ -17,8 +17,8 @@ Why the final weights, not the best on validation: on runs/r27's data the seed-0
 validation split at step 1000 (0.93 cm near the item, final weights 1.07) and that snapshot did not read
 the camera: with the camera frames shuffled its error rose only to 1.31 cm. On 120 rollouts that no
 estimator trained on (runs/r25/rollouts) it was 1.12 cm off, its final weights 0.58 (3.74 shuffled), and
-from the camera the policy it was attached to succeeded in 4 of 100 trials. Seven to fifty validation
-episodes are too few to pick among snapshots of one run.
+from the camera the policy it was attached to succeeded in 4 of 100 trials. A validation split of about
+fifty episodes is too small to pick among the snapshots of one run.
 """
 
 from __future__ import annotations
