@@ -59,9 +59,9 @@ def _deploy(checkpoint: Path, privileged: bool, k: int | None, seed: int, *extra
     from cortex_sdk.runtime.log import summarize
 
     log = OUT / f"deploy_seed{seed}{'_remote' if '--remote' in extra else ''}.jsonl"
-    # Deterministic chunks (--temperature 0), as every evaluation in the reports runs.
-    argv = ["deploy", "--embodiment", EMBODIMENT, "--task", TASK, "--seed", str(seed), "--log", str(log),
-            *([] if "--remote" in extra else ["--temperature", "0"]), *extra]
+    # The default action temperature (1): each decision draws fresh noise, so a trial re-homed after a protective
+    # stop does not replay the chunks that caused it (docs/results/pick_place.md, session 23, rule 10).
+    argv = ["deploy", "--embodiment", EMBODIMENT, "--task", TASK, "--seed", str(seed), "--log", str(log), *extra]
     if "--remote" not in extra:
         argv += ["--checkpoint", str(checkpoint)] + (["--privileged-state"] if privileged else [])
         argv += [] if k is None else ["--k", str(k)]
@@ -115,7 +115,7 @@ def main() -> int:
     from cortex_sdk.runtime.serve import PolicyServer
 
     torch.set_num_threads(1)
-    policy = LocalPolicy.from_checkpoint(checkpoint, registry.load_task(TASK), seed=0, action_temperature=0.0,
+    policy = LocalPolicy.from_checkpoint(checkpoint, registry.load_task(TASK), seed=0,
                                          privileged_state=args.privileged, k=k)
     with PolicyServer(policy, "127.0.0.1", 0) as server:
         served = (f"--checkpoint {checkpoint.name}" + (" --privileged-state" if args.privileged else "")
