@@ -68,6 +68,12 @@ class PlannerConfig(Config):
     action_temperature: float = 1.0
     """Scale of the action head's starting noise: 1 samples the learned distribution, 0 integrates
     from the noise mean (a deterministic chunk, no decision-to-decision jitter)."""
+    recovery_temperature: float | None = None
+    """The action temperature once the run has had an intervention (None: ``action_temperature`` throughout;
+    :meth:`temperature`). A re-homed robot facing a scene the stop left as it was gets the inputs it had
+    before, so at temperature 0 it replays the chunks that stopped it; sampling after the first stop breaks
+    the replay and leaves the run's first attempt deterministic. The deploy loop counts the interventions
+    and sends the count in each packet (``interventions``)."""
     risk_weight: float = RISK_WEIGHT
     """lambda in S = dp - lambda * rho + beta * d."""
     completion_weight: float = COMPLETION_WEIGHT
@@ -96,6 +102,8 @@ class PlannerConfig(Config):
                     f"planner.{field} = {value!r} must be None or an integer >= 1")
         require(0.0 <= self.action_temperature <= 1.0,
                 f"planner.action_temperature = {self.action_temperature} must lie in [0, 1]")
+        require(self.recovery_temperature is None or 0.0 <= self.recovery_temperature <= 1.0,
+                f"planner.recovery_temperature = {self.recovery_temperature} must be None or lie in [0, 1]")
         require(self.risk_weight >= 0, f"planner.risk_weight (lambda) = {self.risk_weight} must be >= 0")
         require(self.completion_weight >= 0, f"planner.completion_weight (beta) = {self.completion_weight} must be >= 0")
         require(math.isfinite(self.goal_guidance) and 0.0 <= self.goal_guidance <= 4.0,
@@ -106,6 +114,12 @@ class PlannerConfig(Config):
                 f"planner.eps = {self.eps} must hold at least one threshold, each >= 0")
         require(self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda"),
                 f"planner.device = {self.device!r} must be 'auto', 'cpu' or 'cuda[:N]'")
+
+    def temperature(self, interventions: int = 0) -> float:
+        """The action temperature of a decision made after ``interventions`` interventions in its run."""
+        if interventions > 0 and self.recovery_temperature is not None:
+            return self.recovery_temperature
+        return self.action_temperature
 
     @classmethod
     def from_thresholds(cls, thresholds: Thresholds, subtasks: Sequence[Subtask], **overrides: Any) -> "PlannerConfig":
@@ -216,8 +230,12 @@ class Planner:
 
     @torch.inference_mode()
     def decide(self, obs: ObservationBatch, *, generator: torch.Generator | None = None,
-               wm_noise: Tensor | None = None, action_noise: Tensor | None = None) -> Decision:
-        """One decision for a batch of observations (see the module docstring)."""
+               wm_noise: Tensor | None = None, action_noise: Tensor | None = None,
+               interventions: int = 0) -> Decision:
+        """One decision for a batch of observations (see the module docstring).
+
+        ``interventions``: how many the run has had so far; it picks the action temperature
+        (:meth:`PlannerConfig.temperature`)."""
         cfg, model = self.config, self.model
         obs = obs.to(self.device)
         timings: dict[str, float] = {}
@@ -248,10 +266,11 @@ class Planner:
                 timings["world_model"] = timings["pro"] = 0.0
             with self._timed(timings, "policy"):
                 direct = model.encoder.direct_observation(obs) if model.config.direct_dim else None
-                if action_noise is None and cfg.action_temperature != 1.0:
+                temperature = cfg.temperature(interventions)
+                if action_noise is None and temperature != 1.0:
                     shape = (b, model.config.action_horizon, model.policy.action_masks.shape[1])
                     gen_dev = generator.device if generator is not None else z_t.device
-                    action_noise = cfg.action_temperature * torch.randn(shape, generator=generator,
+                    action_noise = temperature * torch.randn(shape, generator=generator,
                                                                         device=gen_dev).to(z_t)
                 chunk = model.policy.sample(z_t, s_t, obs.embodiment, goal=goal,
                                             indicator=None if self.reactive else 1.0,

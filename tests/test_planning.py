@@ -136,6 +136,29 @@ def test_goal_guidance_interpolates_between_the_null_and_the_chosen_future() -> 
     assert torch.allclose(half, 0.5 * (one + zero), atol=1e-5)
 
 
+def test_the_recovery_temperature_acts_only_after_an_intervention(model) -> None:
+    """action_temperature 0 with recovery_temperature 1: until the run's first intervention each chunk is
+    the deterministic one (temperature 0); after it the head samples as at temperature 1, so a re-homed
+    robot does not replay the chunks that stopped it. Without a recovery temperature the count changes
+    nothing. (Same generator seed throughout: the world model's candidates are sampled from it too.)"""
+    obs = observations(model, batch=2)
+
+    def chunk(seed: int, interventions: int, **settings) -> torch.Tensor:
+        planner = Planner(model, PlannerConfig(k=2, device="cpu", **settings))
+        return planner.decide(obs, generator=torch.Generator().manual_seed(seed), interventions=interventions).chunk
+
+    recovering = dict(action_temperature=0.0, recovery_temperature=1.0)
+    deterministic, sampled = chunk(0, 0, action_temperature=0.0), chunk(0, 0, action_temperature=1.0)
+    assert not torch.allclose(deterministic, sampled, atol=1e-4)
+    assert torch.equal(chunk(0, 0, **recovering), deterministic)
+    assert torch.equal(chunk(0, 1, **recovering), sampled) and torch.equal(chunk(0, 4, **recovering), sampled)
+    assert torch.equal(chunk(0, 3, action_temperature=0.0), deterministic)
+    assert PlannerConfig(action_temperature=0.0, recovery_temperature=1.0).temperature(2) == 1.0
+    assert PlannerConfig(action_temperature=0.5).temperature(2) == 0.5
+    with pytest.raises(ConfigError, match="recovery_temperature"):
+        PlannerConfig(recovery_temperature=1.5)
+
+
 def test_goal_guidance_needs_a_head_that_knows_the_null_token(model) -> None:
     with pytest.raises(ConfigError, match="goal_dropout"):
         Planner(model, PlannerConfig(device="cpu", goal_guidance=0.5))

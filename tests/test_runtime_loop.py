@@ -247,3 +247,44 @@ def test_the_loop_shortens_the_gil_switch_interval_while_it_runs_and_restores_it
         deploy(backend, Broken(_policy(emb, task)), DeployConfig(seed=3, seconds=5.0), cameras=camera_names(emb))
     backend.close()
     assert sys.getswitchinterval() == before
+
+
+class IntoTheTable:
+    """A real planner whose chunks are replaced by a straight drive down (gripper open), so that the
+    simulation's protective stop must re-home the arm; it records each packet's intervention count."""
+
+    def __init__(self, policy):
+        self.policy, self.counts = policy, []
+
+    def plan(self, packet):
+        self.counts.append(packet["interventions"])
+        result = self.policy.plan(packet)
+        result.chunk[:] = 0.0
+        result.chunk[:, 2] = -0.03 * np.arange(1, result.chunk.shape[0] + 1)
+        result.chunk[:, 3:9] = (1, 0, 0, 0, 1, 0)
+        return result
+
+    def health(self):
+        return self.policy.health()
+
+    def close(self):
+        pass
+
+
+def test_each_packet_carries_the_interventions_the_run_has_had(setup, tmp_path):
+    """The planner's recovery temperature needs to know that the robot was re-homed: every packet sent
+    after the n-th intervention says n, and the first ones 0."""
+    emb, task = setup
+    backend = SimBackend(emb, task)
+    policy = IntoTheTable(_policy(emb, task))
+    deploy(backend, policy, DeployConfig(seed=5, seconds=8.0), log_path=tmp_path / "stops.jsonl",
+           cameras=camera_names(emb))
+    backend.close()
+    records = read_log(tmp_path / "stops.jsonl")
+    stops = [r["tick"] for r in records if r["type"] == "event" and r["kind"] == "intervention"]
+    decisions = [r for r in records if r["type"] == "decision"]
+    assert len(stops) >= 2, "driving into the table must trigger interventions"
+    assert decisions and len(policy.counts) >= len(decisions)  # the last request may still be in flight at the end
+    for decision in decisions:
+        assert policy.counts[decision["index"]] == sum(tick <= decision["obs_tick"] for tick in stops)
+    assert policy.counts[0] == 0 and max(policy.counts) >= 2

@@ -46,6 +46,8 @@ def test_round_trip_matches_local_planning_and_survives_bad_messages(world):
         np.testing.assert_allclose(remote.chunk, local.chunk, rtol=0, atol=1e-6)
         assert remote.chosen == local.chosen and remote.chunk.shape == (12, 20)
         assert remote.timings_ms["server_inference"] > 0
+        from cortex_sdk.runtime.serve import decode_packet, encode_packet  # the count the recovery temperature reads
+        assert decode_packet(json.loads(json.dumps(encode_packet({**packet, "interventions": 3}))))["interventions"] == 3
 
         with connect(server.url) as raw:
             for bad, needle in [
@@ -147,6 +149,8 @@ def test_values_beyond_float32_are_refused_and_replies_are_strict_json(world):
             ({**obs, "state": [1e308] * len(obs["state"])}, "not finite in float32"),  # was a plan reply full of NaN
             ({**obs, "force": [3.5e38] + [0.0] * 5}, "not finite in float32"),
             ({**obs, "environment_state": [-1e39] * 9}, "not finite in float32"),
+            ({**obs, "interventions": -1}, "'interventions' must be a count"),
+            ({**obs, "interventions": "two"}, "'interventions' must be a count"),
         ]:
             raw.send(json.dumps({"type": "plan", "id": 1, "observation": bad}))
             reply = _strict(raw.recv(timeout=30))

@@ -48,6 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         help="how a new chunk takes over from the running one (default crossfade)")
     parser.add_argument("--temperature", type=types.nonneg_float, default=1.0,
                         help="scale of the action head's starting noise (0: deterministic chunks; default 1)")
+    parser.add_argument("--recovery-temperature", type=types.nonneg_float, default=None,
+                        help="the temperature after the run's first intervention (default: --temperature throughout)")
     parser.add_argument("--goal-guidance", type=types.nonneg_float, default=None,
                         help="w in v_null + w (v_goal - v_null): how far the Cortex head trusts the chosen future "
                              "(needs a head finetuned with --objective goal_dropout=...; default 1)")
@@ -134,7 +136,8 @@ def _policy(args: argparse.Namespace, embodiment: Any, task: Any) -> Any:
     torch.set_num_threads(max(1, args.threads))
     if args.checkpoint is not None:
         policy = LocalPolicy.from_checkpoint(args.checkpoint, task, seed=args.seed, k=args.k, wm_steps=args.wm_steps,
-                                             action_temperature=args.temperature, weights=args.weights,
+                                             action_temperature=args.temperature,
+                                             recovery_temperature=args.recovery_temperature, weights=args.weights,
                                              goal_guidance=args.goal_guidance, estimator=args.estimator,
                                              privileged_state=args.privileged_state)
         estimator = policy.description["estimator"]

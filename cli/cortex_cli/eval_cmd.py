@@ -100,6 +100,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     parser.add_argument("--temperature", type=types.nonneg_float, default=default["action_temperature"],
                         help="scale of the action head's starting noise "
                              f"(0: deterministic chunks; default {default['action_temperature']})")
+    parser.add_argument("--recovery-temperature", type=types.nonneg_float, default=None,
+                        help="the temperature after a trial's first intervention (default: --temperature throughout); "
+                             "with --temperature 0, a re-homed trial samples instead of replaying the chunks that "
+                             "stopped it")
     parser.add_argument("--goal-guidance", type=types.nonneg_float, default=default["goal_guidance"],
                         help="w in v_null + w (v_goal - v_null): how far the Cortex head trusts the chosen future "
                              "(needs a head finetuned with --objective goal_dropout=...; "
@@ -167,6 +171,7 @@ def _handle(args: argparse.Namespace) -> int:
             seed_start=_eval_defaults()["seed_start"] if args.seed_start is None else args.seed_start,
             time_limit_s=args.time_limit, camera_size=args.camera_size, videos=not args.no_videos,
             failure=args.failure, threads=args.threads, lead_ticks=args.lead_ticks, blend=args.blend, action_temperature=args.temperature,
+            recovery_temperature=args.recovery_temperature,
             goal_guidance=args.goal_guidance, weights=args.weights, randomize=args.randomize,
             estimator=None if args.estimator is None else str(args.estimator), privileged_state=args.privileged_state)
         results = run_evaluation(config, progress=not args.quiet)
@@ -189,7 +194,8 @@ def _check_remote_flags(args: argparse.Namespace) -> None:
 
     default = _eval_defaults()
     given = [flag for flag, value in (("--baseline", args.baseline), ("--checkpoint", args.checkpoint), ("--k", args.k),
-                                      ("--estimator", args.estimator)) if value is not None]
+                                      ("--estimator", args.estimator),
+                                      ("--recovery-temperature", args.recovery_temperature)) if value is not None]
     given += ["--privileged-state"] if args.privileged_state else []
     given += [flag for flag, value, name in (("--temperature", args.temperature, "action_temperature"),
                                              ("--goal-guidance", args.goal_guidance, "goal_guidance"),

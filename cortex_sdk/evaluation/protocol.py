@@ -107,6 +107,9 @@ class EvalConfig(Config):
     """How each new chunk takes over from the running one (:class:`~cortex_sdk.runtime.DeployConfig`)."""
     action_temperature: float = 1.0
     """Scale of the action head's starting noise (:class:`~cortex_sdk.planning.PlannerConfig`; 0: deterministic)."""
+    recovery_temperature: float | None = None
+    """The action temperature after a trial's first intervention (None: ``action_temperature`` throughout;
+    :attr:`~cortex_sdk.planning.PlannerConfig.recovery_temperature`)."""
     goal_guidance: float = 1.0
     """How far the Cortex head trusts the chosen imagined future (:attr:`~cortex_sdk.planning.PlannerConfig.goal_guidance`;
     other values than 1 need a head trained with ``goal_dropout``)."""
@@ -367,6 +370,7 @@ def _policy_trial(config: EvalConfig, k: int | None, seed: int) -> TrialRecord:
     else:
         policy = _cached(f"policy:{k}", lambda: LocalPolicy.from_checkpoint(
             config.checkpoint, task, seed=seed, k=k, action_temperature=config.action_temperature,
+            recovery_temperature=config.recovery_temperature,
             weights=config.weights, estimator=config.estimator, privileged_state=config.privileged_state,
             selection="random" if config.method == "cortex_random_select" else None,
             goal_guidance=None if config.method == "reactive" else config.goal_guidance))
@@ -491,7 +495,7 @@ def check_planner(config: EvalConfig, ks: list[int | None]) -> None:
 
     for k in ks:
         PlannerConfig(**({} if k is None else {"k": k}), action_temperature=config.action_temperature,
-                      goal_guidance=config.goal_guidance)
+                      recovery_temperature=config.recovery_temperature, goal_guidance=config.goal_guidance)
 
 
 def with_estimator(config: EvalConfig) -> EvalConfig:

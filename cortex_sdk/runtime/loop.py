@@ -222,6 +222,8 @@ class Deployment:
         """The running chunk as (tick of its row 0, absolute targets), for the blend of the next one."""
         self.pending: _Pending | None = None
         self.errors_in_row = 0
+        self.interventions = 0
+        """Interventions so far in this run, sent with each packet (``PlannerConfig.recovery_temperature``)."""
         self.last_problem: str | None = None
         self.overruns = 0
         self.frame: np.ndarray | None = None
@@ -233,7 +235,7 @@ class Deployment:
     # ------------------------------------------------------------------ decisions
     def _submit(self, pool: concurrent.futures.ThreadPoolExecutor) -> None:
         obs = self.backend.observe(render=True)
-        packet = observation_packet(obs, self.backend.embodiment.name, self.cameras)
+        packet = observation_packet(obs, self.backend.embodiment.name, self.cameras, interventions=self.interventions)
         future = pool.submit(_plan_timed, self.policy, packet)
         self.pending = _Pending(self.decisions, self.tick, self.chunk_end, np.array(obs.ee_poses), time.perf_counter(),
                                 future, object_state=packet.get("environment_state"))
@@ -389,6 +391,7 @@ class Deployment:
                 self.tick += 1
                 if step.intervention is not None:
                     iv = step.intervention
+                    self.interventions += 1
                     self.log.write({"type": "event", "kind": "intervention", "tick": self.tick,
                                     "cause": iv.cause.value, "detail": iv.detail, "remedy": iv.remedy})
                     self.chunk_end = self.running = None

@@ -317,7 +317,8 @@ class LocalPolicy:
     def plan(self, packet: dict[str, Any]) -> PlanResult:
         """Packet -> :class:`PlanResult` (module docstring)."""
         start = time.perf_counter()
-        decision = self.planner.decide(self.batch(packet), generator=self.generator)
+        decision = self.planner.decide(self.batch(packet), generator=self.generator,
+                                       interventions=int(packet.get("interventions") or 0))
         if self.on_decision is not None:
             self.on_decision(decision)
         chunk = self.actions.snap_gripper(self.actions.unnormalize(decision.chunk[0])).double().cpu().numpy()
@@ -378,6 +379,10 @@ def check_packet(packet: Any, dtype: Any = np.float32) -> None:
                 f"{np.dtype(dtype).name} (first at index {int(bad[0])}: {float(arr[bad[0]]):.3g}; "
                 f"|x| must stay below {float(np.finfo(dtype).max):.3g}); send finite numbers"
             )
+    count = packet.get("interventions")
+    if count is not None and (isinstance(count, bool) or not isinstance(count, (int, np.integer)) or count < 0):
+        raise ModelError(f"observation packet field 'interventions' must be a count >= 0 (the run's interventions so "
+                         f"far) or absent, got {count!r}")
     for name, image in packet["images"].items():
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
             raise ModelError(f"camera {name!r}: expected an (H, W, 3) uint8 image, got "
@@ -400,11 +405,13 @@ def policy_controller(policy: Any, embodiment: str, cameras: tuple[str, ...] | N
     return controller
 
 
-def observation_packet(obs: Any, embodiment: str, cameras: tuple[str, ...] | None = None) -> dict[str, Any]:
-    """The packet of a simulated (or real) :class:`~cortex_sdk.sim.env.Observation`."""
+def observation_packet(obs: Any, embodiment: str, cameras: tuple[str, ...] | None = None,
+                       interventions: int = 0) -> dict[str, Any]:
+    """The packet of a simulated (or real) :class:`~cortex_sdk.sim.env.Observation`; ``interventions``: the
+    run's interventions so far (:attr:`~cortex_sdk.planning.PlannerConfig.recovery_temperature`)."""
     images = {k: v for k, v in obs.images.items() if cameras is None or k in cameras}
     env = obs.environment_vector() if hasattr(obs, "environment_vector") else None
     return {"embodiment": embodiment, "instruction": obs.instruction, "state": obs.state_vector(),
             "force": np.asarray(obs.force_torque, dtype=np.float32).reshape(-1), "images": images,
-            "environment_state": None if env is None or not env.size else env}
+            "environment_state": None if env is None or not env.size else env, "interventions": int(interventions)}
 

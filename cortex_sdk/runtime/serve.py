@@ -97,7 +97,8 @@ def encode_packet(packet: dict[str, Any]) -> dict[str, Any]:
     return {"embodiment": packet["embodiment"], "instruction": packet["instruction"],
             "state": np.asarray(packet["state"], dtype=float).tolist(),
             "force": None if force is None else np.asarray(force, dtype=float).tolist(), "images": images,
-            "environment_state": None if env is None else np.asarray(env, dtype=float).tolist()}
+            "environment_state": None if env is None else np.asarray(env, dtype=float).tolist(),
+            "interventions": packet.get("interventions")}
 
 
 def decode_packet(data: Any) -> dict[str, Any]:
@@ -122,7 +123,8 @@ def decode_packet(data: Any) -> dict[str, Any]:
             raise ModelError(f"camera {name!r}: {len(raw)} bytes do not fill shape {shape}")
         images[name] = np.frombuffer(raw, dtype=np.uint8).reshape(shape)
     return {"embodiment": data.get("embodiment"), "instruction": data.get("instruction"), "state": data.get("state"),
-            "force": data.get("force"), "images": images, "environment_state": data.get("environment_state")}
+            "force": data.get("force"), "images": images, "environment_state": data.get("environment_state"),
+            "interventions": data.get("interventions")}
 
 
 def is_loopback(host: str) -> bool:
