@@ -30,7 +30,19 @@ def _policy(emb, task, seed=0):
                                  seed=seed, k=3)
 
 
-class Faulty:
+class _Wrapped:
+    """A real planner behind a wrapper: health and close pass through to it."""
+
+    policy: LocalPolicy
+
+    def health(self):
+        return self.policy.health()
+
+    def close(self):
+        pass
+
+
+class Faulty(_Wrapped):
     """A real planner whose chosen decisions are corrupted (NaN) or delayed: fault injection, not a stand-in."""
 
     def __init__(self, policy, nan_at=(), slow_at=(), delay_s=0.6):
@@ -46,12 +58,6 @@ class Faulty:
         if index in self.slow_at:
             time.sleep(self.delay_s)
         return result
-
-    def health(self):
-        return self.policy.health()
-
-    def close(self):
-        pass
 
 
 def test_seeded_deploy_completes_and_logs_every_decision(setup, tmp_path):
@@ -249,7 +255,7 @@ def test_the_loop_shortens_the_gil_switch_interval_while_it_runs_and_restores_it
     assert sys.getswitchinterval() == before
 
 
-class IntoTheTable:
+class IntoTheTable(_Wrapped):
     """A real planner whose chunks are replaced by a straight drive down (gripper open), so that the
     simulation's protective stop must re-home the arm; it records each packet's intervention count."""
 
@@ -263,12 +269,6 @@ class IntoTheTable:
         result.chunk[:, 2] = -0.03 * np.arange(1, result.chunk.shape[0] + 1)
         result.chunk[:, 3:9] = (1, 0, 0, 0, 1, 0)
         return result
-
-    def health(self):
-        return self.policy.health()
-
-    def close(self):
-        pass
 
 
 def test_each_packet_carries_the_interventions_the_run_has_had(setup, tmp_path):
