@@ -270,8 +270,7 @@ class Planner:
                 if action_noise is None and temperature != 1.0:
                     shape = (b, model.config.action_horizon, model.policy.action_masks.shape[1])
                     gen_dev = generator.device if generator is not None else z_t.device
-                    action_noise = temperature * torch.randn(shape, generator=generator,
-                                                                        device=gen_dev).to(z_t)
+                    action_noise = temperature * torch.randn(shape, generator=generator, device=gen_dev).to(z_t)
                 chunk = model.policy.sample(z_t, s_t, obs.embodiment, goal=goal,
                                             indicator=None if self.reactive else 1.0,
                                             steps=cfg.action_steps, noise=action_noise, generator=generator,

@@ -13,7 +13,7 @@ from cortex_sdk import registry
 from cortex_sdk.data.features import camera_names, state_names
 from cortex_sdk.errors import ConfigError, ModelError
 from cortex_sdk.runtime import DeployConfig, LocalPolicy, SimBackend, deploy, observation_packet
-from cortex_sdk.runtime.serve import PolicyServer, RemotePolicy
+from cortex_sdk.runtime.serve import PolicyServer, RemotePolicy, decode_packet, encode_packet
 
 torch.set_num_threads(1)
 
@@ -46,7 +46,7 @@ def test_round_trip_matches_local_planning_and_survives_bad_messages(world):
         np.testing.assert_allclose(remote.chunk, local.chunk, rtol=0, atol=1e-6)
         assert remote.chosen == local.chosen and remote.chunk.shape == (12, 20)
         assert remote.timings_ms["server_inference"] > 0
-        from cortex_sdk.runtime.serve import decode_packet, encode_packet  # the count the recovery temperature reads
+        # the count the recovery temperature reads survives the wire
         assert decode_packet(json.loads(json.dumps(encode_packet({**packet, "interventions": 3}))))["interventions"] == 3
 
         with connect(server.url) as raw:

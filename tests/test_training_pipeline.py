@@ -330,8 +330,8 @@ def test_recipe_in_the_state_mode_also_trains_the_object_state_estimator(runs, t
     shutil.copytree(runs["data"], run / "data")
     config = RecipeConfig(task="pick_place", embodiment="single_ur", out=str(run), preset="tiny", observation="state",
                           episodes=12, encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8,
-                          finetune_batch_size=8,
-                          reactive=False, estimator_steps=20, rollout_episodes=1, time_limit_s=2.0, model=(),
+                          finetune_batch_size=8, reactive=False, estimator_steps=20, rollout_episodes=1, time_limit_s=2.0,
+                          model=(),
                           progress=False)
     summary = run_recipe(config)
     assert set(summary["seconds"]) == {"encoder", "pro", "cortex", "rollouts", "estimator"}
@@ -365,8 +365,8 @@ def test_recipe_runs_a_second_dagger_round_from_the_camera(runs, tmp_path):
     shutil.copytree(runs["data"], run / "data")
     config = RecipeConfig(task="pick_place", embodiment="single_ur", out=str(run), preset="tiny", observation="state",
                           episodes=12, encoder_steps=6, pro_steps=6, finetune_steps=6, batch_size=8,
-                          finetune_batch_size=8,
-                          reactive=False, estimator_steps=20, rollout_episodes=1, camera_rollout_episodes=1,
+                          finetune_batch_size=8, reactive=False, estimator_steps=20, rollout_episodes=1,
+                          camera_rollout_episodes=1,
                           time_limit_s=2.0, model=(), progress=False)
     summary = run_recipe(config)
     assert set(summary["seconds"]) == {"encoder", "pro", "cortex", "rollouts", "estimator_round1", "rollouts_camera",
