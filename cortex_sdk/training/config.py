@@ -51,8 +51,15 @@ class TrainConfig(Config):
     min_lr_ratio: float = 0.1
     grad_clip: float = 1.0
     """Global gradient-norm clip (0 disables)."""
-    ema_decay: float = 0.995
-    """0 disables the EMA (the EMA file then equals the live weights)."""
+    ema_decay: float = 0.9995
+    """0 disables the EMA (the EMA file then equals the live weights). The warm-up caps ``d_n`` below
+    0.995 until step 1790 and below 0.9991 at step 10 000, so this matters only for long runs. Why so
+    long a window: in behaviour cloning the rollouts of consecutive iterates differ far more than their
+    losses do (SGD noise amplified by the closed loop; Block et al. 2024, "Butterfly effects of SGD
+    noise"), and averaging the iterates damps it. Measured on pick_place/single_ur (session 26,
+    docs/results/pick_place.md): the recipe's Cortex head, the same raw weights with 0.9995 in place of
+    0.995, succeeded in 183 against 177 of 200 paired diagnosis trials from the camera, with 393 against
+    541 interventions."""
     seed: int = _flag(0, "seed of initialisation, episode split, batch order and noise")
     save_every: int = _flag(100, "steps between checkpoints")
     """Steps between checkpoints (a SIGKILL loses at most this many); the last step is always saved."""
