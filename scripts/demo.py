@@ -1,18 +1,16 @@
 """`make demo`: plan-and-act deployment in simulation with a trained checkpoint, a video and a short report.
 
-1. The checkpoint: ``scripts/demo_checkpoint/pick_place_single_ur_state`` (shipped): a Cortex head in the
-   settings of the default recipe (a 256-wide, 3-layer action head on the ``tiny`` preset with goal dropout
-   0.5, 10 000 steps on 200 demonstrations; it reads the robot state and the item's pose), trained on the
-   data of the recipe run ``runs/d8`` (at ``d884be1``), chosen on validation seeds 50000-50049 (50/50).
-   It acts from the wrist camera: the estimator attached to it (``pick_place_single_ur_state/estimator``,
-   540 KB, ``runs/est4``: trained on 200 demonstrations and 120 of this head's own rollouts) estimates the
-   item's pose from the camera and the robot state, and the head plans from that estimate, never from the
-   simulation's poses. Over evaluation seeds 100000-100049 the pair succeeded in 0.98 [0.90, 1.00]
-   (docs/results/pick_place.md). ``--privileged`` plans on the simulation's poses instead
-   (``cortex deploy --privileged-state``). ``--retrain`` runs the default recipe (``cortex train --task
-   pick_place --embodiment single_ur``, 26 minutes on 2 cores at ``bd29738``) and deploys what it trained; three runs
-   of those settings gave Cortex heads that succeeded from the camera in 18/20, 15/20 and 19/20 validation
-   seeds (docs/training.md).
+1. The checkpoint: ``scripts/demo_checkpoint/pick_place_single_ur_state`` (shipped): the output of the
+   one-command default recipe, ``cortex train --task pick_place --embodiment single_ur`` (``runs/r32`` at
+   ``d9f8a08``, no flag; a 256-wide, 3-layer Cortex head on the ``tiny`` preset, 10 000 steps on 200
+   demonstrations, deploying its weights' average over the last ~1100 steps; it reads the robot state and the
+   item's pose). It acts from the wrist camera: the estimator the recipe attached to it
+   (``pick_place_single_ur_state/estimator``, 540 KB, trained on the 200 demonstrations and 120 of this head's
+   own rollouts) estimates the item's pose from the camera and the robot state, and the head plans from that
+   estimate, never from the simulation's poses. Evaluated once on the fresh seeds 140000-140099 it succeeded in
+   0.94 [0.88, 0.97] at k = 4 (docs/results/pick_place.md, session 26). ``--privileged`` plans on the
+   simulation's poses instead (``cortex deploy --privileged-state``). ``--retrain`` runs the same recipe again
+   (about 26 minutes on 2 cores) and deploys what it trained.
 2. ``cortex deploy`` on pick_place / single_ur for three held-out seeds (100000-100002, seeds no
    demonstration was recorded with): the first paced in real time (30 Hz on the wall clock) with a
    video, the others as fast as the simulation runs (deadlines still counted in robot time, see
@@ -37,9 +35,7 @@ OUT = ROOT / "outputs" / "demo"
 TASK, EMBODIMENT = "pick_place", "single_ur"
 RECIPE = dict(task=TASK, embodiment=EMBODIMENT)
 """The default recipe (RecipeConfig's defaults: the Cortex head, no reactive baseline)."""
-SHIPPED_K = 2
-"""Candidate futures per decision for the shipped checkpoint: the budget its 0.98 was measured with. A retrained
-head plans with pick_place's own default (4 since session 21, docs/results/pick_place.md)."""
+
 SEEDS = (100000, 100001, 100002)
 """Held-out seeds: no demonstration of the recipe (seeds 0-199) was recorded with them."""
 
@@ -49,7 +45,7 @@ def _retrain() -> Path:
 
     out = ROOT / "runs" / "demo"
     print(f"$ cortex train --task {TASK} --embodiment {EMBODIMENT} --out {out}  (the default recipe; "
-          "26 minutes on 2 cores at bd29738)", flush=True)
+          "about 26 minutes on 2 cores)", flush=True)
     run_recipe(RecipeConfig(out=str(out), progress=False, **RECIPE))
     return out
 
@@ -103,7 +99,7 @@ def main() -> int:
     seeds = SEEDS[: args.seeds]
     print("observations: " + ("the simulation's object poses (--privileged)" if estimator is None else
                               "the wrist camera through the object-state estimator attached to the checkpoint"))
-    k = None if run is not None else SHIPPED_K
+    k = None  # pick_place's own budget (4), the one the shipped checkpoint was evaluated with
     runs = [_deploy(checkpoint, args.privileged, k, seeds[0], "--real-time", "--video",
                     str(OUT / f"deploy_seed{seeds[0]}.mp4"))]
     runs += [_deploy(checkpoint, args.privileged, k, seed) for seed in seeds[1:]]
