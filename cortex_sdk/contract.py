@@ -288,6 +288,10 @@ class Embodiment(abc.ABC):
     tasks: ClassVar[tuple[str, ...]] = ()
     """Tasks this embodiment opts in to beyond those whose ``Task.embodiments`` name it (a
     third-party robot joining a built-in task whose scene derives from the workspace box)."""
+    recipe_model: ClassVar[tuple[str, ...]] = ()
+    """``ModelConfig`` overrides (``KEY=VALUE``) the default recipe (``cortex train``) applies on this
+    robot after its own defaults (:func:`cortex_sdk.training.recipe.default_model`); explicit ``--model``
+    flags still win. Empty: the recipe's defaults. For settings measured to suit one robot better."""
 
     @property
     @abc.abstractmethod

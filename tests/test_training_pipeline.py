@@ -382,6 +382,40 @@ def test_recipe_runs_a_second_dagger_round_from_the_camera(runs, tmp_path):
                      camera_rollout_episodes=1)
 
 
+def test_recipe_head_follows_the_embodiment_and_explicit_flags_win(tmp_path, monkeypatch):
+    """The recipe's 256 x 3 head, unless the embodiment names its own (the humanoid: 64 x 2); a run's own
+    ``model`` replaces both, and ``cortex train --model`` appends to them, so the flag wins."""
+    from cortex_sdk.models.config import ModelConfig
+    from cortex_sdk.training.recipe import RecipeConfig, default_model, recipe_model
+
+    def head(overrides):
+        cfg = ModelConfig().override(list(overrides))
+        return cfg.policy_dim, cfg.policy_layers
+
+    assert head(default_model("single_ur")) == head(default_model("dual_ur")) == (256, 3)
+    assert head(default_model("humanoid")) == (64, 2)
+    assert recipe_model(RecipeConfig(task="pick_place", embodiment="humanoid", out=str(tmp_path), model=())) == []
+    seen = {}
+
+    def run_recipe(config):
+        seen["config"] = config
+        return {"results": {}, "seconds": {}, "total_seconds": 0.0}
+
+    monkeypatch.setattr("cortex_sdk.training.recipe.run_recipe", run_recipe)
+    from cortex_cli.main import main
+
+    assert main(["train", "--task", "pick_place", "--embodiment", "humanoid", "--out", str(tmp_path / "r"),
+                 "--model", "policy_dim=128"]) == 0
+    assert head(recipe_model(seen["config"])) == (128, 2)  # the flag over the humanoid's 64, its 2 layers kept
+
+    from cortex_sdk import registry
+    from cortex_sdk.errors import PluginValidationError
+
+    monkeypatch.setattr(type(registry.load_embodiment("humanoid")), "recipe_model", ("policy_width=64",))
+    with pytest.raises(PluginValidationError, match="humanoid.*recipe_model.*policy_width"):
+        default_model("humanoid")  # a plugin's bad setting is named before any training
+
+
 def test_recipe_widens_the_state_to_a_two_arm_dataset(tmp_path):
     """dual_ur records a 44-entry robot state; the tiny preset's state_dim is 32."""
     from cortex_sdk.data.collect import CollectConfig, collect

@@ -120,10 +120,10 @@ class RecipeConfig(Config):
     """Action temperature of the validation trials: as the evaluation that follows (the reports use 0)."""
     seed: int = 0
     progress: bool = True
-    model: tuple[str, ...] = ("policy_dim=256", "policy_layers=3")
+    model: tuple[str, ...] | None = None
     """``ModelConfig`` overrides (``KEY=VALUE``) for the encoder, hence every part; ``state_dim`` and
-    ``force_dim`` are widened to the dataset's by themselves. Default: a 256-wide, 3-layer action head on
-    the ``tiny`` preset (the heads of docs/results/pick_place.md)."""
+    ``force_dim`` are widened to the dataset's by themselves. None: the recipe's, :func:`default_model`
+    (a 256-wide, 3-layer action head unless the embodiment says otherwise); ``()``: the preset's own head."""
 
     def __post_init__(self) -> None:
         for name in ("episodes", "encoder_steps", "pro_steps", "finetune_steps", "batch_size", "finetune_batch_size",
@@ -146,6 +146,32 @@ class RecipeConfig(Config):
         self.finetune_stage = str(self.finetune_stage)
         # FinetuneConfig's own checks of stage and head_failures, before collection starts.
         FinetuneConfig(stage=self.finetune_stage, head_failures=self.head_failures, goal_dropout=self.goal_dropout)
+
+
+RECIPE_MODEL = ("policy_dim=256", "policy_layers=3")
+"""The recipe's ``ModelConfig`` overrides on every embodiment: a 256-wide, 3-layer action head on the ``tiny``
+preset (the heads of docs/results/pick_place.md); an embodiment's ``recipe_model`` follows (:func:`default_model`)."""
+
+
+def default_model(embodiment: str) -> tuple[str, ...]:
+    """The recipe's model overrides on ``embodiment``: :data:`RECIPE_MODEL`, then the embodiment's
+    ``recipe_model`` (the last of a key wins)."""
+    from cortex_sdk import registry
+    from cortex_sdk.errors import ConfigError, PluginValidationError
+    from cortex_sdk.models.config import ModelConfig
+
+    own = tuple(type(registry.load_embodiment(embodiment)).recipe_model)
+    try:
+        ModelConfig().override(list(own))
+    except ConfigError as exc:
+        raise PluginValidationError(f"embodiment {embodiment!r}: recipe_model {own} is not a list of ModelConfig "
+                                    f"overrides ({exc}); fix the plugin's recipe_model") from exc
+    return (*RECIPE_MODEL, *own)
+
+
+def recipe_model(config: RecipeConfig) -> list[str]:
+    """The model overrides ``config`` trains with: its own ``model``, or :func:`default_model` when it has none."""
+    return list(default_model(config.embodiment) if config.model is None else config.model)
 
 
 def _train(config: RecipeConfig, steps: int, batch_size: int | None = None, keep: int = 0) -> TrainConfig:
@@ -199,6 +225,7 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
     summary_path = run / "recipe.json"
     summary: dict[str, Any] = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
     summary["config"] = config.to_dict()
+    summary["model"] = recipe_model(config)  # the overrides in effect (defaults, the embodiment's, the run's)
     seconds: dict[str, float] = summary.setdefault("seconds", {})
     peak: dict[str, float] = summary.setdefault("peak_rss_mb", {})
 
@@ -223,7 +250,7 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
             failure_rate=config.failure_rate, workers=config.workers, seed=config.seed,
             time_limit_s=config.time_limit_s, camera_size=config.camera_size, action_noise=config.action_noise),
             progress=config.progress).to_dict())
-    model = [*fitting_overrides(data, config.preset, config.observation), *config.model]  # explicit overrides win
+    model = [*fitting_overrides(data, config.preset, config.observation), *recipe_model(config)]  # explicit win
     enc = part("encoder", lambda out, resume: pretrain_encoder(
         data, out, preset_name=config.preset, model_overrides=model, train=_train(config, config.encoder_steps),
         resume=resume), config.encoder_steps)

@@ -44,6 +44,10 @@ class Humanoid(URDFEmbodiment):
 
     name = "humanoid"
     summary = "Unitree G1 on a fixed base: waist + two 7-DoF arms with parallel-jaw grippers"
+    recipe_model = ("policy_dim=64", "policy_layers=2")
+    """The 64-wide, 2-layer action head: on pick_place the 256 x 3 head of the other robots succeeded in 4/20
+    validation trials on the simulation's poses (runs/rh30), this one in 17/20 on the same data (session 26,
+    docs/results/pick_place_humanoid.md)."""
 
     @classmethod
     def default_config(cls) -> URDFEmbodimentConfig:
