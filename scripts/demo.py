@@ -7,10 +7,10 @@
    item's pose). It acts from the wrist camera: the estimator the recipe attached to it
    (``pick_place_single_ur_state/estimator``, 540 KB, trained on the 200 demonstrations and 120 of this head's
    own rollouts) estimates the item's pose from the camera and the robot state, and the head plans from that
-   estimate, never from the simulation's poses. Evaluated once on the fresh seeds 140000-140099 it succeeded in
-   0.94 [0.88, 0.97] at k = 4 (docs/results/pick_place.md, session 26). ``--privileged`` plans on the
-   simulation's poses instead (``cortex deploy --privileged-state``). ``--retrain`` runs the same recipe again
-   (about 26 minutes on 2 cores) and deploys what it trained.
+   estimate, never from the simulation's poses. Evaluated on 200 fresh seeds (140000-140099 and
+   150000-150099) it succeeded in 0.95 [0.91, 0.97] at k = 4 (docs/results/pick_place.md, session 26).
+   ``--privileged`` plans on the simulation's poses instead (``cortex deploy --privileged-state``).
+   ``--retrain`` runs the same recipe again (about 26 minutes on 2 cores) and deploys what it trained.
 2. ``cortex deploy`` on pick_place / single_ur for three held-out seeds (100000-100002, seeds no
    demonstration was recorded with): the first paced in real time (30 Hz on the wall clock) with a
    video, the others as fast as the simulation runs (deadlines still counted in robot time, see
