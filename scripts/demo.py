@@ -35,7 +35,6 @@ OUT = ROOT / "outputs" / "demo"
 TASK, EMBODIMENT = "pick_place", "single_ur"
 RECIPE = dict(task=TASK, embodiment=EMBODIMENT)
 """The default recipe (RecipeConfig's defaults: the Cortex head, no reactive baseline)."""
-
 SEEDS = (100000, 100001, 100002)
 """Held-out seeds: no demonstration of the recipe (seeds 0-199) was recorded with them."""
 
@@ -50,7 +49,7 @@ def _retrain() -> Path:
     return out
 
 
-def _deploy(checkpoint: Path, privileged: bool, k: int | None, seed: int, *extra: str) -> dict:
+def _deploy(checkpoint: Path, privileged: bool, seed: int, *extra: str) -> dict:
     from cortex_cli.main import main
     from cortex_sdk.runtime.log import summarize
 
@@ -60,7 +59,6 @@ def _deploy(checkpoint: Path, privileged: bool, k: int | None, seed: int, *extra
     argv = ["deploy", "--embodiment", EMBODIMENT, "--task", TASK, "--seed", str(seed), "--log", str(log), *extra]
     if "--remote" not in extra:
         argv += ["--checkpoint", str(checkpoint)] + (["--privileged-state"] if privileged else [])
-        argv += [] if k is None else ["--k", str(k)]
     print(f"\n$ cortex {' '.join(argv)}", flush=True)
     code = main(argv)
     if code != 0:
@@ -99,10 +97,10 @@ def main() -> int:
     seeds = SEEDS[: args.seeds]
     print("observations: " + ("the simulation's object poses (--privileged)" if estimator is None else
                               "the wrist camera through the object-state estimator attached to the checkpoint"))
-    k = None  # pick_place's own budget (4), the one the shipped checkpoint was evaluated with
-    runs = [_deploy(checkpoint, args.privileged, k, seeds[0], "--real-time", "--video",
+    # Every run plans with pick_place's own budget (k = 4), the one the shipped checkpoint was evaluated with.
+    runs = [_deploy(checkpoint, args.privileged, seeds[0], "--real-time", "--video",
                     str(OUT / f"deploy_seed{seeds[0]}.mp4"))]
-    runs += [_deploy(checkpoint, args.privileged, k, seed) for seed in seeds[1:]]
+    runs += [_deploy(checkpoint, args.privileged, seed) for seed in seeds[1:]]
 
     import torch
 
@@ -112,12 +110,11 @@ def main() -> int:
 
     torch.set_num_threads(1)
     policy = LocalPolicy.from_checkpoint(checkpoint, registry.load_task(TASK), seed=0,
-                                         privileged_state=args.privileged, k=k)
+                                         privileged_state=args.privileged)
     with PolicyServer(policy, "127.0.0.1", 0) as server:
-        served = (f"--checkpoint {checkpoint.name}" + (" --privileged-state" if args.privileged else "")
-                  + ("" if k is None else f" --k {k}"))
+        served = f"--checkpoint {checkpoint.name}" + (" --privileged-state" if args.privileged else "")
         print(f"\n(policy server on {server.url}, as `cortex serve {served}` runs it)")
-        runs.append(_deploy(checkpoint, False, None, seeds[0], "--remote", server.url, "--seconds", "5"))
+        runs.append(_deploy(checkpoint, False, seeds[0], "--remote", server.url, "--seconds", "5"))
 
     successes = sum(bool(r.get("success")) for r in runs[: len(seeds)])
     lines = [

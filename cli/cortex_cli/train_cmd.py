@@ -210,9 +210,9 @@ def _recipe(args: argparse.Namespace) -> int:
     if args.set:
         config = config.override(args.set)
     if args.model:  # appended to the recipe's own overrides, so that a flag wins over a default
-        from cortex_sdk.training.recipe import default_model
+        from cortex_sdk.training.recipe import recipe_model
 
-        config.model = (*(default_model(config.embodiment) if config.model is None else config.model), *args.model)
+        config.model = (*recipe_model(config), *args.model)
     summary = run_recipe(config)
     warning = camera_warning({"camera_check": summary["results"].get("estimator_camera_check")},
                              str(args.out / "estimator"))

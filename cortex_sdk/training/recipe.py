@@ -225,7 +225,8 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
     summary_path = run / "recipe.json"
     summary: dict[str, Any] = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
     summary["config"] = config.to_dict()
-    summary["model"] = recipe_model(config)  # the overrides in effect (defaults, the embodiment's, the run's)
+    overrides = recipe_model(config)
+    summary["model"] = overrides  # the overrides in effect (defaults, the embodiment's, the run's)
     seconds: dict[str, float] = summary.setdefault("seconds", {})
     peak: dict[str, float] = summary.setdefault("peak_rss_mb", {})
 
@@ -250,7 +251,7 @@ def run_recipe(config: RecipeConfig) -> dict[str, Any]:
             failure_rate=config.failure_rate, workers=config.workers, seed=config.seed,
             time_limit_s=config.time_limit_s, camera_size=config.camera_size, action_noise=config.action_noise),
             progress=config.progress).to_dict())
-    model = [*fitting_overrides(data, config.preset, config.observation), *recipe_model(config)]  # explicit win
+    model = [*fitting_overrides(data, config.preset, config.observation), *overrides]  # explicit overrides win
     enc = part("encoder", lambda out, resume: pretrain_encoder(
         data, out, preset_name=config.preset, model_overrides=model, train=_train(config, config.encoder_steps),
         resume=resume), config.encoder_steps)
