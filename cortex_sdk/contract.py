@@ -292,6 +292,9 @@ class Embodiment(abc.ABC):
     """``ModelConfig`` overrides (``KEY=VALUE``) the default recipe (``cortex train``) applies on this
     robot after its own defaults (:func:`cortex_sdk.training.recipe.default_model`); explicit ``--model``
     flags still win. Empty: the recipe's defaults. For settings measured to suit one robot better."""
+    recipe_episodes: ClassVar[int | None] = None
+    """Demonstrations the default recipe collects on this robot (:attr:`cortex_sdk.training.recipe.RecipeConfig.episodes`);
+    an explicit ``--episodes`` still wins. None: the recipe's own (:data:`cortex_sdk.training.recipe.RECIPE_EPISODES`)."""
 
     @property
     @abc.abstractmethod

@@ -416,6 +416,39 @@ def test_recipe_head_follows_the_embodiment_and_explicit_flags_win(tmp_path, mon
         default_model("humanoid")  # a plugin's bad setting is named before any training
 
 
+def test_recipe_collects_the_embodiments_demonstration_count_and_explicit_counts_win(tmp_path, monkeypatch):
+    """200 demonstrations unless the embodiment names its own (the humanoid: 400); an explicit count, from the
+    Python API or ``cortex train --episodes``, replaces it; a plugin's bad count is refused naming the plugin."""
+    from cortex_sdk import registry
+    from cortex_sdk.errors import PluginValidationError
+    from cortex_sdk.training.recipe import RECIPE_EPISODES, RecipeConfig
+
+    def config(embodiment, **kw):
+        return RecipeConfig(task="pick_place", embodiment=embodiment, out=str(tmp_path), **kw)
+
+    assert config("single_ur").episodes == config("dual_ur").episodes == RECIPE_EPISODES == 200
+    assert config("humanoid").episodes == 400
+    assert config("humanoid", episodes=12).episodes == 12
+    assert config("humanoid").to_dict()["episodes"] == 400  # recipe.json records the count that ran
+    seen = {}
+
+    def run_recipe(recipe):
+        seen["config"] = recipe
+        return {"results": {}, "seconds": {}, "total_seconds": 0.0}
+
+    monkeypatch.setattr("cortex_sdk.training.recipe.run_recipe", run_recipe)
+    from cortex_cli.main import main
+
+    for argv, episodes in (([], 400), (["--episodes", "30"], 30), (["--set", "episodes=20"], 20)):
+        assert main(["train", "--task", "pick_place", "--embodiment", "humanoid", "--out", str(tmp_path / "r"),
+                     *argv]) == 0
+        assert seen["config"].episodes == episodes
+    for bad in (0, 2.5, "400"):
+        monkeypatch.setattr(type(registry.load_embodiment("humanoid")), "recipe_episodes", bad)
+        with pytest.raises(PluginValidationError, match="humanoid.*recipe_episodes"):
+            config("humanoid")
+
+
 def test_recipe_widens_the_state_to_a_two_arm_dataset(tmp_path):
     """dual_ur records a 44-entry robot state; the tiny preset's state_dim is 32."""
     from cortex_sdk.data.collect import CollectConfig, collect

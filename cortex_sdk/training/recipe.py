@@ -57,7 +57,9 @@ class RecipeConfig(Config):
     estimates from the wrist camera at deployment (the simulation's poses label the training data only);
     ``vision``: the heads read the encoder's image latents end to end (pick_place/single_ur: at most
     2 of 16, docs/training.md)."""
-    episodes: int = 200
+    episodes: int | None = None
+    """Demonstrations to collect. None: the embodiment's ``recipe_episodes``, else :data:`RECIPE_EPISODES`
+    (resolved on construction, so ``recipe.json`` records the count that ran)."""
     failure_rate: float = 0.1
     """Failures teach PRO and the world model; the reactive head clones the successful episodes only."""
     workers: int = 2
@@ -126,6 +128,8 @@ class RecipeConfig(Config):
     (a 256-wide, 3-layer action head unless the embodiment says otherwise); ``()``: the preset's own head."""
 
     def __post_init__(self) -> None:
+        if self.episodes is None:
+            self.episodes = default_episodes(self.embodiment)
         for name in ("episodes", "encoder_steps", "pro_steps", "finetune_steps", "batch_size", "finetune_batch_size",
                      "workers", "select_snapshots"):
             require(getattr(self, name) >= 1, f"recipe.{name} = {getattr(self, name)} must be >= 1")
@@ -146,6 +150,25 @@ class RecipeConfig(Config):
         self.finetune_stage = str(self.finetune_stage)
         # FinetuneConfig's own checks of stage and head_failures, before collection starts.
         FinetuneConfig(stage=self.finetune_stage, head_failures=self.head_failures, goal_dropout=self.goal_dropout)
+
+
+RECIPE_EPISODES = 200
+"""Demonstrations the recipe collects unless the embodiment names its own ``recipe_episodes`` (pick_place/single_ur:
+0.95 from the camera with 200, docs/results/pick_place.md)."""
+
+
+def default_episodes(embodiment: str) -> int:
+    """The recipe's demonstration count on ``embodiment``: its ``recipe_episodes``, else :data:`RECIPE_EPISODES`."""
+    from cortex_sdk import registry
+    from cortex_sdk.errors import PluginValidationError
+
+    own = type(registry.load_embodiment(embodiment)).recipe_episodes
+    if own is None:
+        return RECIPE_EPISODES
+    if isinstance(own, bool) or not isinstance(own, int) or own < 1:
+        raise PluginValidationError(f"embodiment {embodiment!r}: recipe_episodes {own!r} is not a positive whole "
+                                    "number of demonstrations; fix the plugin's recipe_episodes (or leave it None)")
+    return own
 
 
 RECIPE_MODEL = ("policy_dim=256", "policy_layers=3")

@@ -48,6 +48,10 @@ class Humanoid(URDFEmbodiment):
     """The 64-wide, 2-layer action head: on pick_place the 256 x 3 head of the other robots succeeded in 4/20
     validation trials on the simulation's poses (runs/rh30), this one in 17/20 on the same data (session 26,
     docs/results/pick_place_humanoid.md)."""
+    recipe_episodes = 400
+    """Twice the recipe's 200 demonstrations: with the head above, on the simulation's poses 47/50 validation trials
+    against 42/50 with 200, and from the camera 41/50 against 38/50 through the same estimator (session 27,
+    docs/results/pick_place_humanoid.md); the heads trained on 200 failed on seeds that differed head to head."""
 
     @classmethod
     def default_config(cls) -> URDFEmbodimentConfig:
