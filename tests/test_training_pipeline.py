@@ -382,6 +382,21 @@ def test_recipe_runs_a_second_dagger_round_from_the_camera(runs, tmp_path):
                      camera_rollout_episodes=1)
 
 
+def _cortex_train(monkeypatch, argv):
+    """The RecipeConfig that ``cortex train ARGV`` would run (the recipe itself replaced by a recorder)."""
+    seen = {}
+
+    def run_recipe(config):
+        seen["config"] = config
+        return {"results": {}, "seconds": {}, "total_seconds": 0.0}
+
+    monkeypatch.setattr("cortex_sdk.training.recipe.run_recipe", run_recipe)
+    from cortex_cli.main import main
+
+    assert main(["train", *argv]) == 0
+    return seen["config"]
+
+
 def test_recipe_head_follows_the_embodiment_and_explicit_flags_win(tmp_path, monkeypatch):
     """The recipe's 256 x 3 head, unless the embodiment names its own (the humanoid: 64 x 2); a run's own
     ``model`` replaces both, and ``cortex train --model`` appends to them, so the flag wins."""
@@ -395,18 +410,9 @@ def test_recipe_head_follows_the_embodiment_and_explicit_flags_win(tmp_path, mon
     assert head(default_model("single_ur")) == head(default_model("dual_ur")) == (256, 3)
     assert head(default_model("humanoid")) == (64, 2)
     assert recipe_model(RecipeConfig(task="pick_place", embodiment="humanoid", out=str(tmp_path), model=())) == []
-    seen = {}
-
-    def run_recipe(config):
-        seen["config"] = config
-        return {"results": {}, "seconds": {}, "total_seconds": 0.0}
-
-    monkeypatch.setattr("cortex_sdk.training.recipe.run_recipe", run_recipe)
-    from cortex_cli.main import main
-
-    assert main(["train", "--task", "pick_place", "--embodiment", "humanoid", "--out", str(tmp_path / "r"),
-                 "--model", "policy_dim=128"]) == 0
-    assert head(recipe_model(seen["config"])) == (128, 2)  # the flag over the humanoid's 64, its 2 layers kept
+    trained = _cortex_train(monkeypatch, ["--task", "pick_place", "--embodiment", "humanoid", "--out",
+                                          str(tmp_path / "r"), "--model", "policy_dim=128"])
+    assert head(recipe_model(trained)) == (128, 2)  # the flag over the humanoid's 64, its 2 layers kept
 
     from cortex_sdk import registry
     from cortex_sdk.errors import PluginValidationError
@@ -430,19 +436,10 @@ def test_recipe_collects_the_embodiments_demonstration_count_and_explicit_counts
     assert config("humanoid").episodes == 400
     assert config("humanoid", episodes=12).episodes == 12
     assert config("humanoid").to_dict()["episodes"] == 400  # recipe.json records the count that ran
-    seen = {}
-
-    def run_recipe(recipe):
-        seen["config"] = recipe
-        return {"results": {}, "seconds": {}, "total_seconds": 0.0}
-
-    monkeypatch.setattr("cortex_sdk.training.recipe.run_recipe", run_recipe)
-    from cortex_cli.main import main
-
     for argv, episodes in (([], 400), (["--episodes", "30"], 30), (["--set", "episodes=20"], 20)):
-        assert main(["train", "--task", "pick_place", "--embodiment", "humanoid", "--out", str(tmp_path / "r"),
-                     *argv]) == 0
-        assert seen["config"].episodes == episodes
+        trained = _cortex_train(monkeypatch, ["--task", "pick_place", "--embodiment", "humanoid", "--out",
+                                              str(tmp_path / "r"), *argv])
+        assert trained.episodes == episodes
     for bad in (0, 2.5, "400"):
         monkeypatch.setattr(type(registry.load_embodiment("humanoid")), "recipe_episodes", bad)
         with pytest.raises(PluginValidationError, match="humanoid.*recipe_episodes"):
